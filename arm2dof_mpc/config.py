@@ -1,0 +1,354 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Every parameter of the package: defaults, units, allowed ranges, validation, file loading.
+
+One table (the fields of `Settings`) serves the command-line tool, both ROS 2 nodes (which
+declare exactly these parameters) and the README's parameter reference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from arm2dof_mpc.errors import ConfigError
+
+__all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
+           'SOLVERS', 'ESTIMATORS']
+
+SOLVERS = ('ipopt', 'fatrop', 'rti')
+ESTIMATORS = ('ekf', 'none')
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """How one parameter is typed, bounded and documented."""
+
+    kind: str                    # 'float', 'int', 'str', 'bool', 'floats'
+    unit: str
+    doc: str
+    low: float | None = None     # smallest allowed value (each element for 'floats')
+    high: float | None = None
+    low_open: bool = False       # True: the value must be strictly greater than `low`
+    length: int | None = None    # required length of a 'floats' list (None: any, >= 1)
+    choices: tuple[str, ...] = ()
+    used_by: str = 'both'        # 'sim', 'mpc' or 'both' (which node declares it)
+
+    def allowed(self) -> str:
+        """Human-readable allowed range, used in messages and in the README."""
+        if self.choices:
+            return 'one of ' + ', '.join(self.choices)
+        if self.kind == 'bool':
+            return 'true or false'
+        if self.kind == 'str':
+            return 'text'
+        parts = []
+        if self.low is not None:
+            parts.append(('> ' if self.low_open else '>= ') + _fmt(self.low))
+        if self.high is not None:
+            parts.append('<= ' + _fmt(self.high))
+        rng = ' and '.join(parts) if parts else 'any finite number'
+        if self.kind == 'int':
+            rng = 'integer ' + rng
+        if self.kind == 'floats':
+            size = f'{self.length} numbers' if self.length else 'a list of numbers'
+            return f'{size}, each {rng}'
+        return rng
+
+
+def _fmt(v: float) -> str:
+    return f'{v:g}'
+
+
+def _p(default: Any, kind: str, unit: str, doc: str, **kw: Any) -> Any:
+    """Declare a Settings field together with its ParamSpec."""
+    spec = ParamSpec(kind=kind, unit=unit, doc=doc, **kw)
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={'spec': spec})
+    return field(default=default, metadata={'spec': spec})
+
+
+@dataclass
+class Settings:
+    """All parameters, flat, with the names of the ROS 2 parameter file (DESIGN.md section 2)."""
+
+    # ---- arm (paper Table I) ----
+    m1: float = _p(1.0, 'float', 'kg', 'mass of link 1', low=0.0, low_open=True)
+    m2: float = _p(1.0, 'float', 'kg', 'mass of link 2', low=0.0, low_open=True)
+    l1: float = _p(1.0, 'float', 'm', 'length of link 1', low=0.0, low_open=True)
+    l2: float = _p(1.0, 'float', 'm', 'length of link 2', low=0.0, low_open=True)
+    lc1: float = _p(0.5, 'float', 'm', 'pivot to centre of mass of link 1 (<= l1)',
+                    low=0.0, low_open=True)
+    lc2: float = _p(0.5, 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
+                    low=0.0, low_open=True)
+    g: float = _p(9.81, 'float', 'm/s^2', 'gravity', low=0.0)
+    # ---- limits ----
+    tau_max: float = _p(10.0, 'float', 'N m', 'torque limit of each joint',
+                        low=0.0, low_open=True)
+    omega_max: float = _p(2.5, 'float', 'rad/s', 'speed limit of each joint',
+                          low=0.0, low_open=True)
+    # ---- objects ----
+    obstacle_x: list = _p([1.75, 1.75], 'floats', 'm', 'x of each circle centre')
+    obstacle_y: list = _p([1.75, -1.75], 'floats', 'm', 'y of each circle centre')
+    obstacle_r: list = _p([0.5, 0.5], 'floats', 'm', 'radius of each circle',
+                          low=0.0, low_open=True)
+    link_points: int = _p(5, 'int', '-', 'P: link 2 is checked at P+1 evenly spaced points',
+                          low=1, high=100)
+    # ---- optimal control ----
+    target: list = _p([math.pi, 0.0, 0.0, 0.0], 'floats', 'rad, rad, rad/s, rad/s',
+                      'target state xf', length=4)
+    horizon: int = _p(20, 'int', 'steps', 'MPC horizon N', low=1, high=1000, used_by='mpc')
+    dt: float = _p(0.1, 'float', 's', 'control sample time and RK4 step',
+                   low=0.0, low_open=True, high=10.0)
+    q_diag: list = _p([1e3, 1e2, 1e-1, 1e-1], 'floats', '-', 'diagonal of the state weight Q',
+                      length=4, low=0.0, used_by='mpc')
+    r_diag: list = _p([1e-2, 1e-2], 'floats', '-', 'diagonal of the torque weight R',
+                      length=2, low=0.0, low_open=True, used_by='mpc')
+    solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
+    estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
+                        choices=ESTIMATORS, used_by='mpc')
+    deadline: float = _p(0.1, 'float', 's', 'control deadline, measurement arrival to command',
+                         low=0.0, low_open=True, used_by='mpc')
+    # ---- simulation ----
+    rate_hz: float = _p(10.0, 'float', 'Hz', 'simulator sample rate',
+                        low=0.0, low_open=True, high=10000.0)
+    noise_std: list = _p([0.25, 0.25, 0.25, 0.25], 'floats', 'rad, rad, rad/s, rad/s',
+                         'measurement noise std per state (also the EKF measurement model)',
+                         length=4, low=0.0)
+    seed: int = _p(0, 'int', '-', 'seed of the measurement noise generator', low=0,
+                   used_by='sim')
+    initial_state: list = _p([0.0, 0.0, 0.0, 0.0], 'floats', 'rad, rad, rad/s, rad/s',
+                             'initial state x0', length=4, used_by='sim')
+    command_timeout: float = _p(0.5, 'float', 's',
+                                'sim: zero torque after this long without a valid command',
+                                low=0.0, low_open=True, used_by='sim')
+    plant_dt: float = _p(0.001, 'float', 's', 'integration step of the simulated plant',
+                         low=0.0, low_open=True, high=1.0, used_by='sim')
+    # ---- controller details (beyond the paper) ----
+    solve_budget: float = _p(0.06, 'float', 's',
+                             'wall-time limit of one solve (<= deadline); then fall back',
+                             low=0.0, low_open=True, used_by='mpc')
+    max_iter: int = _p(100, 'int', '-', 'iteration limit of one MPC solve', low=1,
+                       used_by='mpc')
+    obstacle_margin: float = _p(0.1, 'float', 'm',
+                                'MPC keeps link 2 this far outside the circles (estimation error)',
+                                low=0.0, used_by='mpc')
+    omega_margin: float = _p(0.0, 'float', 'rad/s',
+                             'MPC keeps the planned speeds this far below omega_max',
+                             low=0.0, used_by='mpc')
+    slack_weight: float = _p(1e4, 'float', '-',
+                             'L1 penalty on softened state constraints (speed, objects)',
+                             low=0.0, low_open=True, used_by='mpc')
+    ekf_process_std: list = _p([0.002, 0.002, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
+                               'EKF process noise std per sample', length=4, low=0.0,
+                               low_open=True, used_by='mpc')
+    fallback_cold_start: int = _p(3, 'int', '-',
+                                  'cold-start the solver after this many failures in a row',
+                                  low=1, used_by='mpc')
+    max_measurement_gap: float = _p(0.5, 'float', 's',
+                                    'predict without measurements at most this long, then stop',
+                                    low=0.0, low_open=True, used_by='mpc')
+    jit: bool = _p(False, 'bool', '-', 'compile the CasADi functions with the C compiler',
+                   used_by='mpc')
+    # ---- open loop (paper III-A) ----
+    open_loop_steps: int = _p(100, 'int', 'steps', 'open-loop horizon N', low=2, high=10000,
+                              used_by='none')
+    terminal_nodes: int = _p(10, 'int', 'steps',
+                             'open loop: x_k = target for k = N - terminal_nodes .. N',
+                             low=0, used_by='none')
+
+    # ------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = 'parameters') -> Settings:
+        """Build from a flat name -> value mapping; unknown names are an error."""
+        specs = param_specs()
+        unknown = sorted(set(values) - set(specs))
+        if unknown:
+            raise ConfigError(f'{source}: unknown parameter {unknown[0]!r} '
+                              f'(known: {", ".join(sorted(specs))})')
+        kwargs = {name: _coerce(name, specs[name], val, source) for name, val in values.items()}
+        try:
+            return cls(**kwargs)
+        except ConfigError as exc:
+            raise ConfigError(f'{source}: {exc}') from None
+
+    def replace(self, **changes: Any) -> Settings:
+        """Return a validated copy with some parameters changed."""
+        specs = param_specs()
+        for name in changes:
+            if name not in specs:
+                raise ConfigError(f'unknown parameter {name!r}')
+        coerced = {n: _coerce(n, specs[n], v, 'parameters') for n, v in changes.items()}
+        return dataclasses.replace(self, **coerced)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Flat name -> value mapping (lists copied)."""
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), list) else v)
+                for f in dataclasses.fields(self)}
+
+    def validate(self) -> None:
+        """Check every value against its spec and the cross-parameter rules."""
+        for name, spec in param_specs().items():
+            _check(name, spec, getattr(self, name))
+        if self.lc1 > self.l1:
+            raise ConfigError(f'lc1 = {self.lc1:g} must be <= l1 = {self.l1:g} (m)')
+        if self.lc2 > self.l2:
+            raise ConfigError(f'lc2 = {self.lc2:g} must be <= l2 = {self.l2:g} (m)')
+        n = len(self.obstacle_r)
+        if len(self.obstacle_x) != n or len(self.obstacle_y) != n:
+            raise ConfigError(
+                'obstacle_x, obstacle_y and obstacle_r must have the same length '
+                f'(got {len(self.obstacle_x)}, {len(self.obstacle_y)}, {n})')
+        if self.solve_budget > self.deadline:
+            raise ConfigError(f'solve_budget = {self.solve_budget:g} must be <= deadline = '
+                              f'{self.deadline:g} (s)')
+        if self.terminal_nodes > self.open_loop_steps:
+            raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= '
+                              f'open_loop_steps = {self.open_loop_steps}')
+        if self.plant_dt > 1.0 / self.rate_hz:
+            raise ConfigError(f'plant_dt = {self.plant_dt:g} must be <= 1/rate_hz = '
+                              f'{1.0 / self.rate_hz:g} (s)')
+
+    # ---- convenient views ----
+    @property
+    def obstacles(self) -> np.ndarray:
+        """Objects as an (n, 3) array of rows [x, y, r]."""
+        return np.array([self.obstacle_x, self.obstacle_y, self.obstacle_r], float).T.reshape(
+            -1, 3)
+
+    @property
+    def x0(self) -> np.ndarray:
+        return np.array(self.initial_state, float)
+
+    @property
+    def xf(self) -> np.ndarray:
+        return np.array(self.target, float)
+
+    def arm(self):
+        """The arm's ArmParams."""
+        from arm2dof_mpc.model import ArmParams
+        return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
+                         lc2=self.lc2, g=self.g)
+
+
+def param_specs() -> dict[str, ParamSpec]:
+    """Name -> ParamSpec of every parameter, in declaration order."""
+    return {f.name: f.metadata['spec'] for f in dataclasses.fields(Settings)}
+
+
+def _default(name: str) -> Any:
+    f = {f.name: f for f in dataclasses.fields(Settings)}[name]
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+def _coerce(name: str, spec: ParamSpec, value: Any, source: str) -> Any:
+    """Turn a YAML/ROS value into the parameter's type, or raise naming the parameter."""
+    def bad(why: str) -> ConfigError:
+        return ConfigError(f'{source}: {name} = {value!r}: {why}; allowed: {spec.allowed()}'
+                           f' [{spec.unit}]')
+
+    if spec.kind == 'bool':
+        if isinstance(value, bool):
+            return value
+        raise bad('not true/false')
+    if spec.kind == 'str':
+        if isinstance(value, str):
+            return value
+        raise bad('not text')
+    if spec.kind == 'int':
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise bad('not an integer')
+        return int(value)
+    if spec.kind == 'float':
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+            raise bad('not a number')
+        return float(value)
+    if spec.kind == 'floats':
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = [value]
+        if not isinstance(value, (list, tuple, np.ndarray)):
+            raise bad('not a list of numbers')
+        out = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+                raise bad('not a list of numbers')
+            out.append(float(v))
+        return out
+    raise AssertionError(spec.kind)
+
+
+def _check(name: str, spec: ParamSpec, value: Any) -> None:
+    def bad(why: str) -> ConfigError:
+        return ConfigError(f'{name} = {value!r}: {why}; allowed: {spec.allowed()} [{spec.unit}]')
+
+    if spec.choices:
+        if value not in spec.choices:
+            raise bad('unknown name')
+        return
+    if spec.kind in ('str', 'bool'):
+        return
+    values = value if spec.kind == 'floats' else [value]
+    if spec.kind == 'floats':
+        if not isinstance(value, list) or len(value) == 0:
+            raise bad('must be a non-empty list')
+        if spec.length is not None and len(value) != spec.length:
+            raise bad(f'has {len(value)} elements, needs {spec.length}')
+    for v in values:
+        if not math.isfinite(v):
+            raise bad('not finite')
+        if spec.low is not None and (v <= spec.low if spec.low_open else v < spec.low):
+            raise bad('out of range')
+        if spec.high is not None and v > spec.high:
+            raise bad('out of range')
+
+
+def load_parameter_file(path: str | Path) -> dict[str, Any]:
+    """Read a ROS 2 parameter file and merge the `ros__parameters` of every node section."""
+    import yaml
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f'{path}: parameter file not found') from None
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read parameter file ({exc.strerror})') from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}' if mark is not None else ''
+        raise ConfigError(f'{path}: not valid YAML{where}') from None
+    if doc is None:
+        return {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f'{path}: expected a mapping "/**: {{ros__parameters: ...}}"')
+    merged: dict[str, Any] = {}
+    for node, section in doc.items():
+        if not isinstance(section, dict) or set(section) != {'ros__parameters'}:
+            raise ConfigError(f'{path}: section {node!r} must hold exactly one key '
+                              f'"ros__parameters" (ROS 2 parameter file layout)')
+        params = section['ros__parameters']
+        if params is None:
+            continue
+        if not isinstance(params, dict):
+            raise ConfigError(f'{path}: {node}.ros__parameters must be a mapping')
+        merged.update(params)
+    return merged
+
+
+def load_settings(path: str | Path | None = None, **overrides: Any) -> Settings:
+    """Settings from a ROS 2 parameter file (None: the defaults), then `overrides`."""
+    values = load_parameter_file(path) if path is not None else {}
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return Settings.from_dict(values, source=str(path) if path is not None else 'parameters')

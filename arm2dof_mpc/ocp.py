@@ -1,0 +1,257 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Direct multiple-shooting transcription shared by the open-loop problem and the MPC.
+
+Decision vector, stage-wise (the order a structure-exploiting solver expects):
+    w = [x_0, u_0, (s_0), x_1, u_1, (s_1), ..., x_N, (s_N)]
+Constraints, stage-wise: stage k holds [x_0 - x_init (k = 0)], [path constraints of node k],
+[x_{k+1} - F(x_k, u_k)]; the last block holds the path constraints of node N and, for the
+open loop, the terminal equality. Path constraints are the speed bounds and the clearance of
+the P+1 link-2 points to every object; with `soft=True` each node has one slack s_k >= 0
+that relaxes all of them under an exact L1 penalty.
+
+Everything that may change between solves (initial state, target, objects, weights,
+margins) is a parameter p of the NLP, so a solver is built once and re-used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import casadi as ca
+import numpy as np
+
+from arm2dof_mpc import model
+from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.model import ArmParams, NU, NX
+
+__all__ = ['OcpDims', 'MultipleShooting', 'weight_matrix']
+
+
+def weight_matrix(w, n: int, name: str) -> np.ndarray:
+    """Diagonal (vector of n) or full (n x n, symmetric PSD) weight as an n x n matrix."""
+    a = np.asarray(w, float)
+    if a.ndim == 1:
+        if a.shape != (n,):
+            raise ConfigError(f'{name} must have {n} diagonal entries, got {a.shape[0]}')
+        a = np.diag(a)
+    elif a.shape != (n, n):
+        raise ConfigError(f'{name} must be {n}x{n} (square), got {a.shape[0]}x{a.shape[1]}')
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f'{name} has non-finite entries')
+    if not np.allclose(a, a.T):
+        raise ConfigError(f'{name} must be symmetric')
+    if np.linalg.eigvalsh(a).min() < -1e-12:
+        raise ConfigError(f'{name} must be positive semi-definite (no negative weights)')
+    return a
+
+
+@dataclass(frozen=True)
+class OcpDims:
+    """The structure of one transcription (fixed when the solver is built)."""
+
+    N: int                          # number of intervals
+    dt: float                       # [s] interval length (one RK4 step)
+    n_obstacles: int
+    link_points: int = 5            # P
+    soft: bool = True               # slack on the state constraints
+    first_constrained_node: int = 1  # state constraints on nodes first..N
+    terminal_nodes: int = 0         # x_k = xf for k = N - terminal_nodes .. N (0: none)
+    rk4_steps: int = 1              # RK4 sub-steps per interval (1: the paper's)
+
+    def __post_init__(self) -> None:
+        if self.N < 1:
+            raise ConfigError(f'horizon N = {self.N} must be >= 1')
+        if not self.dt > 0:
+            raise ConfigError(f'dt = {self.dt} must be > 0')
+        if self.terminal_nodes > self.N:
+            raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= N = {self.N}')
+
+
+class MultipleShooting:
+    """The NLP of one horizon: symbolic expressions, bounds, and (un)packing helpers."""
+
+    def __init__(self, arm: ArmParams, dims: OcpDims, tau_max: float) -> None:
+        self.arm = arm
+        self.dims = dims
+        self.tau_max = float(tau_max)
+        N = dims.N
+        ns = 1 if dims.soft else 0
+        self.ns = ns
+        self.n_path = 4 + dims.n_obstacles * (dims.link_points + 1)
+
+        # ---- parameters ----
+        n_obs = dims.n_obstacles
+        p_x0 = ca.SX.sym('x_init', NX)
+        p_xf = ca.SX.sym('x_target', NX)
+        p_obs = ca.SX.sym('obstacles', 3 * n_obs)       # [x, y, r] per object [m]
+        p_q = ca.SX.sym('Q', NX, NX)
+        p_r = ca.SX.sym('R', NU, NU)
+        p_margin = ca.SX.sym('obstacle_margin')          # [m]
+        p_wmax = ca.SX.sym('omega_limit')                # [rad/s]
+        p_rho = ca.SX.sym('slack_weight')
+        self._p_parts = [p_x0, p_xf, p_obs, ca.vec(p_q), ca.vec(p_r), p_margin, p_wmax, p_rho]
+        p = ca.vertcat(*self._p_parts)
+
+        x_sym = [ca.SX.sym(f'x_{k}', NX) for k in range(N + 1)]
+        u_sym = [ca.SX.sym(f'u_{k}', NU) for k in range(N)]
+        s_sym = [ca.SX.sym(f's_{k}', ns) for k in range(N + 1)]
+
+        # ---- dynamics ----
+        xs = ca.SX.sym('x', NX)
+        us = ca.SX.sym('u', NU)
+        F = ca.Function('F', [xs, us], [model.rk4_expr(xs, us, dims.dt, arm, dims.rk4_steps)])
+        self.F = F
+
+        # ---- objects and speed bounds (path constraints of one node) ----
+        obstacles = [(p_obs[3 * j], p_obs[3 * j + 1], p_obs[3 * j + 2]) for j in range(n_obs)]
+
+        def path(x, s):
+            """g >= 0 form: speed bounds (4), then clearances (object-major)."""
+            slack = s[0] if ns else 0
+            g = [p_wmax - x[2] + slack, p_wmax + x[2] + slack,
+                 p_wmax - x[3] + slack, p_wmax + x[3] + slack]
+            for c in model.clearances(x[0], x[1], arm, obstacles, dims.link_points, ca,
+                                      eps=1e-12):
+                g.append(c - p_margin + slack)
+            return g
+
+        # ---- assemble stage-wise ----
+        w, lbw, ubw = [], [], []
+        g, lbg, ubg, eq = [], [], [], []
+        self.x_index, self.u_index, self.s_index = [], [], []
+        self.g_blocks: list[dict[str, slice]] = []
+        J = 0
+        nw = 0
+
+        def add_w(sym, lo, hi, store):
+            nonlocal nw
+            w.append(sym)
+            lbw.extend(lo)
+            ubw.extend(hi)
+            store.append(slice(nw, nw + sym.numel()))
+            nw += sym.numel()
+
+        def add_g(expr_list, lo, hi, is_eq):
+            start = sum(e.numel() for e in g)
+            for e in expr_list:
+                g.append(e)
+            n = sum(ca.SX(e).numel() for e in expr_list)
+            lbg.extend([lo] * n)
+            ubg.extend([hi] * n)
+            eq.extend([is_eq] * n)
+            return slice(start, start + n)
+
+        inf = math.inf
+        first = dims.first_constrained_node
+        term_from = N - dims.terminal_nodes if dims.terminal_nodes > 0 else N + 1
+        for k in range(N + 1):
+            add_w(x_sym[k], [-inf] * NX, [inf] * NX, self.x_index)
+            if k < N:
+                add_w(u_sym[k], [-self.tau_max] * NU, [self.tau_max] * NU, self.u_index)
+            if ns:
+                add_w(s_sym[k], [0.0], [inf if k >= first else 0.0], self.s_index)
+            block = {}
+            if k == 0:
+                block['init'] = add_g([x_sym[0] - p_x0], 0.0, 0.0, True)
+            if k >= first:
+                block['path'] = add_g([ca.vertcat(*path(x_sym[k], s_sym[k]))], 0.0, inf, False)
+            if k >= term_from:
+                block['terminal'] = add_g([x_sym[k] - p_xf], 0.0, 0.0, True)
+            if k < N:
+                block['gap'] = add_g([F(x_sym[k], u_sym[k]) - x_sym[k + 1]], 0.0, 0.0, True)
+            self.g_blocks.append(block)
+
+            # ---- cost ----
+            dx = x_sym[k] - p_xf
+            J += 0.5 * ca.bilin(p_q, dx, dx)
+            if k < N:
+                J += 0.5 * ca.bilin(p_r, u_sym[k], u_sym[k])
+            if ns and k >= first:
+                J += p_rho * s_sym[k][0]
+
+        self.w = ca.vertcat(*w)
+        self.p = p
+        self.f = J
+        self.g = ca.vertcat(*g)
+        self.lbw = np.array(lbw)
+        self.ubw = np.array(ubw)
+        self.lbg = np.array(lbg)
+        self.ubg = np.array(ubg)
+        self.equality = eq
+        self.nw = self.w.numel()
+        self.ng = self.g.numel()
+
+    # ------------------------------------------------------------------
+    @property
+    def nlp(self) -> dict:
+        """The NLP dictionary for ca.nlpsol."""
+        return {'x': self.w, 'p': self.p, 'f': self.f, 'g': self.g}
+
+    def parameters(self, x_init, x_target, obstacles, Q, R, obstacle_margin: float = 0.0,
+                   omega_limit: float = math.inf, slack_weight: float = 1e4) -> np.ndarray:
+        """The numeric parameter vector p (obstacles: (n, 3) rows [x, y, r])."""
+        obstacles = np.asarray(obstacles, float).reshape(-1, 3)
+        if obstacles.shape[0] != self.dims.n_obstacles:
+            raise ConfigError(f'the problem was built for {self.dims.n_obstacles} objects, '
+                              f'got {obstacles.shape[0]}')
+        Q = weight_matrix(Q, NX, 'Q')
+        R = weight_matrix(R, NU, 'R')
+        wlim = omega_limit if math.isfinite(omega_limit) else 1e6
+        return np.concatenate([
+            np.asarray(x_init, float).reshape(NX), np.asarray(x_target, float).reshape(NX),
+            obstacles.ravel(), Q.ravel(order='F'), R.ravel(order='F'),
+            [obstacle_margin, wlim, slack_weight]])
+
+    def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
+        """Decision vector from states (N+1, 4), controls (N, 2) and slacks (N+1,)."""
+        w = np.zeros(self.nw)
+        for k, sl in enumerate(self.x_index):
+            w[sl] = X[k]
+        for k, sl in enumerate(self.u_index):
+            w[sl] = U[k]
+        if self.ns and S is not None:
+            for k, sl in enumerate(self.s_index):
+                w[sl] = S[k]
+        return w
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X (N+1, 4), U (N, 2), S (N+1,)) from a decision vector."""
+        w = np.asarray(w, float).ravel()
+        X = np.array([w[sl] for sl in self.x_index])
+        U = np.array([w[sl] for sl in self.u_index])
+        S = (np.array([w[sl][0] for sl in self.s_index]) if self.ns
+             else np.zeros(self.dims.N + 1))
+        return X, U, S
+
+    def shift(self, w: np.ndarray, lam_x: np.ndarray | None = None,
+              lam_g: np.ndarray | None = None):
+        """Warm start for the next sample: everything moved one stage earlier, last repeated."""
+        N = self.dims.N
+        X, U, S = self.unpack(w)
+        Xs = np.vstack([X[1:], self.F(X[-1], U[-1]).full().T])
+        Us = np.vstack([U[1:], U[-1:]])
+        Ss = np.concatenate([S[1:], S[-1:]])
+        ws = self.pack(Xs, Us, Ss)
+        lxs = lgs = None
+        if lam_x is not None:
+            lxs = np.array(lam_x, float)
+            for index in (self.x_index, self.u_index, self.s_index if self.ns else []):
+                for k in range(len(index) - 1):
+                    lxs[index[k]] = lam_x[index[k + 1]]
+        if lam_g is not None:
+            lgs = np.array(lam_g, float)
+            for k in range(N):
+                nxt = self.g_blocks[k + 1]
+                for key, sl in self.g_blocks[k].items():
+                    if key in nxt and key != 'init':
+                        lgs[sl] = lam_g[nxt[key]]
+        return ws, lxs, lgs
+
+    def guess_from_rollout(self, x_init: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Decision vector from simulating the model from x_init under controls U (N, 2)."""
+        X = [np.asarray(x_init, float)]
+        for k in range(self.dims.N):
+            X.append(self.F(X[-1], U[k]).full().ravel())
+        return self.pack(np.array(X), U, np.zeros(self.dims.N + 1))

@@ -1,0 +1,32 @@
+"""ament_python package setup for arm2dof_mpc."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'arm2dof_mpc'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='arm2dof_mpc maintainers',
+    maintainer_email='arm2dof-mpc@example.com',
+    description='Nonlinear MPC swing-up of a two-link arm past two round objects (CasADi + IPOPT).',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'sim_node = arm2dof_mpc.sim_node:main',
+            'mpc_node = arm2dof_mpc.mpc_node:main',
+            'arm2dof = arm2dof_mpc.cli:main',
+        ],
+    },
+)

@@ -1,0 +1,32 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Shared test fixtures."""
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config'
+
+
+@pytest.fixture
+def default_config():
+    """Path of the far-object parameter file."""
+    return CONFIG / 'default.yaml'
+
+
+@pytest.fixture
+def near_config():
+    """Path of the near-object parameter file."""
+    return CONFIG / 'near_obstacles.yaml'
+
+
+def venv_bin(name: str) -> str:
+    """Path of a console script installed next to the running interpreter."""
+    return str(Path(sys.executable).parent / name)
+
+
+os.environ.setdefault('MPLBACKEND', 'Agg')
