@@ -1,0 +1,176 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""The `arm2dof` command line tool: a registry of subcommands, each owned by its module.
+
+To add a subcommand, give its module a module-level
+
+    COMMAND = Command('name', 'one-line help', add_arguments, run)
+
+(`add_arguments(parser)` declares its arguments, `run(args) -> int` returns the exit status)
+and add one line naming that module to `REGISTRY`. Errors a user can fix (a bad parameter
+file or value, a missing file, an unwritable output folder) are raised as `Arm2dofError`
+(e.g. `ConfigError`) or `OSError`; `main` prints them as ONE line
+`arm2dof: error: <message>` on stderr and exits 2, never with a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+import importlib
+import os
+from pathlib import Path
+import sys
+from typing import Any, Callable, Sequence
+
+from arm2dof_mpc.errors import Arm2dofError, ConfigError
+
+__all__ = ['Command', 'REGISTRY', 'main', 'build_parser', 'prepare_out_dir',
+           'write_run_parameters', 'find_run_parameters', 'PARAMETERS_FILE', 'EXIT_USAGE']
+
+PROG = 'arm2dof'
+EXIT_USAGE = 2                      # user error (bad input), as argparse does
+PARAMETERS_FILE = 'parameters.yaml'  # the effective parameters, written into each run folder
+
+# One line per module that provides a subcommand (its COMMAND), in --help order.
+REGISTRY: tuple[str, ...] = (
+    'arm2dof_mpc.open_loop',      # open-loop
+    # 'arm2dof_mpc.closed_loop',  # simulate
+    # 'arm2dof_mpc.recorder',     # record
+    # 'arm2dof_mpc.demo',         # demo
+    'arm2dof_mpc.plotting',       # plot
+)
+
+
+@dataclass(frozen=True)
+class Command:
+    """One subcommand: name, one-line help, argument declaration and the action."""
+
+    name: str
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+class UsageError(Exception):
+    """A command line that argparse rejects (message without usage text)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser that reports a bad command line as one line (see `main`)."""
+
+    def error(self, message: str) -> None:  # noqa: D102 (argparse API)
+        raise UsageError(f'{message} (see {self.prog} --help)')
+
+
+def _load(registry: Sequence[str]) -> tuple[list[Command], dict[str, str]]:
+    """Import the registry's modules; those that fail are reported, not fatal."""
+    commands, unavailable = [], {}
+    for name in registry:
+        try:
+            mod = importlib.import_module(name)
+        except ImportError as exc:  # e.g. rclpy missing: the other subcommands still work
+            unavailable[name] = str(exc)
+            continue
+        cmd = getattr(mod, 'COMMAND', None)
+        if not isinstance(cmd, Command):
+            raise TypeError(f'{name}.COMMAND must be an arm2dof_mpc.cli.Command')
+        commands.append(cmd)
+    return commands, unavailable
+
+
+def build_parser(commands: Sequence[Command], unavailable: dict[str, str] | None = None
+                 ) -> argparse.ArgumentParser:
+    """The top-level parser with one subparser per command."""
+    epilog = None
+    if unavailable:
+        epilog = 'unavailable here: ' + '; '.join(f'{m} ({e})' for m, e in unavailable.items())
+    parser = _Parser(prog=PROG, description='Two-link arm swing-up by nonlinear MPC past two '
+                     'round objects (paper: "Stabilization of a 2DOF Robot Arm").',
+                     epilog=epilog)
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
+    sub.required = True
+    for cmd in commands:
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def _one_line(text: str) -> str:
+    return ' '.join(str(text).split())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `arm2dof` console script; returns the exit status."""
+    os.environ.setdefault('MPLBACKEND', 'Agg')
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        commands, unavailable = _load(REGISTRY)
+        parser = build_parser(commands, unavailable)
+        args = parser.parse_args(argv)
+        return int(args._run(args))
+    except UsageError as exc:
+        msg = str(exc)
+        for mod, err in unavailable.items():
+            msg += f'; {mod} is unavailable here ({err})'
+        return _fail(msg)
+    except (Arm2dofError, OSError) as exc:
+        return _fail(_os_message(exc) if isinstance(exc, OSError)
+                     and not isinstance(exc, Arm2dofError) else str(exc))
+    except KeyboardInterrupt:
+        return _fail('interrupted', 130)
+
+
+def _fail(message: str, status: int = EXIT_USAGE) -> int:
+    print(f'{PROG}: error: {_one_line(message)}', file=sys.stderr)
+    return status
+
+
+def _os_message(exc: OSError) -> str:
+    what = exc.strerror or type(exc).__name__
+    return f'{exc.filename}: {what}' if exc.filename else f'{what}: {exc}'
+
+
+# ---------------------------------------------------------------------------
+# helpers for subcommands: run folders
+# ---------------------------------------------------------------------------
+
+def prepare_out_dir(path: str | os.PathLike) -> Path:
+    """Create the run folder (and parents) and make sure it is writable; ConfigError if not."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / '.arm2dof_write_test'
+        probe.write_text('')
+        probe.unlink()
+    except FileExistsError:
+        raise ConfigError(f'--out {out}: exists and is not a directory') from None
+    except OSError as exc:
+        raise ConfigError(f'--out {out}: cannot write there ({exc.strerror or exc})') from None
+    return out
+
+
+def write_run_parameters(out_dir: str | os.PathLike, settings: Any) -> Path:
+    """Write the effective parameters as a ROS 2 parameter file into the run folder."""
+    import yaml
+
+    path = Path(out_dir) / PARAMETERS_FILE
+    body = {'/**': {'ros__parameters': settings.to_dict()}}
+    path.write_text('# arm2dof_mpc: the parameters this run used\n'
+                    + yaml.safe_dump(body, sort_keys=False, default_flow_style=None))
+    return path
+
+
+def find_run_parameters(source: str | os.PathLike) -> Path | None:
+    """parameters.yaml of a run folder or of the run folder holding a bag, if any."""
+    src = Path(source)
+    for folder in (src, src.parent):
+        cand = folder / PARAMETERS_FILE
+        if cand.is_file():
+            return cand
+    return None
+
+
+if __name__ == '__main__':
+    sys.exit(main())
