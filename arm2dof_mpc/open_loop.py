@@ -47,11 +47,12 @@ from arm2dof_mpc.solvers import NlpSolver, SolveResult
 __all__ = ['Guess', 'GUESSES', 'GUESS_NAMES', 'OpenLoopProblem', 'Attempt', 'OpenLoopResult',
            'build_problem', 'solve_open_loop', 'check_solution', 'replay', 'run_open_loop',
            'trajectory_columns', 'COMMAND', 'add_arguments', 'run', 'CHECK_TOL',
-           'DEFAULT_MAX_ITER', 'HOMOTOPY_STEPS']
+           'DEFAULT_MAX_ITER', 'HOMOTOPY_STEPS', 'INFEASIBLE_ENDPOINT']
 
 CHECK_TOL = 1e-6          # accepted violation of any constraint of the checked solution
 DEFAULT_MAX_ITER = 500    # IPOPT iteration limit of one attempt
 HOMOTOPY_STEPS = 4        # solves after the out-of-reach one while the objects move in
+INFEASIBLE_ENDPOINT = 'Infeasible_Endpoint'  # status when x0 or the target breaks a constraint
 SWING_TIME = 3.0          # [s] duration of the guessed swing
 FOLD = 2.0                # [rad] amplitude of the guessed fold of link 2
 REPLAY_SEEDS = 10         # noisy replays: seeds seed .. seed + REPLAY_SEEDS - 1
@@ -212,9 +213,11 @@ class Attempt:
     solve_s: float
     cost: float
     problems: list[str] = field(default_factory=list)
+    detail: str = ''             # e.g. where a homotopy stopped
 
     def as_dict(self) -> dict[str, Any]:
-        return {'guess': self.guess, 'status': self.status, 'accepted': self.accepted,
+        return {'guess': self.guess, 'status': self.status, 'detail': self.detail or None,
+                'accepted': self.accepted,
                 'iterations': self.iterations, 'solve_time_s': self.solve_s,
                 'cost': self.cost if math.isfinite(self.cost) else None,
                 'problems': self.problems[:3]}
@@ -309,8 +312,8 @@ def _solve_guess(prob: OpenLoopProblem, guess: Guess) -> tuple[SolveResult, Atte
         iters += res.iterations
         wall += res.wall_s
         if not res.success:
-            status = f'{res.status} (objects at {scale:.3g} x their distance)'
-            return res, Attempt(guess.name, status, False, False, iters, wall, res.cost)
+            return res, Attempt(guess.name, res.status, False, False, iters, wall, res.cost,
+                                detail=f'objects at {scale:.3g} x their distance')
         w0 = res.w
     return res, Attempt(guess.name, res.status, True, False, iters, wall, res.cost)
 
@@ -328,16 +331,14 @@ def solve_open_loop(settings: Settings, guesses: Sequence[str] | None = None,
     if unknown or not names:
         raise ConfigError(f'guess {unknown[0] if unknown else ""!r}: unknown initial guess; '
                           f'allowed: {", ".join(GUESS_NAMES)}')
-    prob = problem if problem is not None else build_problem(settings, max_iter)
-    N = prob.ocp.dims.N
-    attempts: list[Attempt] = []
-    nan_X, nan_U = np.full((N + 1, NX), np.nan), np.full((N, NU), np.nan)
-
     reason = _pre_check(settings)
-    if reason is not None:
-        return OpenLoopResult(False, 'Infeasible_Problem_Detected', f'infeasible: {reason}',
-                              None, prob.t, nan_X, nan_U, math.nan, 0, 0.0, prob.build_s, [],
-                              [reason])
+    if reason is not None:  # no solver needed to see it
+        N = settings.open_loop_steps
+        return OpenLoopResult(False, INFEASIBLE_ENDPOINT, f'infeasible: {reason}', None,
+                              np.arange(N + 1) * settings.dt, np.full((N + 1, NX), np.nan),
+                              np.full((N, NU), np.nan), math.nan, 0, 0.0, 0.0, [], [reason])
+    prob = problem if problem is not None else build_problem(settings, max_iter)
+    attempts: list[Attempt] = []
 
     last: tuple[SolveResult, Attempt] | None = None
     for name in names:
@@ -359,8 +360,8 @@ def solve_open_loop(settings: Settings, guesses: Sequence[str] | None = None,
 
     res, att = last
     X, U, _ = prob.ocp.unpack(res.w)
-    tried = ', '.join(f'{a.guess}: {a.status}' + (f' but {a.problems[0]}' if a.problems else '')
-                      for a in attempts)
+    tried = ', '.join(f'{a.guess}: {a.status}' + (f' with {a.detail}' if a.detail else '')
+                      + (f' but {a.problems[0]}' if a.problems else '') for a in attempts)
     return OpenLoopResult(False, att.status, f'no initial guess gave a valid solution ({tried})',
                           None, prob.t, X, U, res.cost, sum(a.iterations for a in attempts),
                           sum(a.solve_s for a in attempts), prob.build_s, attempts,

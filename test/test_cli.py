@@ -1,0 +1,189 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""The installed `arm2dof` console script, run as a user runs it (subprocess)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+import re
+import subprocess
+
+import pytest
+
+from conftest import venv_bin
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / 'config' / 'default.yaml'
+NEAR = ROOT / 'config' / 'near_obstacles.yaml'
+FIGURES = ['angles.png', 'speeds.png', 'torques.png', 'snapshots.png']
+
+
+def arm2dof(*args, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run the console script; text output captured."""
+    env = dict(os.environ, MPLBACKEND='Agg')
+    return subprocess.run([venv_bin('arm2dof'), *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+def edited(tmp_path: Path, key: str, value: str | None, extra: str = '') -> Path:
+    """Copy of default.yaml with `key` set to `value` (None: removed), plus extra lines."""
+    text = re.sub(rf'^    {key}: .*$', '' if value is None else f'    {key}: {value}',
+                  DEFAULT.read_text(), flags=re.M)
+    path = tmp_path / 'params.yaml'
+    path.write_text(text + extra)
+    return path
+
+
+@pytest.fixture(scope='module')
+def far_run(tmp_path_factory):
+    """`arm2dof open-loop --replay` on the far objects: (completed process, run folder)."""
+    out = tmp_path_factory.mktemp('cli') / 'run'
+    return arm2dof('open-loop', '--config', DEFAULT, '--out', out, '--replay'), out
+
+
+def test_open_loop_writes_the_run_folder(far_run):
+    """Exit 0; summary.json with the design keys, trajectory.csv of 101 rows, the figures."""
+    proc, out = far_run
+    assert proc.returncode == 0, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    for key in ('success', 'reach_time_s', 'rms_error_after_reach_rad', 'min_clearance_m',
+                'max_abs_omega', 'max_abs_tau', 'solve_time_s', 'iterations', 'status',
+                'guess', 'replay_final_error_nominal_rad', 'replay_final_error_noisy_rad'):
+        assert key in s, key
+    assert s['success'] is True and s['status'] == 'Solve_Succeeded'
+    with open(out / 'trajectory.csv', newline='') as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0][:7] == ['t', 'theta1', 'theta2', 'omega1', 'omega2', 'tau1', 'tau2']
+    assert len(rows) == 1 + 101
+    assert rows[-1][5:7] == ['', ''] and all(c != '' for c in rows[-2][:7])
+    for name in FIGURES + ['replay.png']:
+        assert (out / name).stat().st_size > 1000, name
+    assert (out / 'parameters.yaml').is_file()
+
+
+def test_plot_remakes_the_figures_from_a_run_folder(far_run, tmp_path):
+    """`arm2dof plot RUN --out DIR` writes the figures and prints their paths."""
+    _, out = far_run
+    proc = arm2dof('plot', out, '--out', tmp_path / 'figs')
+    assert proc.returncode == 0, proc.stderr
+    for name in FIGURES:
+        assert (tmp_path / 'figs' / name).is_file()
+        assert name in proc.stdout
+
+
+def test_help_lists_the_subcommands():
+    """`arm2dof --help` lists open-loop and plot."""
+    proc = arm2dof('--help')
+    assert proc.returncode == 0
+    assert 'open-loop' in proc.stdout and 'plot' in proc.stdout
+
+
+def _assert_one_line_error(proc, *needles):
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert 'Traceback' not in proc.stderr + proc.stdout
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith('arm2dof: error: ')
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.mark.parametrize('case,key,value,needles', [
+    ('unknown key', 'm1', None, ['params.yaml', 'mass_1']),
+    ('negative mass', 'm2', '-1.0', ['params.yaml', 'm2']),
+    ('zero radius', 'obstacle_r', '[0.5, 0.0]', ['params.yaml', 'obstacle_r']),
+    ('negative radius', 'obstacle_r', '[-0.5, 0.5]', ['params.yaml', 'obstacle_r']),
+    ('list length', 'target', '[3.14, 0.0]', ['params.yaml', 'target']),
+    ('lc1 > l1', 'lc1', '2.0', ['params.yaml', 'lc1']),
+    ('not a number', 'tau_max', 'lots', ['params.yaml', 'tau_max']),
+])
+def test_bad_parameter_file(tmp_path, case, key, value, needles):
+    """Each bad value: one line naming the file and the key, exit 2, no traceback."""
+    extra = '    mass_1: 1.0\n' if case == 'unknown key' else ''
+    path = edited(tmp_path, key, value, extra)
+    _assert_one_line_error(arm2dof('open-loop', '--config', path, '--out', tmp_path / 'o'),
+                           *needles)
+    assert not (tmp_path / 'o' / 'summary.json').exists()
+
+
+def test_missing_parameter_file(tmp_path):
+    """A parameter file that does not exist is named."""
+    _assert_one_line_error(
+        arm2dof('open-loop', '--config', tmp_path / 'nothere.yaml', '--out', tmp_path / 'o'),
+        'nothere.yaml', 'not found')
+
+
+def test_malformed_yaml(tmp_path):
+    """Broken YAML: file and line, one line."""
+    path = tmp_path / 'broken.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    m1: [1.0\n')
+    _assert_one_line_error(arm2dof('open-loop', '--config', path, '--out', tmp_path / 'o'),
+                           'broken.yaml', 'YAML')
+
+
+def test_unwritable_out(tmp_path):
+    """--out below a regular file cannot be created: named, one line."""
+    blocker = tmp_path / 'a_file'
+    blocker.write_text('')
+    _assert_one_line_error(arm2dof('open-loop', '--config', DEFAULT, '--out', blocker / 'run'),
+                           '--out', 'a_file')
+
+
+@pytest.mark.parametrize('args,needle', [
+    (['open-loop', '--out', 'x'], '--config'),
+    (['open-loop', '--config', str(DEFAULT), '--out', 'x', '--guess', 'spiral'], 'spiral'),
+    (['no-such-command'], 'no-such-command'),
+    (['plot', 'no/such/run', '--out', 'x'], 'no/such/run'),
+])
+def test_bad_command_line(args, needle):
+    """Missing or wrong arguments: one line, exit 2."""
+    _assert_one_line_error(arm2dof(*args), needle)
+
+
+def test_plot_of_a_folder_without_a_run(tmp_path):
+    """A folder with neither trajectory.csv nor a bag is named."""
+    _assert_one_line_error(arm2dof('plot', tmp_path, '--out', tmp_path / 'figs'),
+                           str(tmp_path), 'trajectory.csv')
+
+
+def test_every_guess_failing_still_writes_the_summary(tmp_path):
+    """Iteration limit too small for any guess: exit 1, success false, status, one line."""
+    out = tmp_path / 'run'
+    proc = arm2dof('open-loop', '--config', DEFAULT, '--out', out, '--max-iter', '2',
+                   '--no-plots')
+    assert proc.returncode == 1
+    assert 'Traceback' not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['success'] is False and s['status'] == 'Maximum_Iterations_Exceeded'
+    assert s['guess'] is None and len(s['attempts']) == 6
+    assert s['status'] in proc.stderr and 'summary' in proc.stderr
+
+
+def test_infeasible_near_objects_from_the_linear_guess(tmp_path):
+    """Only the linear guess on the near objects: IPOPT fails, exit 1, summary written."""
+    out = tmp_path / 'run'
+    proc = arm2dof('open-loop', '--config', NEAR, '--out', out, '--guess', 'linear',
+                   '--no-plots')
+    assert proc.returncode == 1, proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['success'] is False and s['status'] != 'Solve_Succeeded'
+    assert (out / 'trajectory.csv').is_file()
+
+
+def test_object_over_the_target(tmp_path):
+    """An object covering the target tip: exit 1 with the reason, no solve needed."""
+    path = tmp_path / 'p.yaml'
+    text = DEFAULT.read_text()
+    text = re.sub(r'^    obstacle_x: .*$', '    obstacle_x: [0.0, 1.75]', text, flags=re.M)
+    text = re.sub(r'^    obstacle_y: .*$', '    obstacle_y: [2.0, -1.75]', text, flags=re.M)
+    path.write_text(text)
+    proc = arm2dof('open-loop', '--config', path, '--out', tmp_path / 'run', '--no-plots')
+    assert proc.returncode == 1
+    assert 'target' in proc.stderr and 'inside an object' in proc.stderr
+    s = json.loads((tmp_path / 'run' / 'summary.json').read_text())
+    assert s['success'] is False
