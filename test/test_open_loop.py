@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The paper's open-loop OCP: solved on far and near objects, verified from trajectory.csv alone."""
+"""The paper's open-loop OCP: far and near objects solved, verified from trajectory.csv alone."""
 
 from __future__ import annotations
 
