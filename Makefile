@@ -18,8 +18,10 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
+# For now the paper's open-loop solve with its plant replay; `arm2dof demo` (the ROS 2 run)
+# replaces this line once it exists.
 demo: venv
-	$(VENV)/bin/arm2dof demo --config $(CONFIG) --out $(RUN)
+	$(VENV)/bin/arm2dof open-loop --config $(CONFIG) --out $(RUN) --replay
 
 test: venv
 	$(PY) -m pytest test
