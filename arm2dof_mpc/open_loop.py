@@ -471,6 +471,9 @@ def run_open_loop(settings: Settings, out_dir: str | Path, *, do_replay: bool = 
     else:
         summary = {'success': False, 'reach_time_s': None, 'rms_error_after_reach_rad': None,
                    'min_clearance_m': None, 'max_abs_omega': None, 'max_abs_tau': None}
+    if res.success and not summary['success']:
+        res.message += (f'; but the target angles are never reached within '
+                        f'{results.REACH_TOL:g} rad')
     summary['success'] = bool(summary['success'] and res.success)
     summary.update({
         'solve_time_s': res.solve_s,
@@ -562,7 +565,7 @@ def run(args: argparse.Namespace) -> int:
               f'{summary["replay_final_error_nominal_rad"]:.3g} rad from the exact x0, '
               f'median {summary["replay_final_error_noisy_median_rad"]:.3g} rad with noise '
               f'std {settings.noise_std[0]:g} on x0')
-    print(f'wrote {out}: summary.json, trajectory.csv, ' + ', '.join(summary['figures']))
+    print(f'wrote {out}: ' + ', '.join(['summary.json', 'trajectory.csv'] + summary['figures']))
     return 0
 
 

@@ -190,7 +190,11 @@ def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path
         ax.axhline(settings.deadline * 1e3, label=f'deadline {settings.deadline * 1e3:g} ms',
                    **LIMIT_STYLE)
         fin = solve_ms[np.isfinite(solve_ms)]
-        ax.set_ylim(0, max(settings.deadline * 1e3, float(fin.max())) * 1.1)
+        if fin.min() > 0:  # log scale: milliseconds against a 100 ms deadline stay readable
+            ax.set_yscale('log')
+            ax.set_ylim(fin.min() / 2, max(settings.deadline * 1e3, float(fin.max())) * 2)
+        else:
+            ax.set_ylim(0, max(settings.deadline * 1e3, float(fin.max())) * 1.1)
         ax.set_ylabel('solve [ms]')
         ax.set_title(prefix + f'solve time per step (median {np.median(fin):.1f} ms, '
                      f'max {fin.max():.1f} ms)')
