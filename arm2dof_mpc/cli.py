@@ -81,7 +81,7 @@ def _load(registry: Sequence[str]) -> tuple[list[Command], dict[str, str]]:
 
 def build_parser(commands: Sequence[Command], unavailable: dict[str, str] | None = None
                  ) -> argparse.ArgumentParser:
-    """The top-level parser with one subparser per command."""
+    """Build the top-level parser with one subparser per command."""
     epilog = None
     if unavailable:
         epilog = 'unavailable here: ' + '; '.join(f'{m} ({e})' for m, e in unavailable.items())

@@ -111,7 +111,7 @@ def inverse_dynamics(X: np.ndarray, qdd: np.ndarray, arm: ArmParams) -> np.ndarr
 
 
 def _swing_time(prob: OpenLoopProblem, swing: float) -> float:
-    """The guessed swing, shortened to end before the terminal hold begins."""
+    """Return the guessed swing time, shortened to end before the terminal hold."""
     d = prob.ocp.dims
     free = (d.N - d.terminal_nodes) * d.dt
     return max(min(swing, free), 2 * d.dt)

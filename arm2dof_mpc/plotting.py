@@ -41,7 +41,7 @@ def _pyplot():
 
 
 def _col(columns: Mapping[str, Any], name: str) -> np.ndarray | None:
-    """A numeric column as float array, or None when absent or not numeric."""
+    """Return a numeric column as a float array, or None when absent or not numeric."""
     if name not in columns:
         return None
     try:
@@ -79,7 +79,7 @@ def _state_figure(plt, columns, t, names, ylabels, title, limit=None, target=Non
 
 def snapshot_times(t: np.ndarray, X: np.ndarray, settings: Settings,
                    n: int = SNAPSHOTS) -> np.ndarray:
-    """Indices of n poses evenly spread over the motion (start to 1 s after reaching)."""
+    """Pick n poses evenly spread over the motion (start to 1 s after reaching): indices."""
     from arm2dof_mpc.results import reach_time
 
     ok = np.all(np.isfinite(X[:, :2]), axis=1)

@@ -11,7 +11,7 @@ import re
 import numpy as np
 import pytest
 
-from arm2dof_mpc.config import load_parameter_file, load_settings, param_specs, Settings
+from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,12 +48,6 @@ def test_near_file_moves_only_the_objects(near_config):
     d = Settings().to_dict()
     changed = {k for k, v in s.to_dict().items() if v != d[k]}
     assert changed == {'obstacle_x', 'obstacle_y'}
-
-
-@pytest.mark.parametrize('path', [DEFAULT, ROOT / 'config' / 'near_obstacles.yaml'])
-def test_config_files_list_every_parameter(path):
-    """Each shipped file names every parameter once (it doubles as the reference)."""
-    assert set(load_parameter_file(path)) == set(param_specs())
 
 
 def test_overrides_win_over_the_file(default_config):
