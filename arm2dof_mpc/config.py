@@ -123,7 +123,7 @@ class Settings:
     seed: int = _p(0, 'int', '-', 'seed of the measurement noise generator', low=0,
                    used_by='sim')
     initial_state: list = _p([0.0, 0.0, 0.0, 0.0], 'floats', 'rad, rad, rad/s, rad/s',
-                             'initial state x0', length=4, used_by='sim')
+                             'initial state x0 (sim start; the EKF prior)', length=4)
     command_timeout: float = _p(0.5, 'float', 's',
                                 'sim: zero torque after this long without a valid command',
                                 low=0.0, low_open=True, used_by='sim')
@@ -147,6 +147,10 @@ class Settings:
     ekf_process_std: list = _p([0.002, 0.002, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
                                'EKF process noise std per sample', length=4, low=0.0,
                                low_open=True, used_by='mpc')
+    ekf_prior_std: list = _p([0.02, 0.02, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
+                             'EKF: std of the prior initial_state, fused with a consistent '
+                             'first measurement', length=4, low=0.0, low_open=True,
+                             used_by='mpc')
     fallback_cold_start: int = _p(3, 'int', '-',
                                   'cold-start the solver after this many failures in a row',
                                   low=1, used_by='mpc')

@@ -16,6 +16,7 @@ from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.ocp import MultipleShooting
 
 __all__ = ['SolveResult', 'NlpSolver', 'make_solver']
+EXTRA: dict = {}
 
 
 @dataclass
@@ -60,6 +61,7 @@ class NlpSolver:
                            'warm_start_mult_bound_push': 1e-6})
             if max_wall_time is not None:
                 ip['max_wall_time'] = float(max_wall_time)
+            ip.update(EXTRA)
             opts['ipopt'] = ip
         else:
             opts.update({'structure_detection': 'auto', 'equality': ocp.equality,

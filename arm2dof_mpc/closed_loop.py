@@ -1,0 +1,114 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Closed loop in one process: plant + noise + estimator + MPC, the classes the nodes use."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+import sys
+from typing import Callable
+
+import numpy as np
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.estimator import StateEstimator
+from arm2dof_mpc.mpc import MpcController
+from arm2dof_mpc.plant import Plant
+from arm2dof_mpc.results import summarize
+
+__all__ = ['SimulationResult', 'simulate']
+
+
+@dataclass
+class SimulationResult:
+    """Columns for trajectory.csv and the summary.json dictionary."""
+
+    columns: dict
+    summary: dict
+
+
+def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0,
+             progress: Callable[[str], None] | None = None,
+             controller: MpcController | None = None) -> SimulationResult:
+    """Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
+
+    At each sample t_k = k / rate_hz: measure (true state + noise), update the estimator with
+    the torque applied since t_{k-1}, solve the MPC, apply its torque until t_{k+1}.
+    """
+    s = settings
+    plant = Plant.from_settings(s, seed)
+    estimator = StateEstimator.from_settings(s)
+    mpc = controller if controller is not None else MpcController(s)
+    mpc.reset()
+    T = 1.0 / s.rate_hz
+    n = int(round(duration * s.rate_hz))
+    cols: dict[str, list] = {c: [] for c in (
+        't', 'theta1', 'theta2', 'omega1', 'omega2', 'tau1', 'tau2',
+        'meas_theta1', 'meas_theta2', 'meas_omega1', 'meas_omega2',
+        'est_theta1', 'est_theta2', 'est_omega1', 'est_omega2',
+        'solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fallback', 'slack')}
+    u_prev = None
+    failures = 0
+    next_report = 1.0
+    for k in range(n + 1):
+        t = k * T
+        z = plant.measure()
+        xhat = estimator.update(z, u_prev)
+        x_true = plant.x.copy()
+        for name, v in zip(('theta1', 'theta2', 'omega1', 'omega2'), x_true):
+            cols[name].append(v)
+        for name, v in zip(('meas_theta1', 'meas_theta2', 'meas_omega1', 'meas_omega2'), z):
+            cols[name].append(v)
+        for name, v in zip(('est_theta1', 'est_theta2', 'est_omega1', 'est_omega2'), xhat):
+            cols[name].append(v)
+        cols['t'].append(t)
+        if k == n:  # the last sample only closes the record
+            for c in ('tau1', 'tau2', 'solve_ms', 'optimizer_ms', 'iterations', 'slack',
+                      'fallback'):
+                cols[c].append(math.nan)
+            cols['solver_status'].append('')
+            break
+        step = mpc.solve(xhat)
+        failures += 0 if step.success else 1
+        u = plant.set_torque(step.u)
+        cols['tau1'].append(u[0])
+        cols['tau2'].append(u[1])
+        cols['solve_ms'].append(step.solve_s * 1e3)
+        cols['optimizer_ms'].append(step.optimizer_s * 1e3)
+        cols['iterations'].append(step.iterations)
+        cols['solver_status'].append(step.status)
+        cols['fallback'].append(int(step.fallback))
+        cols['slack'].append(step.slack)
+        plant.advance(T)
+        u_prev = u
+        if progress is not None and t + T >= next_report - 1e-9:
+            progress(f'simulate: t = {t + T:4.1f} s  theta = ({plant.x[0]:+.2f}, '
+                     f'{plant.x[1]:+.2f}) rad  solve {step.solve_s * 1e3:5.1f} ms  '
+                     f'{step.status}')
+            next_report += 1.0
+    arr = {c: np.array(v, dtype=object if c == 'solver_status' else float)
+           for c, v in cols.items()}
+    X = np.column_stack([arr['theta1'], arr['theta2'], arr['omega1'], arr['omega2']])
+    tau = np.column_stack([arr['tau1'], arr['tau2']])
+    summary = summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
+                        solver_failures=failures,
+                        extra={'fallbacks': mpc.fallbacks, 'seed': plant.seed,
+                               'duration_s': n * T, 'solver': s.solver,
+                               'estimator': s.estimator,
+                               'max_slack': float(np.nanmax(arr['slack']))
+                               if np.any(np.isfinite(arr['slack'])) else None,
+                               'est_rms_error': _rms(arr, 'est_'),
+                               'meas_rms_error': _rms(arr, 'meas_')})
+    return SimulationResult(arr, summary)
+
+
+def _rms(arr: dict, prefix: str) -> list[float]:
+    """RMS error per state of the measurement or estimate against the true state."""
+    names = ('theta1', 'theta2', 'omega1', 'omega2')
+    return [float(np.sqrt(np.mean((arr[prefix + c] - arr[c]) ** 2))) for c in names]
+
+
+def stderr_progress(line: str) -> None:
+    """Progress printer for the command line."""
+    print(line, file=sys.stderr, flush=True)

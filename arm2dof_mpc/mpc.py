@@ -1,0 +1,195 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""The MPC of paper section III-B: built once, solved once per sample, never without a torque."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+import time
+
+import numpy as np
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.model import NU, NX
+from arm2dof_mpc.ocp import MultipleShooting, OcpDims, weight_matrix
+from arm2dof_mpc.solvers import make_solver, SolveResult
+
+__all__ = ['MpcController', 'MpcStep']
+
+
+@dataclass
+class MpcStep:
+    """The outcome of one controller call."""
+
+    u: np.ndarray                 # [N m] torque to apply now (finite, within the limits)
+    status: str                   # solver status, or why a fallback was used
+    success: bool                 # the optimiser returned a usable solution
+    fallback: bool                # u comes from the shifted previous plan
+    iterations: int
+    solve_s: float                # [s] wall time of the whole call
+    optimizer_s: float            # [s] wall time inside the optimiser
+    slack: float                  # largest slack of the softened state constraints
+    cold: bool                    # solved from a cold guess
+    X: np.ndarray = field(repr=False)   # (N+1, 4) predicted states of the plan in use
+    U: np.ndarray = field(repr=False)   # (N, 2) predicted torques of the plan in use
+
+
+class MpcController:
+    """Nonlinear MPC on the shared multiple-shooting transcription.
+
+    Torque bounds are hard; the speed bounds and the object clearances on nodes 1..N are
+    softened by one slack per node under an L1 penalty (`slack_weight`), so a measured state
+    beyond a limit or inside an object never makes the problem infeasible. The objects are
+    kept `obstacle_margin` further out than their radius to cover the estimation error.
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        s = settings
+        self.N = s.horizon
+        self.tau_max = s.tau_max
+        dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
+                       link_points=s.link_points, soft=True, first_constrained_node=1)
+        self.ocp = MultipleShooting(s.arm(), dims, s.tau_max)
+        kw = dict(max_iter=s.max_iter, max_wall_time=s.solve_budget, jit=s.jit)
+        self.solver = make_solver(self.ocp, s.solver, warm=True, **kw)
+        self.cold_solver = (make_solver(self.ocp, s.solver, warm=False, **kw)
+                            if s.solver != 'rti' else self.solver)
+        self._values = {
+            'x_target': s.xf, 'obstacles': s.obstacles, 'Q': np.asarray(s.q_diag, float),
+            'R': np.asarray(s.r_diag, float), 'obstacle_margin': s.obstacle_margin,
+            'omega_limit': s.omega_max - s.omega_margin, 'slack_weight': s.slack_weight,
+        }
+        self.set_problem()
+        self._initial_warm = None
+        self.reset()
+        self._initial_warm = self._warm_up(s.x0)
+        self.reset()
+
+    # ------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the warm start and the plan (e.g. after the arm was reset)."""
+        # (w, lam_x, lam_g) of the last good solve, shifted; at the start the plan solved
+        # from initial_state when the controller was built
+        self._warm: tuple | None = self._initial_warm
+        self._plan_U: np.ndarray | None = None
+        self._plan_X: np.ndarray | None = None
+        self._plan_age = 0                   # samples since the plan was computed
+        self.consecutive_failures = 0
+        self.fallbacks = 0
+        self.failures = 0
+        self.solves = 0
+
+    def set_problem(self, **changes) -> None:
+        """Change the target, objects, weights or margins without rebuilding the solver.
+
+        Keys: x_target, obstacles ((n, 3) rows [x, y, r], same n), Q, R (diagonals or
+        matrices), obstacle_margin, omega_limit, slack_weight. Raises ConfigError.
+        """
+        unknown = set(changes) - set(self._values)
+        if unknown:
+            raise ConfigError(f'unknown MPC setting {sorted(unknown)[0]!r}')
+        values = dict(self._values)
+        values.update(changes)
+        if 'Q' in changes:
+            weight_matrix(values['Q'], NX, 'Q')
+        if 'R' in changes:
+            r = weight_matrix(values['R'], NU, 'R')
+            if np.linalg.eigvalsh(r).min() <= 0:
+                raise ConfigError('R must be positive definite')
+        # validated by building the parameter vector once
+        self.ocp.parameters(np.zeros(NX), **values)
+        self._values = values
+
+    def parameters(self, x: np.ndarray) -> np.ndarray:
+        """The NLP parameter vector for the initial state x."""
+        return self.ocp.parameters(x, **self._values)
+
+    # ------------------------------------------------------------------
+    def solve(self, x) -> MpcStep:
+        """One MPC step from the (estimated) state x: a finite, bounded torque, always."""
+        t0 = time.perf_counter()
+        x = np.asarray(x, float).reshape(NX)
+        self.solves += 1
+        if not np.all(np.isfinite(x)):
+            return self._fallback('non-finite state', t0, 0.0, 0)
+        cold = self._warm is None or self.consecutive_failures >= self.settings.fallback_cold_start
+        if cold:
+            w0 = self.cold_guess(x)
+            lam_x0 = lam_g0 = None
+            solver = self.cold_solver
+        else:
+            w0, lam_x0, lam_g0 = self._warm
+            solver = self.solver
+        w0 = w0.copy()
+        w0[self.ocp.x_index[0]] = x
+        try:
+            res: SolveResult = solver.solve(w0, self.parameters(x), lam_x0, lam_g0)
+        except Exception as exc:  # a solver must never take the controller down
+            return self._fallback(f'solver error: {exc}', t0, 0.0, 0, cold)
+        X, U, S = self.ocp.unpack(res.w)
+        usable = (res.success and np.all(np.isfinite(res.w)) and np.all(np.isfinite(U))
+                  and np.all(np.abs(U) <= self.tau_max * (1 + 1e-6)))
+        if not usable:
+            return self._fallback(res.status, t0, res.wall_s, res.iterations, cold)
+        self.consecutive_failures = 0
+        self._plan_U, self._plan_X, self._plan_age = U, X, 0
+        self._warm = self.ocp.shift(res.w, res.lam_x, res.lam_g)
+        u = np.clip(U[0], -self.tau_max, self.tau_max)
+        return MpcStep(u, res.status, True, False, res.iterations, time.perf_counter() - t0,
+                       res.wall_s, float(np.max(S)) if S.size else 0.0, cold, X, U)
+
+    def advance_plan(self) -> None:
+        """Note that one sample passed without a solve (the plan ages by one step)."""
+        self._plan_age += 1
+
+    def _fallback(self, why: str, t0: float, opt_s: float, iters: int,
+                  cold: bool = False) -> MpcStep:
+        """Use the next control of the last good plan (shifted); zero torque without one."""
+        self.fallbacks += 1
+        self.failures += 1
+        self.consecutive_failures += 1
+        if self._plan_U is not None:
+            self._plan_age += 1
+            k = min(self._plan_age, self.N - 1)
+            u = self._plan_U[k]
+            X, U = self._plan_X, self._plan_U
+            if self._warm is not None:  # keep the warm start moving with time
+                w, lx, lg = self._warm
+                self._warm = self.ocp.shift(w, lx, lg)
+        else:
+            u = np.zeros(NU)
+            X = np.full((self.N + 1, NX), math.nan)
+            U = np.zeros((self.N, NU))
+        u = np.where(np.isfinite(u), u, 0.0)
+        u = np.clip(u, -self.tau_max, self.tau_max)
+        return MpcStep(u, why, False, True, iters, time.perf_counter() - t0, opt_s, math.nan,
+                       cold, X, U)
+
+    def cold_guess(self, x: np.ndarray) -> np.ndarray:
+        """Cold start: the state held at x over the horizon, zero torque.
+
+        (A straight-line interpolation to the target converges faster from mid-swing states
+        but drags the straight arm through near objects into a local minimum with slack.)
+        """
+        N = self.N
+        X = np.tile(np.asarray(x, float), (N + 1, 1))
+        return self.ocp.pack(X, np.zeros((N, NU)), np.zeros(N + 1))
+
+    def _warm_up(self, x0: np.ndarray) -> tuple | None:
+        """Solve once from x0 without the time budget so that the first real solve is warm."""
+        s = self.settings
+        setup = make_solver(self.ocp, s.solver, warm=False, max_iter=max(s.max_iter, 500),
+                            max_wall_time=None, jit=s.jit)
+        res = setup.solve(self.cold_guess(x0), self.parameters(x0))
+        if not res.success:
+            return None
+        # not shifted: the first measurement arrives at the time the plan starts
+        return res.w, res.lam_x, res.lam_g
+
+    @property
+    def plan(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(X, U) of the last good plan."""
+        return self._plan_X, self._plan_U
