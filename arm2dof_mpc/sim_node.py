@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -22,8 +23,10 @@ __all__ = ['SimNode', 'main', 'SIM_DIAG_NAME', 'SIM_DIAG_KEYS']
 
 SIM_DIAG_NAME = 'arm2dof_sim: plant'
 SIM_DIAG_KEYS = ('samples', 'commands', 'rejected_length', 'rejected_nonfinite', 'saturated',
-                 'timeouts', 'resets', 'command_age_ms')
+                 'timeouts', 'resets', 'command_age_ms', 'latency_count', 'latency_last_ms',
+                 'latency_median_ms', 'latency_p99_ms', 'latency_max_ms')
 DIAG_PERIOD = 1.0  # [s] how often the sim reports its counters on /diagnostics
+LATENCY_WINDOW = 20000  # commands kept for the latency statistics (over half an hour at 10 Hz)
 
 
 class SimNode(Node):
@@ -35,7 +38,10 @@ class SimNode(Node):
         s = self.settings
         self.plant = Plant.from_settings(s)
         self.timeout_ns = int(s.command_timeout * 1e9)
-        self.counts = {k: 0 for k in SIM_DIAG_KEYS if k != 'command_age_ms'}
+        self.counts = {k: 0 for k in SIM_DIAG_KEYS[:7]}
+        # latency: stamp of the latest published sample to the arrival of a valid command [ms]
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.sample_ns: int | None = None
         self.throttle = LogThrottle(period=5.0)
         self.meas_pub = self.create_publisher(JointState, JOINT_STATES, 10)
         self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, 10)
@@ -89,6 +95,7 @@ class SimNode(Node):
         u = self.plant.u.copy()
         self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
         self.truth_pub.publish(arrays_to_joint_state(self.plant.x, u, now))
+        self.sample_ns = now
         self.counts['samples'] += 1
 
     def command_callback(self, msg: Float64MultiArray) -> None:
@@ -116,6 +123,8 @@ class SimNode(Node):
             self.get_logger().info('valid commands again')
         self.command_ns = now
         self.counts['commands'] += 1
+        if self.sample_ns is not None:
+            self.latencies.append((now - self.sample_ns) * 1e-6)
 
     def reset_callback(self, request: Trigger.Request, response: Trigger.Response
                        ) -> Trigger.Response:
@@ -123,6 +132,7 @@ class SimNode(Node):
         self._advance_to(self._now_ns())
         self.plant.reset()
         self.command_ns = None
+        self.sample_ns = None
         self.counts['resets'] += 1
         response.success = True
         response.message = f'arm reset to x0 = {list(self.settings.initial_state)}'
@@ -136,6 +146,14 @@ class SimNode(Node):
         age = '' if self.command_ns is None else f'{(now - self.command_ns) * 1e-6:.1f}'
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         st.values.append(KeyValue(key='command_age_ms', value=age))
+        lat = np.asarray(self.latencies, float)
+        stats = {'latency_count': str(lat.size)}
+        if lat.size:
+            stats.update({'latency_last_ms': f'{lat[-1]:.3f}',
+                          'latency_median_ms': f'{np.median(lat):.3f}',
+                          'latency_p99_ms': f'{np.percentile(lat, 99):.3f}',
+                          'latency_max_ms': f'{lat.max():.3f}'})
+        st.values += [KeyValue(key=k, value=v) for k, v in stats.items()]
         if self.command_ns is None:
             st.level = DiagnosticStatus.WARN
             st.message = 'no valid command in force: zero torque'

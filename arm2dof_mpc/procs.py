@@ -1,0 +1,136 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Child ROS processes for the demo, the tests and the benchmarks: own process group, clean stop.
+
+A background child ignores a terminal's SIGINT unless it runs in its own process group, so
+every child is started with `start_new_session=True` and stopped with a signal to its group,
+then SIGKILL if it does not end in time.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from typing import IO, Mapping, Sequence
+
+__all__ = ['ChildProcess', 'script', 'stop_all']
+
+
+def script(name: str) -> str:
+    """Path of a console script of this package (next to the interpreter, else on PATH)."""
+    here = Path(sys.executable).parent / name
+    if here.exists():
+        return str(here)
+    found = shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f'console script {name!r} not found (is the package installed?)')
+    return found
+
+
+class ChildProcess:
+    """One child process in its own process group, stdout and stderr into a log file."""
+
+    def __init__(self, name: str, argv: Sequence[str], env: Mapping[str, str],
+                 log_path: str | Path) -> None:
+        self.name = name
+        self.argv = list(argv)
+        self.log_path = Path(log_path)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log: IO[bytes] = open(self.log_path, 'wb')
+        self.popen = subprocess.Popen(self.argv, env=dict(env), stdout=self._log,
+                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      start_new_session=True)
+        self.killed = False
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.popen.poll()
+
+    def alive(self) -> bool:
+        """True while the process runs."""
+        return self.popen.poll() is None
+
+    def send(self, sig: int = signal.SIGINT) -> None:
+        """Send a signal to the child's process group (no-op once it has ended)."""
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout: float) -> int | None:
+        """Wait up to timeout seconds; the exit status, or None if still running."""
+        try:
+            return self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Signal, wait, SIGKILL the group after timeout; return the exit status."""
+        self.send(sig)
+        code = self.wait(timeout)
+        if code is None:
+            self.kill()
+            code = self.popen.wait()
+        self.close()
+        return code
+
+    def kill(self) -> None:
+        """SIGKILL the whole process group."""
+        if self.popen.poll() is None:
+            self.killed = True
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+    def close(self) -> None:
+        """Close the log file."""
+        if not self._log.closed:
+            self._log.close()
+
+    def output(self) -> str:
+        """What the child has written so far."""
+        if not self._log.closed:
+            self._log.flush()
+        try:
+            return self.log_path.read_text(errors='replace')
+        except FileNotFoundError:
+            return ''
+
+    def wait_for_output(self, text: str, timeout: float) -> bool:
+        """Poll the log until it contains text, the child ends, or timeout passes."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if text in self.output():
+                return True
+            if not self.alive():
+                return text in self.output()
+            time.sleep(0.05)
+        return False
+
+
+def stop_all(children: Sequence[ChildProcess], sig: int = signal.SIGINT,
+             timeout: float = 15.0) -> dict[str, int]:
+    """Signal every child first, then wait for each (SIGKILL on timeout); name -> status."""
+    for child in children:
+        child.send(sig)
+    codes: dict[str, int] = {}
+    end = time.monotonic() + timeout
+    for child in children:
+        code = child.wait(max(0.1, end - time.monotonic()))
+        if code is None:
+            child.kill()
+            code = child.popen.wait()
+        child.close()
+        codes[child.name] = code
+    return codes

@@ -1,0 +1,111 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Test helpers: an isolated DDS domain, child nodes, and an in-process probe node."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import random
+import signal
+import sys
+import time
+from typing import Any, Callable
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from arm2dof_mpc.procs import ChildProcess, script
+from arm2dof_mpc.ros_common import child_env, DDS_ENV
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config' / 'default.yaml'
+
+
+def private_domain() -> int:
+    """A random domain id for one test (never the user's)."""
+    return random.randint(100, 200)
+
+
+def isolated_env(domain_id: int) -> dict[str, str]:
+    """Environment for children and for this process's probe: SHM, localhost, own domain."""
+    env = child_env(domain_id=domain_id)
+    env.update(DDS_ENV)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+def start_node(name: str, args: list[str], env: dict[str, str], tmp_path: Path
+               ) -> ChildProcess:
+    """Start a console script like a user does: `name --ros-args ...`."""
+    return ChildProcess(name, [script(name), *args], env, tmp_path / f'{name}.log')
+
+
+def start_module(name: str, module: str, args: list[str], env: dict[str, str], tmp_path: Path
+                 ) -> ChildProcess:
+    """Start `python -m module args` (for tools without a console script)."""
+    return ChildProcess(name, [sys.executable, '-m', module, *args], env,
+                        tmp_path / f'{name}.log')
+
+
+class Probe:
+    """A node in the test process on the test's private domain, recording what arrives."""
+
+    def __init__(self, domain_id: int, name: str = 'test_probe') -> None:
+        for key, value in DDS_ENV.items():
+            os.environ[key] = value
+        os.environ['ROS_DOMAIN_ID'] = str(domain_id)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = Node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.received: dict[str, list[tuple[float, Any]]] = {}
+
+    def subscribe(self, msg_type: Any, topic: str, depth: int = 1000) -> list:
+        """Record (arrival monotonic time, msg) of every message on topic."""
+        store: list[tuple[float, Any]] = self.received.setdefault(topic, [])
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(msg_type, topic,
+                                      lambda m: store.append((time.monotonic(), m)), qos)
+        return store
+
+    def spin_for(self, seconds: float) -> None:
+        """Process callbacks for a while."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
+
+    def spin_until(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Process callbacks until predicate() holds or timeout passes."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+        return predicate()
+
+    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 10.0) -> Any:
+        """Call a service and wait for the answer (None on timeout)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not self.spin_until(client.service_is_ready, timeout):
+                return None
+            future = client.call_async(request)
+            self.spin_until(future.done, timeout)
+            return future.result() if future.done() else None
+        finally:
+            self.node.destroy_client(client)
+
+    def close(self) -> None:
+        """Destroy the node and shut this context down."""
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def stop(child: ChildProcess, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
+    """Stop a child with sig (SIGKILL after timeout); its exit status."""
+    return child.stop(sig, timeout)
