@@ -56,7 +56,7 @@ class ChildProcess:
         return self.popen.poll()
 
     def alive(self) -> bool:
-        """True while the process runs."""
+        """Tell whether the process still runs."""
         return self.popen.poll() is None
 
     def send(self, sig: int = signal.SIGINT) -> None:
@@ -99,7 +99,7 @@ class ChildProcess:
             self._log.close()
 
     def output(self) -> str:
-        """What the child has written so far."""
+        """Return what the child has written so far."""
         if not self._log.closed:
             self._log.flush()
         try:

@@ -11,7 +11,9 @@ import math
 import os
 import random
 import re
+import signal
 import sys
+import threading
 from typing import Any, Callable, Mapping, Sequence
 
 from builtin_interfaces.msg import Time
@@ -25,10 +27,10 @@ from arm2dof_mpc.config import param_specs, Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.topics import JOINT_NAMES
 
-__all__ = ['declare_settings', 'spin_node', 'child_env', 'DDS_ENV', 'EXIT_BAD_PARAMETER',
-           'MessageError', 'LogThrottle', 'joint_state_to_arrays', 'arrays_to_joint_state',
-           'command_to_torque', 'torque_to_command', 'stamp_to_ns', 'ns_to_stamp',
-           'stamp_to_sec']
+__all__ = ['declare_settings', 'spin_node', 'install_stop_handlers', 'stop_requested',
+           'child_env', 'DDS_ENV', 'EXIT_BAD_PARAMETER', 'MessageError', 'LogThrottle',
+           'joint_state_to_arrays', 'arrays_to_joint_state', 'command_to_torque',
+           'torque_to_command', 'stamp_to_ns', 'ns_to_stamp', 'stamp_to_sec']
 
 EXIT_BAD_PARAMETER = 2
 
@@ -89,7 +91,7 @@ def declare_settings(node: Any, role: str, exit_on_error: bool = True) -> Settin
 
 
 def _plain(value: Any) -> Any:
-    """A ROS parameter value as plain Python (arrays become lists)."""
+    """Convert a ROS parameter value to plain Python (arrays become lists)."""
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     return list(value)
@@ -99,13 +101,40 @@ def _plain(value: Any) -> Any:
 # main() idiom
 # ---------------------------------------------------------------------------
 
+_STOP = threading.Event()
+
+
+def _request_stop(signum: int, frame: Any) -> None:
+    _STOP.set()
+
+
+def install_stop_handlers() -> None:
+    """Make SIGINT and SIGTERM only set a flag at the Python level (call before rclpy.init).
+
+    rclpy 7.1 installs its own C handlers for both signals in `rclpy.init`; they shut the
+    context down (so `spin` returns or raises ExternalShutdownException) and then chain to the
+    handler that was there before. With Python's defaults that previous handler raises
+    KeyboardInterrupt for SIGINT at an arbitrary point (e.g. halfway through writing a bag
+    record) and SIGTERM before `rclpy.init` kills the process outright. With this flag
+    handler both signals end the process through the same clean path, at any moment.
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _request_stop)
+
+
+def stop_requested() -> bool:
+    """Tell whether SIGINT or SIGTERM arrived since install_stop_handlers."""
+    return _STOP.is_set()
+
+
 def spin_node(node_cls: Callable[[], Any], args: Sequence[str] | None = None) -> int:
     """Run one node the Jazzy way; return the exit status (0 on SIGINT/SIGTERM, 2 bad input).
 
-    rclpy 7.1 installs its own SIGINT and SIGTERM handlers in `rclpy.init` (both shut the
-    context down, and `spin` then raises ExternalShutdownException), so both signals end the
-    node through the same clean path.
+    `rclpy.init`, build the node, `rclpy.spin`, KeyboardInterrupt/ExternalShutdownException,
+    `destroy_node`, `rclpy.try_shutdown` (STYLE.md), with install_stop_handlers first so that
+    a signal at any moment, even while the node is being built, ends it with status 0.
     """
+    install_stop_handlers()
     try:
         rclpy.init(args=args)
     except Exception as exc:  # rcl could not parse --ros-args, e.g. a broken parameter file
@@ -115,13 +144,14 @@ def spin_node(node_cls: Callable[[], Any], args: Sequence[str] | None = None) ->
     status = 0
     try:
         node = node_cls()
-        rclpy.spin(node)
+        if not stop_requested():
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as exc:
         status = exc.code if isinstance(exc.code, int) else 1
     except Exception:
-        if rclpy.ok():
+        if rclpy.ok() and not stop_requested():
             raise
         # a signal arrived while the node was being built: the context is gone, end quietly
     finally:
@@ -132,7 +162,7 @@ def spin_node(node_cls: Callable[[], Any], args: Sequence[str] | None = None) ->
 
 
 def _rcl_message(exc: BaseException) -> str:
-    """The useful part of an RCLError: drop the C source locations."""
+    """Shorten an RCLError to its useful part (drop the C source locations)."""
     text = ' '.join(str(exc).split())
     text = re.sub(r', at /\S+:\d+', '', text)
     return text
@@ -178,7 +208,7 @@ class LogThrottle:
         self._last: dict[str, int] = {}
 
     def ready(self, kind: str, now_ns: int) -> bool:
-        """True when a line about `kind` may be logged now (and remember that it was)."""
+        """Tell whether a line about `kind` may be logged now (and remember that it was)."""
         last = self._last.get(kind)
         if last is not None and now_ns - last < self.period_ns:
             return False
@@ -234,7 +264,7 @@ def joint_state_to_arrays(msg: JointState, names: Sequence[str] = JOINT_NAMES
 
 def arrays_to_joint_state(x: Any, effort: Any, stamp_ns: int,
                           names: Sequence[str] = JOINT_NAMES, frame_id: str = '') -> JointState:
-    """JointState with position = x[:n], velocity = x[n:], effort (None: left empty)."""
+    """Build a JointState: position = x[:n], velocity = x[n:], effort (None: empty)."""
     x = np.asarray(x, float).reshape(-1)
     n = len(names)
     if x.size != 2 * n:

@@ -25,7 +25,7 @@ CONFIG = ROOT / 'config' / 'default.yaml'
 
 
 def private_domain() -> int:
-    """A random domain id for one test (never the user's)."""
+    """Pick a random domain id for one test (never the user's)."""
     return random.randint(100, 200)
 
 
