@@ -4,20 +4,22 @@
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 import math
+from pathlib import Path
 import sys
 from typing import Callable
 
 import numpy as np
 
-from arm2dof_mpc.config import Settings
+from arm2dof_mpc import results
+from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.estimator import StateEstimator
 from arm2dof_mpc.mpc import MpcController
 from arm2dof_mpc.plant import Plant
-from arm2dof_mpc.results import summarize
 
-__all__ = ['SimulationResult', 'simulate']
+__all__ = ['SimulationResult', 'simulate', 'run_simulation', 'COMMAND']
 
 
 @dataclass
@@ -91,7 +93,7 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
            for c, v in cols.items()}
     X = np.column_stack([arr['theta1'], arr['theta2'], arr['omega1'], arr['omega2']])
     tau = np.column_stack([arr['tau1'], arr['tau2']])
-    summary = summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
+    summary = results.summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
                         solver_failures=failures,
                         extra={'fallbacks': mpc.fallbacks, 'seed': plant.seed,
                                'duration_s': n * T, 'solver': s.solver,
@@ -112,3 +114,72 @@ def _rms(arr: dict, prefix: str) -> list[float]:
 def stderr_progress(line: str) -> None:
     """Progress printer for the command line."""
     print(line, file=sys.stderr, flush=True)
+
+
+def run_simulation(settings: Settings, out: Path, seed: int, duration: float,
+                   progress: Callable[[str], None] | None = stderr_progress,
+                   plots: bool = True, config_path: str | None = None) -> dict:
+    """Simulate and write the run folder: summary.json, trajectory.csv, parameters, figures."""
+    from arm2dof_mpc.cli import write_run_parameters
+
+    res = simulate(settings, seed, duration, progress)
+    write_run_parameters(out, settings)
+    results.write_trajectory(out / 'trajectory.csv', res.columns)
+    figures = []
+    if plots:
+        from arm2dof_mpc.plotting import plot_run
+        title = (f'closed loop, seed {res.summary["seed"]}, {settings.solver}, '
+                 f'estimator {settings.estimator}')
+        figures = plot_run(res.columns, settings, out, title)
+    summary = dict(res.summary, config=config_path, figures=[p.name for p in figures])
+    results.write_summary(out / 'summary.json', summary)
+    return summary
+
+
+# ---------------------------------------------------------------------------
+# `arm2dof simulate`
+# ---------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `arm2dof simulate`."""
+    parser.add_argument('--config', required=True, metavar='FILE',
+                        help='ROS 2 parameter file (e.g. config/default.yaml)')
+    parser.add_argument('--seed', type=int, default=None, metavar='S',
+                        help='noise seed (default: the file\'s `seed`)')
+    parser.add_argument('--duration', type=float, default=10.0, metavar='T',
+                        help='simulated time [s] (default 10)')
+    parser.add_argument('--out', required=True, metavar='DIR', help='run folder to write')
+    parser.add_argument('--no-plots', action='store_true', help='skip the figures')
+
+
+def run(args: argparse.Namespace) -> int:
+    """`arm2dof simulate`: 0 when the target was reached, 1 otherwise (files still written)."""
+    from arm2dof_mpc.cli import prepare_out_dir
+    from arm2dof_mpc.errors import ConfigError
+
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ConfigError(f'--duration = {args.duration}: must be a number > 0 [s]')
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f'--seed = {args.seed}: must be an integer >= 0')
+    settings = load_settings(args.config)
+    out = prepare_out_dir(args.out)
+    summary = run_simulation(settings, out, args.seed, args.duration,
+                             plots=not args.no_plots, config_path=str(args.config))
+    reach = summary['reach_time_s']
+    outcome = (f'reached the target at {reach:.1f} s' if reach is not None
+               else 'did NOT reach the target')
+    print(f'simulate: {outcome}, min clearance {summary["min_clearance_m"]:.3f} m, solve median '
+          f'{summary.get("solve_ms_median", math.nan):.1f} ms, max '
+          f'{summary.get("solve_ms_max", math.nan):.1f} ms, {summary["deadline_misses"]} deadline '
+          f'misses, {summary["fallbacks"]} fallbacks')
+    print(f'wrote {out}: ' + ', '.join(['summary.json', 'trajectory.csv'] + summary['figures']))
+    return 0 if summary['success'] else 1
+
+
+def _command():
+    from arm2dof_mpc.cli import Command
+    return Command('simulate', 'closed loop in one process (plant, noise, estimator, MPC)',
+                   add_arguments, run)
+
+
+COMMAND = _command()

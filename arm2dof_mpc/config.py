@@ -109,6 +109,9 @@ class Settings:
                       length=4, low=0.0, used_by='mpc')
     r_diag: list = _p([1e-2, 1e-2], 'floats', '-', 'diagonal of the torque weight R',
                       length=2, low=0.0, low_open=True, used_by='mpc')
+    r_rate: list = _p([0.0, 0.0], 'floats', '-',
+                      'weight on torque changes (u_k - u_k-1); 0 = the paper\'s cost', length=2,
+                      low=0.0, used_by='mpc')
     solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')

@@ -61,7 +61,9 @@ class MpcController:
             'x_target': s.xf, 'obstacles': s.obstacles, 'Q': np.asarray(s.q_diag, float),
             'R': np.asarray(s.r_diag, float), 'obstacle_margin': s.obstacle_margin,
             'omega_limit': s.omega_max - s.omega_margin, 'slack_weight': s.slack_weight,
+            'r_rate': np.asarray(s.r_rate, float),
         }
+        self.u_prev = np.zeros(NU)
         self.set_problem()
         self._initial_warm = None
         self.reset()
@@ -78,6 +80,7 @@ class MpcController:
         self._plan_X: np.ndarray | None = None
         self._plan_age = 0                   # samples since the plan was computed
         self.consecutive_failures = 0
+        self.u_prev = np.zeros(NU)
         self.fallbacks = 0
         self.failures = 0
         self.solves = 0
@@ -105,7 +108,7 @@ class MpcController:
 
     def parameters(self, x: np.ndarray) -> np.ndarray:
         """The NLP parameter vector for the initial state x."""
-        return self.ocp.parameters(x, **self._values)
+        return self.ocp.parameters(x, u_prev=self.u_prev, **self._values)
 
     # ------------------------------------------------------------------
     def solve(self, x) -> MpcStep:
@@ -138,6 +141,7 @@ class MpcController:
         self._plan_U, self._plan_X, self._plan_age = U, X, 0
         self._warm = self.ocp.shift(res.w, res.lam_x, res.lam_g)
         u = np.clip(U[0], -self.tau_max, self.tau_max)
+        self.u_prev = u
         return MpcStep(u, res.status, True, False, res.iterations, time.perf_counter() - t0,
                        res.wall_s, float(np.max(S)) if S.size else 0.0, cold, X, U)
 
@@ -165,6 +169,7 @@ class MpcController:
             U = np.zeros((self.N, NU))
         u = np.where(np.isfinite(u), u, 0.0)
         u = np.clip(u, -self.tau_max, self.tau_max)
+        self.u_prev = u
         return MpcStep(u, why, False, True, iters, time.perf_counter() - t0, opt_s, math.nan,
                        cold, X, U)
 

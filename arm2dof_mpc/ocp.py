@@ -91,7 +91,10 @@ class MultipleShooting:
         p_margin = ca.SX.sym('obstacle_margin')          # [m]
         p_wmax = ca.SX.sym('omega_limit')                # [rad/s]
         p_rho = ca.SX.sym('slack_weight')
-        self._p_parts = [p_x0, p_xf, p_obs, ca.vec(p_q), ca.vec(p_r), p_margin, p_wmax, p_rho]
+        p_rd = ca.SX.sym('R_rate', NU)                   # weight on torque changes
+        p_uprev = ca.SX.sym('u_prev', NU)                # [N m] torque applied before u_0
+        self._p_parts = [p_x0, p_xf, p_obs, ca.vec(p_q), ca.vec(p_r), p_margin, p_wmax, p_rho,
+                         p_rd, p_uprev]
         p = ca.vertcat(*self._p_parts)
 
         x_sym = [ca.SX.sym(f'x_{k}', NX) for k in range(N + 1)]
@@ -168,6 +171,8 @@ class MultipleShooting:
             J += 0.5 * ca.bilin(p_q, dx, dx)
             if k < N:
                 J += 0.5 * ca.bilin(p_r, u_sym[k], u_sym[k])
+                du = u_sym[k] - (p_uprev if k == 0 else u_sym[k - 1])
+                J += 0.5 * ca.dot(p_rd, du * du)
             if ns and k >= first:
                 J += p_rho * s_sym[k][0]
 
@@ -190,7 +195,8 @@ class MultipleShooting:
         return {'x': self.w, 'p': self.p, 'f': self.f, 'g': self.g}
 
     def parameters(self, x_init, x_target, obstacles, Q, R, obstacle_margin: float = 0.0,
-                   omega_limit: float = math.inf, slack_weight: float = 1e4) -> np.ndarray:
+                   omega_limit: float = math.inf, slack_weight: float = 1e4,
+                   r_rate=(0.0, 0.0), u_prev=(0.0, 0.0)) -> np.ndarray:
         """The numeric parameter vector p (obstacles: (n, 3) rows [x, y, r])."""
         obstacles = np.asarray(obstacles, float).reshape(-1, 3)
         if obstacles.shape[0] != self.dims.n_obstacles:
@@ -202,7 +208,9 @@ class MultipleShooting:
         return np.concatenate([
             np.asarray(x_init, float).reshape(NX), np.asarray(x_target, float).reshape(NX),
             obstacles.ravel(), Q.ravel(order='F'), R.ravel(order='F'),
-            [obstacle_margin, wlim, slack_weight]])
+            [obstacle_margin, wlim, slack_weight],
+            np.broadcast_to(np.asarray(r_rate, float), (NU,)),
+            np.asarray(u_prev, float).reshape(NU)])
 
     def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
         """Decision vector from states (N+1, 4), controls (N, 2) and slacks (N+1,)."""

@@ -16,7 +16,6 @@ from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.ocp import MultipleShooting
 
 __all__ = ['SolveResult', 'NlpSolver', 'make_solver']
-EXTRA: dict = {}
 
 
 @dataclass
@@ -52,6 +51,8 @@ class NlpSolver:
             ip = {
                 'print_level': print_level, 'sb': 'yes', 'max_iter': int(max_iter),
                 'tol': tol, 'acceptable_tol': max(tol * 100, 1e-4), 'acceptable_iter': 5,
+                # an 'acceptable' point must still meet the constraints (default allows 1e-2)
+                'acceptable_constr_viol_tol': 1e-5,
                 'linear_solver': 'mumps', 'mu_strategy': 'adaptive',
                 'nlp_scaling_method': 'gradient-based',
             }
@@ -61,7 +62,6 @@ class NlpSolver:
                            'warm_start_mult_bound_push': 1e-6})
             if max_wall_time is not None:
                 ip['max_wall_time'] = float(max_wall_time)
-            ip.update(EXTRA)
             opts['ipopt'] = ip
         else:
             opts.update({'structure_detection': 'auto', 'equality': ocp.equality,
