@@ -1,0 +1,196 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""mpc_node: estimator + MPC as a ROS 2 node; one solve per /joint_states message."""
+
+from __future__ import annotations
+
+from collections import deque
+import math
+import time
+from typing import Sequence
+
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from arm2dof_mpc.estimator import StateEstimator
+from arm2dof_mpc.mpc import MpcController, MpcStep
+from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings,
+                                    joint_state_to_arrays, LogThrottle, MessageError,
+                                    ns_to_stamp, spin_node, torque_to_command)
+from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
+                                JOINT_STATES, MPC_NODE)
+
+__all__ = ['MpcNode', 'main']
+
+STATS_WINDOW = 100          # solves in the rolling mean / p95 / max
+ABSURD_ANGLE = 1e3          # [rad] a measured angle beyond this is a broken sensor
+ABSURD_SPEED = 1e3          # [rad/s]
+FUTURE_TOLERANCE = 1.0      # [s] a stamp further ahead of this node's clock is rejected
+
+
+class MpcNode(Node):
+    """Wraps StateEstimator and MpcController; all control math lives in those classes."""
+
+    def __init__(self) -> None:
+        super().__init__(MPC_NODE)
+        self.settings = declare_settings(self, 'mpc')
+        s = self.settings
+        t0 = time.perf_counter()
+        self.estimator = StateEstimator.from_settings(s)
+        self.controller = MpcController(s)
+        build_s = time.perf_counter() - t0
+        self.deadline_ms = s.deadline * 1e3
+        self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
+        self.deadline_misses = 0
+        self.rejected: dict[str, int] = {}
+        self.throttle = LogThrottle(period=5.0)
+        self.last_stamp_ns: int | None = None
+        self.last_command = np.zeros(2)
+        # newest measurement only: a solve never works through a queue of stale samples
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE)
+        self.command_pub = self.create_publisher(Float64MultiArray, COMMANDS, 10)
+        self.estimate_pub = self.create_publisher(JointState, '~/estimated_state', 10)
+        self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self.state_sub = self.create_subscription(JointState, JOINT_STATES,
+                                                  self.joint_state_callback, qos)
+        self.get_logger().info(
+            f'MPC ready ({s.solver}, N = {s.horizon}, dt = {s.dt:g} s, estimator '
+            f'{s.estimator}, deadline {self.deadline_ms:g} ms, built in {build_s:.2f} s)')
+
+    # ------------------------------------------------------------------
+    def joint_state_callback(self, msg: JointState) -> None:
+        """Estimate, solve, publish the torque; the deadline runs from here."""
+        t_arrival = time.perf_counter()
+        now_ns = self.get_clock().now().nanoseconds
+        try:
+            x, effort, stamp_ns = joint_state_to_arrays(msg, JOINT_NAMES)
+            self._check_measurement(x, stamp_ns, now_ns)
+        except MessageError as exc:
+            self._reject(exc, now_ns)
+            return
+        dt = None
+        if self.last_stamp_ns is not None:
+            dt = (stamp_ns - self.last_stamp_ns) * 1e-9
+        self.last_stamp_ns = stamp_ns
+        u_applied = effort if effort is not None else self.last_command
+        xhat = self.estimator.update(x, u_applied, dt)
+        step = self.controller.solve(xhat)
+        self.command_pub.publish(torque_to_command(step.u))
+        solve_ms = (time.perf_counter() - t_arrival) * 1e3
+        self.last_command = step.u
+        self.solve_ms.append(solve_ms)
+        missed = solve_ms > self.deadline_ms
+        if missed:
+            self.deadline_misses += 1
+            if self.throttle.ready('deadline', now_ns):
+                self.get_logger().warn(f'deadline missed: {solve_ms:.1f} ms > '
+                                       f'{self.deadline_ms:g} ms')
+        if step.fallback and self.throttle.ready('fallback', now_ns):
+            self.get_logger().warn(f'solver failed ({step.status}); applying the shifted '
+                                   f'previous plan ({self.controller.fallbacks} fallbacks)')
+        self.estimate_pub.publish(arrays_to_joint_state(xhat, step.u, stamp_ns))
+        self.plan_pub.publish(self._plan_message(step, stamp_ns))
+        self.diag_pub.publish(self._diagnostics(step, solve_ms, missed, stamp_ns, now_ns))
+
+    def _check_measurement(self, x: np.ndarray, stamp_ns: int, now_ns: int) -> None:
+        """Reject values and stamps that no real arm produces."""
+        if np.any(np.abs(x[:2]) > ABSURD_ANGLE) or np.any(np.abs(x[2:]) > ABSURD_SPEED):
+            raise MessageError('absurd', f'implausible joint state {x.tolist()}')
+        if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
+            raise MessageError('stale', 'stamp not newer than the previous measurement')
+        if stamp_ns - now_ns > FUTURE_TOLERANCE * 1e9:
+            raise MessageError('future', f'stamp {(stamp_ns - now_ns) * 1e-9:.1f} s ahead of '
+                                         f'this node\'s clock')
+
+    def _reject(self, exc: MessageError, now_ns: int) -> None:
+        self.rejected[exc.kind] = self.rejected.get(exc.kind, 0) + 1
+        if self.throttle.ready('reject-' + exc.kind, now_ns):
+            self.get_logger().warn(f'rejected /joint_states ({exc.kind}): {exc} '
+                                   f'[{self.rejected[exc.kind]} so far]')
+
+    # ------------------------------------------------------------------
+    def _plan_message(self, step: MpcStep, stamp_ns: int) -> JointTrajectory:
+        msg = JointTrajectory()
+        msg.header.stamp = ns_to_stamp(stamp_ns)
+        msg.joint_names = list(JOINT_NAMES)
+        dt = self.settings.dt
+        for k, xk in enumerate(step.X):
+            if not np.all(np.isfinite(xk)):
+                break
+            pt = JointTrajectoryPoint()
+            pt.positions = [float(xk[0]), float(xk[1])]
+            pt.velocities = [float(xk[2]), float(xk[3])]
+            if k < len(step.U):
+                pt.effort = [float(step.U[k][0]), float(step.U[k][1])]
+            sec, frac = divmod(k * dt, 1.0)
+            pt.time_from_start = Duration(sec=int(sec), nanosec=int(round(frac * 1e9)))
+            msg.points.append(pt)
+        return msg
+
+    def _diagnostics(self, step: MpcStep, solve_ms: float, missed: bool, stamp_ns: int,
+                     now_ns: int) -> DiagnosticArray:
+        window = np.array(self.solve_ms)
+        values = {
+            'solve_time_ms': solve_ms,
+            'optimizer_ms': step.optimizer_s * 1e3,
+            'deadline_ms': self.deadline_ms,
+            'deadline_misses': self.deadline_misses,
+            'iterations': step.iterations,
+            'solver_status': step.status,
+            'solve_time_mean_ms': float(window.mean()),
+            'solve_time_p95_ms': float(np.percentile(window, 95)),
+            'solve_time_max_ms': float(window.max()),
+            'fallbacks': self.controller.fallbacks,
+            'solver_failures': self.controller.failures,
+            'measurement_age_ms': (now_ns - stamp_ns) * 1e-6,
+            'measurement_stamp': stamp_ns * 1e-9,
+            'slack': step.slack,
+            'solves': self.controller.solves,
+        }
+        status = DiagnosticStatus(name=DIAG_NAME, hardware_id='arm2dof')
+        if step.fallback and self.controller.plan[1] is None:
+            status.level = DiagnosticStatus.ERROR
+            status.message = f'cannot control: no usable plan ({step.status})'
+        elif step.fallback:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'fallback to the previous plan ({step.status})'
+        elif missed:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'deadline missed ({solve_ms:.1f} ms)'
+        elif self.rejected:
+            status.level = DiagnosticStatus.WARN
+            status.message = 'rejected measurements: ' + ', '.join(
+                f'{k} {v}' for k, v in sorted(self.rejected.items()))
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = 'ok'
+        status.values = [KeyValue(key=k, value=_fmt(values[k])) for k in DIAG_KEYS]
+        status.values += [KeyValue(key=f'rejected_{k}', value=str(v))
+                          for k, v in sorted(self.rejected.items())]
+        msg = DiagnosticArray()
+        msg.header.stamp = ns_to_stamp(now_ns)
+        msg.status = [status]
+        return msg
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f'{v:.6g}' if math.isfinite(v) else 'nan'
+    return str(v)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Console script `mpc_node` (also `ros2 run arm2dof_mpc mpc_node`)."""
+    return spin_node(MpcNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
