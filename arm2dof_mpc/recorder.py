@@ -1,0 +1,236 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""`arm2dof record`: write the system's topics to a rosbag2 bag (mcap) with the rosbags library.
+
+Messages are subscribed with `raw=True` and stored as the CDR bytes that arrived, stamped with
+their receive time; re-serialising them with rclpy would add padding that rosbags rejects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+import sys
+import time
+from typing import Any, Mapping, Sequence
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from arm2dof_mpc.cli import Command
+from arm2dof_mpc.errors import BagError, ConfigError
+from arm2dof_mpc.ros_common import install_stop_handlers, stop_requested
+from arm2dof_mpc.topics import RECORDED_TOPICS
+
+__all__ = ['BagSink', 'RecorderNode', 'COMMAND', 'parse_topics', 'record', 'RECORDER_NODE',
+           'BAG_VERSION', 'READY_LINE', 'parse_counts']
+
+RECORDER_NODE = 'arm2dof_recorder'
+BAG_VERSION = 9           # rosbag2 metadata version written by ROS 2 Jazzy
+QUEUE_DEPTH = 1000        # reliable subscriptions with a deep queue: nothing dropped here
+DISCOVERY_PERIOD = 0.5    # [s] how often topics of unknown type are looked up in the graph
+READY_LINE = 'recording'  # first word of the line printed once every subscription exists
+
+
+def _typestore() -> Any:
+    from rosbags.typesys import get_typestore, Stores
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+class BagSink:
+    """A new rosbag2 bag in mcap storage: one connection per topic, raw CDR in, counts kept."""
+
+    def __init__(self, path: str | Path, typestore: Any | None = None) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+
+        self.path = Path(path)
+        if self.path.exists() or self.path.is_symlink():
+            raise BagError(f'{self.path} exists already; not overwriting it (choose a new --out)')
+        parent = self.path.parent
+        if parent.exists() and not parent.is_dir():
+            raise BagError(f'cannot create bag {self.path}: {parent} is not a folder')
+        self.typestore = typestore if typestore is not None else _typestore()
+        try:
+            self.writer = Writer(self.path, version=BAG_VERSION,
+                                 storage_plugin=StoragePlugin.MCAP)
+            self.writer.open()
+        except WriterError as exc:
+            raise BagError(f'cannot create bag {self.path}: {exc}') from None
+        except OSError as exc:
+            raise BagError(f'cannot create bag {self.path}: {exc.strerror or exc}') from None
+        self.connections: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
+        self.closed = False
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        """Register a topic and its type (e.g. 'sensor_msgs/msg/JointState')."""
+        if topic in self.connections:
+            return
+        if msgtype not in self.typestore.types:
+            raise BagError(f'{topic}: message type {msgtype} is not in the ROS 2 Jazzy '
+                           'typestore of rosbags')
+        self.connections[topic] = self.writer.add_connection(topic, msgtype,
+                                                             typestore=self.typestore)
+        self.counts[topic] = 0
+
+    def write(self, topic: str, t_ns: int, data: bytes) -> None:
+        """Store one serialised message received at t_ns [ns since the epoch]."""
+        self.writer.write(self.connections[topic], t_ns, data)
+        self.counts[topic] += 1
+
+    def close(self) -> dict[str, int]:
+        """Finish the bag (mcap summary and metadata.yaml); topic -> message count."""
+        if not self.closed:
+            self.closed = True
+            self.writer.close()
+        return dict(self.counts)
+
+
+def _message_class(msgtype: str) -> Any:
+    """Python message class of 'pkg/msg/Name'."""
+    pkg, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+def parse_topics(specs: Sequence[str] | None) -> dict[str, str | None]:
+    """Topic -> type from `--topics` entries 'TOPIC' or 'TOPIC:pkg/msg/Type' (None: default).
+
+    A type left out is the one of RECORDED_TOPICS, or else looked up in the ROS graph once
+    a publisher appears.
+    """
+    if not specs:
+        return dict(RECORDED_TOPICS)
+    out: dict[str, str | None] = {}
+    for spec in specs:
+        topic, _, msgtype = spec.partition(':')
+        if not topic.startswith('/'):
+            topic = '/' + topic
+        if not topic.strip('/') or any(c.isspace() for c in topic):
+            raise ConfigError(f'--topics: {spec!r} is not a topic name')
+        if msgtype and msgtype.count('/') != 2:
+            raise ConfigError(f'--topics: {spec!r}: type must look like pkg/msg/Name')
+        out[topic] = msgtype or RECORDED_TOPICS.get(topic)
+    return out
+
+
+class RecorderNode(Node):
+    """Subscribe (raw) to the topics and hand each message to the BagSink."""
+
+    def __init__(self, sink: BagSink, topics: Mapping[str, str | None]) -> None:
+        super().__init__(RECORDER_NODE)
+        self.sink = sink
+        self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
+        self.subs: dict[str, Any] = {}
+        self.pending = [t for t, m in topics.items() if m is None]
+        for topic, msgtype in topics.items():
+            if msgtype is not None:
+                self._subscribe(topic, msgtype)
+        self.discovery_timer = (self.create_timer(DISCOVERY_PERIOD, self.discover_callback)
+                                if self.pending else None)
+
+    def _subscribe(self, topic: str, msgtype: str) -> None:
+        self.sink.add_topic(topic, msgtype)
+        self.subs[topic] = self.create_subscription(
+            _message_class(msgtype), topic,
+            lambda data, topic=topic: self.message_callback(topic, data),
+            self.qos, raw=True)
+
+    def message_callback(self, topic: str, data: bytes) -> None:
+        """Store the CDR bytes as received, with the receive time."""
+        self.sink.write(topic, self.get_clock().now().nanoseconds, data)
+
+    def discover_callback(self) -> None:
+        """Subscribe to topics of unknown type as soon as the graph shows their type."""
+        types = dict(self.get_topic_names_and_types())
+        for topic in list(self.pending):
+            if types.get(topic):
+                msgtype = types[topic][0]
+                try:
+                    self._subscribe(topic, msgtype)
+                except BagError as exc:
+                    self.get_logger().error(str(exc))
+                else:
+                    self.get_logger().info(f'recording {topic} ({msgtype})')
+                self.pending.remove(topic)
+        if not self.pending and self.discovery_timer is not None:
+            self.discovery_timer.cancel()
+
+
+def record(out: str | Path, topics: Mapping[str, str | None],
+           ros_args: Sequence[str] | None = None, stream: Any = None) -> dict[str, int]:
+    """Record until SIGINT/SIGTERM; the bag is closed on every way out. Topic -> count."""
+    stream = stream or sys.stdout
+    install_stop_handlers()  # from here on a signal never interrupts a write halfway
+    sink = BagSink(out)
+    node = None
+    t0 = time.monotonic()
+    try:
+        for topic, msgtype in topics.items():  # unknown types fail before anything runs
+            if msgtype is not None:
+                sink.add_topic(topic, msgtype)
+        rclpy.init(args=['arm2dof_record', *(ros_args or [])])
+        node = RecorderNode(sink, topics)
+        print(f'{READY_LINE} {len(topics)} topics to {sink.path} (Ctrl-C to stop)',
+              file=stream, flush=True)
+        if not stop_requested():
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok() and not stop_requested():
+            raise
+    finally:
+        if node is not None:
+            node.destroy_node()
+        counts = sink.close()
+        rclpy.try_shutdown()
+    total = sum(counts.values())
+    print(f'recorded {total} messages in {time.monotonic() - t0:.1f} s to {sink.path}:',
+          file=stream)
+    for topic, n in counts.items():
+        print(f'  {topic}: {n}', file=stream)
+    stream.flush()
+    return counts
+
+
+def parse_counts(text: str) -> dict[str, int]:
+    """Read the per-topic counts back from what `record` printed."""
+    counts: dict[str, int] = {}
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith('recorded ') and line.rstrip().endswith(':'):
+            counts = {}
+            for entry in lines[i + 1:]:
+                if not entry.startswith('  /'):
+                    break
+                topic, _, n = entry.strip().rpartition(': ')
+                counts[topic] = int(n)
+    return counts
+
+
+# ---------------------------------------------------------------------------
+# arm2dof record
+# ---------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `arm2dof record`."""
+    parser.add_argument('--out', required=True, metavar='BAG',
+                        help='bag folder to create (must not exist yet)')
+    parser.add_argument('--topics', nargs='+', metavar='TOPIC[:TYPE]',
+                        help='topics to record (default: ' + ' '.join(RECORDED_TOPICS) + ')')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record until Ctrl-C / SIGTERM, then print the message count per topic."""
+    record(args.out, parse_topics(args.topics))
+    return 0
+
+
+COMMAND = Command('record', "record the system's topics to a rosbag2 bag (mcap) until Ctrl-C",
+                  add_arguments, run)

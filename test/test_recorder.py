@@ -1,0 +1,167 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""`arm2dof record` as a real process next to sim_node: complete, readable bags; no overwrite."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+from ros_probe import CONFIG, isolated_env, private_domain, start_node
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import get_typestore, Stores
+import yaml
+
+from arm2dof_mpc.errors import BagError, ConfigError
+from arm2dof_mpc.procs import ChildProcess, script
+from arm2dof_mpc.recorder import BagSink, parse_counts, parse_topics, READY_LINE
+from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+STARTUP = 30.0  # [s]
+
+
+def _record(out, env, tmp_path, *extra) -> ChildProcess:
+    return ChildProcess('record', [script('arm2dof'), 'record', '--out', str(out), *extra], env,
+                        tmp_path / 'record.log')
+
+
+def _read(bag) -> tuple[dict[str, int], dict[str, int], dict[str, list]]:
+    """(counts in metadata, counts iterated, decoded messages per topic) of a bag."""
+    meta, seen, msgs = {}, {}, {}
+    with Reader(bag) as reader:
+        for conn in reader.connections:
+            meta[conn.topic] = conn.msgcount
+            seen.setdefault(conn.topic, 0)
+        for conn, t_ns, raw in reader.messages():
+            seen[conn.topic] += 1
+            msg = TYPESTORE.deserialize_cdr(raw, conn.msgtype)
+            msgs.setdefault(conn.topic, []).append((t_ns, msg))
+    return meta, seen, msgs
+
+
+def _run_recording(tmp_path, sig, seconds=3.0, extra=()):
+    """Record sim_node for a few seconds, stop the recorder with sig; (status, output, bag)."""
+    env = isolated_env(private_domain())
+    bag = tmp_path / 'bag'
+    rec = _record(bag, env, tmp_path, *extra)
+    sim = None
+    try:
+        assert rec.wait_for_output(READY_LINE, STARTUP), rec.output()
+        sim = start_node('sim_node', ['--ros-args', '--params-file', str(CONFIG)], env, tmp_path)
+        assert sim.wait_for_output('simulating at', STARTUP), sim.output()
+        time.sleep(seconds)
+        code = rec.stop(sig, timeout=20.0)
+    finally:
+        rec.kill()
+        rec.close()
+        if sim is not None:
+            assert sim.stop(signal.SIGINT, timeout=20.0) == 0, sim.output()
+    return code, rec.output(), bag
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_record_sim_topics(tmp_path, sig):
+    """The bag opens, holds every default topic, and its counts are the printed ones."""
+    code, out, bag = _run_recording(tmp_path, sig)
+    assert code == 0, out
+    printed = parse_counts(out)
+    assert set(printed) == set(RECORDED_TOPICS), out
+    meta, seen, msgs = _read(bag)
+    assert meta == printed and seen == printed, (meta, seen, printed)
+    assert (bag / 'metadata.yaml').is_file() and list(bag.glob('*.mcap'))
+    assert printed[JOINT_STATES] >= 20 and printed[GROUND_TRUTH] >= 20, printed
+    assert abs(printed[JOINT_STATES] - printed[GROUND_TRUTH]) <= 1
+    # receive time (bag timestamp) follows the sample stamp by a little
+    for t_ns, m in msgs[GROUND_TRUTH]:
+        stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        assert 0 <= t_ns - stamp < 1_000_000_000
+        assert list(m.name) == ['joint1', 'joint2'] and np.all(np.isfinite(m.position))
+    truth = {(m.header.stamp.sec, m.header.stamp.nanosec) for _, m in msgs[GROUND_TRUTH]}
+    meas = [(m.header.stamp.sec, m.header.stamp.nanosec) for _, m in msgs[JOINT_STATES]]
+    assert sum(s in truth for s in meas) >= len(meas) - 1
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['storage_identifier'] == 'mcap' and info['version'] == 9
+
+
+def test_topics_option_and_discovery(tmp_path):
+    """--topics records only those; a topic without a known type is found in the graph."""
+    code, out, bag = _run_recording(tmp_path, signal.SIGINT, seconds=2.5,
+                                    extra=('--topics', GROUND_TRUTH, '/rosout'))
+    assert code == 0, out
+    printed = parse_counts(out)
+    assert set(printed) == {GROUND_TRUTH, '/rosout'}, out
+    meta, seen, msgs = _read(bag)
+    assert meta == printed == seen and printed[GROUND_TRUTH] >= 15
+    assert printed['/rosout'] >= 1  # sim_node's start-up line, once discovered
+
+
+def test_existing_folder_is_not_overwritten(tmp_path):
+    """An existing --out folder: one-line error, non-zero status, the folder untouched."""
+    bag = tmp_path / 'bag'
+    bag.mkdir()
+    (bag / 'keep.txt').write_text('precious')
+    rec = _record(bag, isolated_env(private_domain()), tmp_path)
+    code = rec.wait(STARTUP)
+    rec.kill()
+    rec.close()
+    lines = rec.output().strip().splitlines()
+    assert code == 2 and len(lines) == 1 and 'exists already' in lines[0], lines
+    assert [p.name for p in bag.iterdir()] == ['keep.txt']
+    assert (bag / 'keep.txt').read_text() == 'precious'
+
+
+def test_bad_output_path(tmp_path):
+    """A path below a file: one-line error, non-zero status."""
+    blocker = tmp_path / 'file'
+    blocker.write_text('')
+    rec = _record(blocker / 'bag', isolated_env(private_domain()), tmp_path)
+    code = rec.wait(STARTUP)
+    rec.kill()
+    rec.close()
+    lines = rec.output().strip().splitlines()
+    assert code == 2 and len(lines) == 1 and 'not a folder' in lines[0], lines
+
+
+def test_bag_sink_round_trip(tmp_path):
+    """BagSink stores CDR bytes as given; rosbags reads them back; closing twice is fine."""
+    msg = TYPESTORE.types['std_msgs/msg/Float64MultiArray'](
+        layout=TYPESTORE.types['std_msgs/msg/MultiArrayLayout'](dim=[], data_offset=0),
+        data=np.array([1.5, -2.5]))
+    raw = TYPESTORE.serialize_cdr(msg, 'std_msgs/msg/Float64MultiArray')
+    sink = BagSink(tmp_path / 'b')
+    sink.add_topic('/cmd', 'std_msgs/msg/Float64MultiArray')
+    sink.add_topic('/empty', 'sensor_msgs/msg/JointState')
+    for i in range(3):
+        sink.write('/cmd', 1_000 + i, bytes(raw))
+    assert sink.close() == {'/cmd': 3, '/empty': 0}
+    assert sink.close() == {'/cmd': 3, '/empty': 0}
+    meta, seen, msgs = _read(tmp_path / 'b')
+    assert meta == seen == {'/cmd': 3, '/empty': 0}
+    assert [t for t, _ in msgs['/cmd']] == [1000, 1001, 1002]
+    assert list(msgs['/cmd'][0][1].data) == [1.5, -2.5]
+    with pytest.raises(BagError, match='exists already'):
+        BagSink(tmp_path / 'b')
+
+
+def test_bag_sink_unknown_type(tmp_path):
+    """A type that the Jazzy typestore does not know is refused by name."""
+    sink = BagSink(tmp_path / 'b')
+    with pytest.raises(BagError, match='my_pkg/msg/Thing'):
+        sink.add_topic('/x', 'my_pkg/msg/Thing')
+    sink.close()
+
+
+def test_parse_topics_and_counts():
+    """--topics entries and the printed summary parse as documented."""
+    assert parse_topics(None) == RECORDED_TOPICS
+    assert parse_topics(['joint_states', '/x:std_msgs/msg/String']) == {
+        '/joint_states': 'sensor_msgs/msg/JointState', '/x': 'std_msgs/msg/String'}
+    assert parse_topics(['/y']) == {'/y': None}
+    for bad in ('/', '/a b', '/x:String'):
+        with pytest.raises(ConfigError, match='--topics'):
+            parse_topics([bad])
+    text = 'recording 2 topics\nrecorded 5 messages in 1.0 s to b:\n  /a: 3\n  /b/c: 2\n'
+    assert parse_counts(text) == {'/a': 3, '/b/c': 2}
