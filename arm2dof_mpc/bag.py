@@ -1,0 +1,258 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""A run from a rosbag2 bag alone: trajectory columns and summary (DESIGN.md section 3).
+
+Decoded with the rosbags typestore for ROS 2 Jazzy; needs neither rclpy nor a ROS graph.
+One row per ground-truth sample (`/ground_truth/joint_states`), t = 0 at the first one.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from arm2dof_mpc.config import load_settings, Settings
+from arm2dof_mpc.errors import BagError
+from arm2dof_mpc.results import summarize
+from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE,
+                                GROUND_TRUTH, JOINT_NAMES, JOINT_STATES)
+
+__all__ = ['read_run', 'topic_counts', 'read_messages', 'STATE_NAMES', 'SIM_DIAG_NAME']
+
+STATE_NAMES = ('theta1', 'theta2', 'omega1', 'omega2')
+SIM_DIAG_NAME = 'arm2dof_sim: plant'  # the sim's own status on /diagnostics (sim_node.py)
+
+
+def _typestore() -> Any:
+    from rosbags.typesys import get_typestore, Stores
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _open(bag_path: str | Path) -> Any:
+    from rosbags.rosbag2 import Reader
+
+    path = Path(bag_path)
+    if not (path / 'metadata.yaml').is_file():
+        raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml)')
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:  # rosbags raises its own ReaderError and friends
+        raise BagError(f'{path}: cannot open the bag ({exc})') from None
+    return reader
+
+
+def topic_counts(bag_path: str | Path) -> dict[str, int]:
+    """Topic -> number of messages, as the bag's metadata states them."""
+    reader = _open(bag_path)
+    try:
+        counts: dict[str, int] = {}
+        for conn in reader.connections:
+            counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
+        return counts
+    finally:
+        reader.close()
+
+
+def read_messages(bag_path: str | Path, topics: Iterable[str] | None = None
+                  ) -> dict[str, list[tuple[int, Any]]]:
+    """Topic -> [(receive time [ns], decoded message)] in bag order (all topics by default)."""
+    ts = _typestore()
+    reader = _open(bag_path)
+    wanted = None if topics is None else set(topics)
+    out: dict[str, list[tuple[int, Any]]] = {}
+    try:
+        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        for conn in conns:
+            out.setdefault(conn.topic, [])
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            try:
+                msg = ts.deserialize_cdr(raw, conn.msgtype)
+            except Exception as exc:
+                raise BagError(f'{bag_path}: cannot decode a {conn.msgtype} message on '
+                               f'{conn.topic} ({exc})') from None
+            out[conn.topic].append((t_ns, msg))
+    finally:
+        reader.close()
+    return out
+
+
+# ---------------------------------------------------------------------------
+# decoding helpers (rosbags message objects, no rclpy)
+# ---------------------------------------------------------------------------
+
+def _stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _joint_state(msg: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(x, effort) ordered as JOINT_NAMES, or None when the message does not have them."""
+    names = list(msg.name)
+    try:
+        idx = [names.index(n) for n in JOINT_NAMES]
+        pos = np.asarray(msg.position, float)[idx]
+        vel = np.asarray(msg.velocity, float)[idx]
+        eff = (np.asarray(msg.effort, float)[idx] if len(msg.effort) == len(names)
+               else np.full(len(JOINT_NAMES), math.nan))
+    except (ValueError, IndexError):
+        return None
+    return np.concatenate([pos, vel]), eff
+
+
+def _by_stamp(entries: Sequence[tuple[int, Any]]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    out = {}
+    for _, msg in entries:
+        js = _joint_state(msg)
+        if js is not None:
+            out[_stamp_ns(msg)] = js
+    return out
+
+
+def _kv(status: Any) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
+
+
+def _float(text: str | None) -> float:
+    try:
+        return float(text) if text not in (None, '') else math.nan
+    except ValueError:
+        return math.nan
+
+
+def _running_total(values: Sequence[float]) -> int | None:
+    """Final value of a running counter, adding up across restarts (when it drops)."""
+    vals = [v for v in values if math.isfinite(v)]
+    if not vals:
+        return None
+    total, prev = 0.0, 0.0
+    for v in vals:
+        if v < prev:  # the publisher restarted and counts from 0 again
+            total += prev
+        prev = v
+    return int(total + prev)
+
+
+def _controller_solves(diag: Sequence[tuple[int, Any]]) -> list[tuple[int, dict[str, str]]]:
+    """[(stamp of the measurement the solve used [ns], key -> value)] of the controller."""
+    out = []
+    for _, arr in diag:
+        for st in arr.status:
+            if st.name != DIAG_NAME:
+                continue
+            kv = _kv(st)
+            # the header stamp is the measurement's arrival; minus its age gives its stamp
+            age = _float(kv.get('measurement_age_ms'))
+            arrival = _stamp_ns(arr)
+            stamp = arrival - int(round(age * 1e6)) if math.isfinite(age) else arrival
+            out.append((stamp, kv))
+    return out
+
+
+def _sim_status(diag: Sequence[tuple[int, Any]]) -> dict[str, str]:
+    """The last status the sim reported (its counters and command latency)."""
+    last: dict[str, str] = {}
+    for _, arr in diag:
+        for st in arr.status:
+            if st.name == SIM_DIAG_NAME:
+                last = _kv(st)
+    return last
+
+
+# ---------------------------------------------------------------------------
+# the run
+# ---------------------------------------------------------------------------
+
+def read_run(bag_path: str | Path, settings: Settings | None = None
+             ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(trajectory columns, summary) of a bag recorded from sim_node and mpc_node.
+
+    Row k is the ground-truth sample k: the true state and, in tau1/tau2, the torque applied
+    over [t_k, t_k+1) - the effort the sim reports at sample k+1, i.e. the command that
+    answered measurement k once it arrived (the effort at sample k itself is still the
+    previous command, held until then); the last row keeps its own effort. meas_* is the
+    /joint_states sample with the same stamp, est_* the estimate of that measurement,
+    solve_ms / solver_status / slack the controller's solve on it (from /diagnostics).
+    The summary has the DESIGN.md keys, solve times and deadline misses from /diagnostics.
+    Settings default to the run folder's parameters.yaml next to the bag, else the defaults.
+    """
+    bag_path = Path(bag_path)
+    if settings is None:
+        settings = _run_settings(bag_path)
+    msgs = read_messages(bag_path, [GROUND_TRUTH, JOINT_STATES, ESTIMATED_STATE, DIAGNOSTICS,
+                                    COMMANDS])
+    truth = _by_stamp(msgs.get(GROUND_TRUTH, []))
+    if not truth:
+        raise BagError(f'{bag_path}: no {GROUND_TRUTH} samples, nothing to evaluate')
+    stamps = np.array(sorted(truth), dtype=np.int64)
+    X = np.array([truth[s][0] for s in stamps])
+    effort = np.array([truth[s][1] for s in stamps])
+    tau = np.vstack([effort[1:], effort[-1:]])
+    t = (stamps - stamps[0]) * 1e-9
+    n = len(stamps)
+    columns: dict[str, Any] = {'t': t}
+    for j, name in enumerate(STATE_NAMES):
+        columns[name] = X[:, j]
+    columns['tau1'], columns['tau2'] = tau[:, 0], tau[:, 1]
+
+    for prefix, topic in (('meas_', JOINT_STATES), ('est_', ESTIMATED_STATE)):
+        found = _by_stamp(msgs.get(topic, []))
+        if not found:
+            continue
+        rows = np.full((n, 4), math.nan)
+        for i, s in enumerate(stamps):
+            if int(s) in found:
+                rows[i] = found[int(s)][0]
+        for j, name in enumerate(STATE_NAMES):
+            columns[prefix + name] = rows[:, j]
+
+    diag = msgs.get(DIAGNOSTICS, [])
+    solves = _controller_solves(diag)
+    solve_ms_all = np.array([_float(kv.get('solve_time_ms')) for _, kv in solves])
+    if solves:
+        solve_col = np.full(n, math.nan)
+        slack_col = np.full(n, math.nan)
+        status_col: list[str] = [''] * n
+        period_ns = 0.5e9 / settings.rate_hz  # a solve belongs to the sample nearest its stamp
+        for stamp, kv in solves:
+            i = int(np.searchsorted(stamps, stamp))
+            cands = [k for k in (i - 1, i) if 0 <= k < n]
+            if not cands:
+                continue
+            k = min(cands, key=lambda c: abs(int(stamps[c]) - stamp))
+            if abs(int(stamps[k]) - stamp) > period_ns:
+                continue
+            solve_col[k] = _float(kv.get('solve_time_ms'))
+            slack_col[k] = _float(kv.get('slack'))
+            status_col[k] = kv.get('solver_status', '')
+        columns['solve_ms'] = solve_col
+        columns['solver_status'] = status_col
+        columns['slack'] = slack_col
+
+    sim = _sim_status(diag)
+    extra: dict[str, Any] = {'source': 'bag', 'samples': n,
+                             'duration_s': float(t[-1]) if n else 0.0,
+                             'commands': len(msgs.get(COMMANDS, []))}
+    for key in ('latency_median_ms', 'latency_p99_ms', 'latency_max_ms'):
+        value = _float(sim.get(key))
+        if math.isfinite(value):
+            extra['command_' + key] = value
+    summary = summarize(
+        t, X, tau, settings,
+        solve_ms=solve_ms_all if solves else None,
+        solver_failures=_running_total([_float(kv.get('solver_failures')) for _, kv in solves]),
+        deadline_misses=_running_total([_float(kv.get('deadline_misses')) for _, kv in solves]),
+        extra=extra)
+    return columns, summary
+
+
+def _run_settings(bag_path: Path) -> Settings:
+    """parameters.yaml of the run folder holding the bag (or inside it), else the defaults."""
+    for folder in (bag_path, bag_path.parent):
+        cand = folder / 'parameters.yaml'
+        if cand.is_file():
+            return load_settings(cand)
+    return Settings()
