@@ -166,18 +166,22 @@ def _sim_status(diag: Sequence[tuple[int, Any]]) -> dict[str, str]:
 # the run
 # ---------------------------------------------------------------------------
 
-def read_run(bag_path: str | Path, settings: Settings | None = None
-             ) -> tuple[dict[str, Any], dict[str, Any]]:
+def read_run(bag_path: str | Path, settings: Settings | None = None,
+             t_max: float | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """(trajectory columns, summary) of a bag recorded from sim_node and mpc_node.
 
-    Row k is the ground-truth sample k: the true state and, in tau1/tau2, the torque applied
-    over [t_k, t_k+1) - the effort the sim reports at sample k+1, i.e. the command that
-    answered measurement k once it arrived (the effort at sample k itself is still the
-    previous command, held until then); the last row keeps its own effort. meas_* is the
+    t = 0 is the sample of the controller's first solve (as in `simulate`; samples before it,
+    while mpc_node was still being discovered, are dropped and counted in the summary as
+    `samples_before_control` / `control_start_s`), or the first sample without a controller.
+    Row k is ground-truth sample k: the true state and, in tau1/tau2, the torque applied
+    over [t_k, t_k+1): the effort the sim reports at sample k+1, i.e. the command that
+    answered measurement k once it arrived (the effort at sample k itself is the previous
+    command, held until then); empty in the last row, as in `simulate`. meas_* is the
     /joint_states sample with the same stamp, est_* the estimate of that measurement,
     solve_ms / solver_status / slack the controller's solve on it (from /diagnostics).
     The summary has the DESIGN.md keys, solve times and deadline misses from /diagnostics.
     Settings default to the run folder's parameters.yaml next to the bag, else the defaults.
+    t_max [s] keeps the samples up to then (and the solves on them), e.g. the run's duration.
     """
     bag_path = Path(bag_path)
     if settings is None:
@@ -187,17 +191,33 @@ def read_run(bag_path: str | Path, settings: Settings | None = None
     truth = _by_stamp(msgs.get(GROUND_TRUTH, []))
     if not truth:
         raise BagError(f'{bag_path}: no {GROUND_TRUTH} samples, nothing to evaluate')
-    stamps = np.array(sorted(truth), dtype=np.int64)
-    X = np.array([truth[s][0] for s in stamps])
-    effort = np.array([truth[s][1] for s in stamps])
-    tau = np.vstack([effort[1:], effort[-1:]])
-    t = (stamps - stamps[0]) * 1e-9
+    all_stamps = np.array(sorted(truth), dtype=np.int64)
+    half = period_half(settings)
+    diag = msgs.get(DIAGNOSTICS, [])
+    solves = sorted(_controller_solves(diag), key=lambda e: e[0])
+
+    # ---- time origin: the sample of the first solve ----
+    first = 0
+    if solves:
+        k = _nearest(all_stamps, solves[0][0], half)
+        first = k if k is not None else int(np.searchsorted(all_stamps, solves[0][0]))
+    stamps = all_stamps[first:]
+    if not stamps.size:
+        raise BagError(f'{bag_path}: no {GROUND_TRUTH} sample after the first solve')
+    if t_max is not None:
+        stamps = stamps[(stamps - stamps[0]) <= t_max * 1e9 + half]
+    solves = [(st, kv) for st, kv in solves if stamps[0] - half <= st <= stamps[-1] + half]
     n = len(stamps)
+    X = np.array([truth[int(s)][0] for s in stamps])
+    effort = np.array([truth[int(s)][1] for s in stamps])
+    tau = np.vstack([effort[1:], np.full((1, effort.shape[1]), math.nan)])
+    t = (stamps - stamps[0]) * 1e-9
     columns: dict[str, Any] = {'t': t}
     for j, name in enumerate(STATE_NAMES):
         columns[name] = X[:, j]
     columns['tau1'], columns['tau2'] = tau[:, 0], tau[:, 1]
 
+    # ---- measurement and estimate of the same sample ----
     for prefix, topic in (('meas_', JOINT_STATES), ('est_', ESTIMATED_STATE)):
         found = _by_stamp(msgs.get(topic, []))
         if not found:
@@ -209,21 +229,14 @@ def read_run(bag_path: str | Path, settings: Settings | None = None
         for j, name in enumerate(STATE_NAMES):
             columns[prefix + name] = rows[:, j]
 
-    diag = msgs.get(DIAGNOSTICS, [])
-    solves = _controller_solves(diag)
-    solve_ms_all = np.array([_float(kv.get('solve_time_ms')) for _, kv in solves])
+    # ---- the solve on each sample ----
     if solves:
         solve_col = np.full(n, math.nan)
         slack_col = np.full(n, math.nan)
         status_col: list[str] = [''] * n
-        period_ns = 0.5e9 / settings.rate_hz  # a solve belongs to the sample nearest its stamp
         for stamp, kv in solves:
-            i = int(np.searchsorted(stamps, stamp))
-            cands = [k for k in (i - 1, i) if 0 <= k < n]
-            if not cands:
-                continue
-            k = min(cands, key=lambda c: abs(int(stamps[c]) - stamp))
-            if abs(int(stamps[k]) - stamp) > period_ns:
+            k = _nearest(stamps, stamp, half)
+            if k is None:
                 continue
             solve_col[k] = _float(kv.get('solve_time_ms'))
             slack_col[k] = _float(kv.get('slack'))
@@ -232,14 +245,19 @@ def read_run(bag_path: str | Path, settings: Settings | None = None
         columns['solver_status'] = status_col
         columns['slack'] = slack_col
 
+    # ---- summary ----
     sim = _sim_status(diag)
-    extra: dict[str, Any] = {'source': 'bag', 'samples': n,
-                             'duration_s': float(t[-1]) if n else 0.0,
-                             'commands': len(msgs.get(COMMANDS, []))}
+    extra: dict[str, Any] = {
+        'source': 'bag', 'samples': n, 'duration_s': float(t[-1]),
+        'samples_before_control': first,
+        'control_start_s': float((stamps[0] - all_stamps[0]) * 1e-9),
+        'commands': sum(1 for t_ns, _ in msgs.get(COMMANDS, [])
+                        if stamps[0] - half <= t_ns <= stamps[-1] + 2 * half)}
     for key in ('latency_median_ms', 'latency_p99_ms', 'latency_max_ms'):
         value = _float(sim.get(key))
         if math.isfinite(value):
             extra['command_' + key] = value
+    solve_ms_all = np.array([_float(kv.get('solve_time_ms')) for _, kv in solves])
     summary = summarize(
         t, X, tau, settings,
         solve_ms=solve_ms_all if solves else None,
@@ -247,6 +265,21 @@ def read_run(bag_path: str | Path, settings: Settings | None = None
         deadline_misses=_running_total([_float(kv.get('deadline_misses')) for _, kv in solves]),
         extra=extra)
     return columns, summary
+
+
+def _nearest(stamps: np.ndarray, stamp: int, tol: float) -> int | None:
+    """Index of the sample nearest to stamp if within tol [ns], else None."""
+    i = int(np.searchsorted(stamps, stamp))
+    cands = [k for k in (i - 1, i) if 0 <= k < len(stamps)]
+    if not cands:
+        return None
+    k = min(cands, key=lambda c: abs(int(stamps[c]) - stamp))
+    return k if abs(int(stamps[k]) - stamp) <= tol else None
+
+
+def period_half(settings: Settings) -> float:
+    """Half a sample period [ns]: how far a solve's measurement stamp may be from a sample."""
+    return 0.5e9 / settings.rate_hz
 
 
 def _run_settings(bag_path: Path) -> Settings:

@@ -16,6 +16,7 @@ import time
 from typing import Any, Mapping, Sequence
 
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -23,16 +24,20 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from arm2dof_mpc.cli import Command
 from arm2dof_mpc.errors import BagError, ConfigError
 from arm2dof_mpc.ros_common import install_stop_handlers, stop_requested
-from arm2dof_mpc.topics import RECORDED_TOPICS
+from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
 
 __all__ = ['BagSink', 'RecorderNode', 'COMMAND', 'parse_topics', 'record', 'RECORDER_NODE',
-           'BAG_VERSION', 'READY_LINE', 'parse_counts']
+           'BAG_VERSION', 'READY_LINE', 'MATCHED_LINE', 'parse_counts']
 
 RECORDER_NODE = 'arm2dof_recorder'
 BAG_VERSION = 9           # rosbag2 metadata version written by ROS 2 Jazzy
 QUEUE_DEPTH = 1000        # reliable subscriptions with a deep queue: nothing dropped here
 DISCOVERY_PERIOD = 0.5    # [s] how often topics of unknown type are looked up in the graph
 READY_LINE = 'recording'  # first word of the line printed once every subscription exists
+MATCHED_LINE = 'matched'  # printed when a topic gains a publisher: 'matched TOPIC (N)'
+# sim_node offers these with history (ros_common.sample_qos): subscribed TRANSIENT_LOCAL, so
+# samples published before discovery matched the recorder are still delivered
+HISTORY_TOPICS = (JOINT_STATES, GROUND_TRUTH)
 
 
 def _typestore() -> Any:
@@ -120,46 +125,67 @@ def parse_topics(specs: Sequence[str] | None) -> dict[str, str | None]:
 class RecorderNode(Node):
     """Subscribe (raw) to the topics and hand each message to the BagSink."""
 
-    def __init__(self, sink: BagSink, topics: Mapping[str, str | None]) -> None:
+    def __init__(self, sink: BagSink, topics: Mapping[str, str | None],
+                 stream: Any = None) -> None:
         super().__init__(RECORDER_NODE)
         self.sink = sink
-        self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
-                              reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.VOLATILE)
+        self.stream = stream or sys.stdout
         self.subs: dict[str, Any] = {}
+        self.types: dict[str, str] = {}
+        self.to_volatile: set[str] = set()
         self.pending = [t for t, m in topics.items() if m is None]
         for topic, msgtype in topics.items():
             if msgtype is not None:
-                self._subscribe(topic, msgtype)
-        self.discovery_timer = (self.create_timer(DISCOVERY_PERIOD, self.discover_callback)
-                                if self.pending else None)
+                self._subscribe(topic, msgtype, history=topic in HISTORY_TOPICS)
+        self.discovery_timer = self.create_timer(DISCOVERY_PERIOD, self.discover_callback)
 
-    def _subscribe(self, topic: str, msgtype: str) -> None:
+    def _subscribe(self, topic: str, msgtype: str, history: bool) -> None:
         self.sink.add_topic(topic, msgtype)
+        self.types[topic] = msgtype
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=(DurabilityPolicy.TRANSIENT_LOCAL if history
+                                     else DurabilityPolicy.VOLATILE))
+        events = SubscriptionEventCallbacks(
+            matched=lambda info, topic=topic: self.matched_callback(topic, info),
+            incompatible_qos=(lambda info, topic=topic: self.to_volatile.add(topic))
+            if history else None)
         self.subs[topic] = self.create_subscription(
             _message_class(msgtype), topic,
             lambda data, topic=topic: self.message_callback(topic, data),
-            self.qos, raw=True)
+            qos, raw=True, event_callbacks=events)
 
     def message_callback(self, topic: str, data: bytes) -> None:
         """Store the CDR bytes as received, with the receive time."""
         self.sink.write(topic, self.get_clock().now().nanoseconds, data)
 
+    def matched_callback(self, topic: str, info: Any) -> None:
+        """Say when a topic gains a publisher (the demo waits for these lines)."""
+        if info.current_count_change > 0:
+            print(f'{MATCHED_LINE} {topic} ({info.current_count})', file=self.stream,
+                  flush=True)
+
     def discover_callback(self) -> None:
-        """Subscribe to topics of unknown type as soon as the graph shows their type."""
+        """Subscribe to topics of unknown type once the graph shows it; fix QoS mismatches."""
+        for topic in sorted(self.to_volatile):  # a VOLATILE-only publisher: take what it gives
+            self.to_volatile.discard(topic)
+            self.get_logger().warning(f'{topic}: a publisher offers no history; subscribing '
+                                      'VOLATILE')
+            self.destroy_subscription(self.subs.pop(topic))
+            self._subscribe(topic, self.types[topic], history=False)
+        if not self.pending:
+            return
         types = dict(self.get_topic_names_and_types())
         for topic in list(self.pending):
             if types.get(topic):
                 msgtype = types[topic][0]
                 try:
-                    self._subscribe(topic, msgtype)
+                    self._subscribe(topic, msgtype, history=False)
                 except BagError as exc:
                     self.get_logger().error(str(exc))
                 else:
                     self.get_logger().info(f'recording {topic} ({msgtype})')
                 self.pending.remove(topic)
-        if not self.pending and self.discovery_timer is not None:
-            self.discovery_timer.cancel()
 
 
 def record(out: str | Path, topics: Mapping[str, str | None],
@@ -175,7 +201,7 @@ def record(out: str | Path, topics: Mapping[str, str | None],
             if msgtype is not None:
                 sink.add_topic(topic, msgtype)
         rclpy.init(args=['arm2dof_record', *(ros_args or [])])
-        node = RecorderNode(sink, topics)
+        node = RecorderNode(sink, topics, stream)
         print(f'{READY_LINE} {len(topics)} topics to {sink.path} (Ctrl-C to stop)',
               file=stream, flush=True)
         if not stop_requested():

@@ -30,7 +30,8 @@ from arm2dof_mpc.topics import JOINT_NAMES
 __all__ = ['declare_settings', 'spin_node', 'install_stop_handlers', 'stop_requested',
            'child_env', 'DDS_ENV', 'EXIT_BAD_PARAMETER', 'MessageError', 'LogThrottle',
            'joint_state_to_arrays', 'arrays_to_joint_state', 'command_to_torque',
-           'torque_to_command', 'stamp_to_ns', 'ns_to_stamp', 'stamp_to_sec']
+           'torque_to_command', 'stamp_to_ns', 'ns_to_stamp', 'stamp_to_sec', 'sample_qos',
+           'SAMPLE_HISTORY']
 
 EXIT_BAD_PARAMETER = 2
 
@@ -41,8 +42,25 @@ DDS_ENV = {
 }
 DOMAIN_ID_RANGE = (100, 200)  # private domains are picked from here (Fast DDS allows 0..232)
 
+# sim_node keeps this many samples for late-joining TRANSIENT_LOCAL subscribers (the recorder)
+SAMPLE_HISTORY = 100
+
 # parameters that rclpy declares itself or that belong to ROS 2 mechanisms, never "unknown"
 _ROS_OWNED = re.compile(r'^(use_sim_time|start_type_description_service|qos_overrides\..*)$')
+
+
+def sample_qos() -> Any:
+    """QoS of the sim's joint-state publishers: reliable, TRANSIENT_LOCAL, last 100 samples.
+
+    DDS discovery of a newly started node can take most of a second; a TRANSIENT_LOCAL
+    subscriber (the recorder) matched that late still receives every sample from the first.
+    VOLATILE subscribers (mpc_node, rviz, `ros2 topic echo`) are compatible and get no history.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SAMPLE_HISTORY,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 # ---------------------------------------------------------------------------
@@ -184,7 +202,8 @@ def child_env(base: Mapping[str, str] | None = None, domain_id: int | None = Non
     if domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(int(domain_id))
     elif not env.get('ROS_DOMAIN_ID'):
-        env['ROS_DOMAIN_ID'] = str(random.randint(*DOMAIN_ID_RANGE))
+        # SystemRandom: independent of any seeding of the global generator by other code
+        env['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(*DOMAIN_ID_RANGE))
     return env
 
 

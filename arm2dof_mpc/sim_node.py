@@ -16,7 +16,7 @@ from std_srvs.srv import Trigger
 
 from arm2dof_mpc.plant import Plant
 from arm2dof_mpc.ros_common import (arrays_to_joint_state, command_to_torque, declare_settings,
-                                    LogThrottle, MessageError, spin_node)
+                                    LogThrottle, MessageError, sample_qos, spin_node)
 from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
 
 __all__ = ['SimNode', 'main', 'SIM_DIAG_NAME', 'SIM_DIAG_KEYS']
@@ -43,8 +43,9 @@ class SimNode(Node):
         self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.sample_ns: int | None = None
         self.throttle = LogThrottle(period=5.0)
-        self.meas_pub = self.create_publisher(JointState, JOINT_STATES, 10)
-        self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, 10)
+        # with history for a late-matching recorder; the controller subscribes VOLATILE
+        self.meas_pub = self.create_publisher(JointState, JOINT_STATES, sample_qos())
+        self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, sample_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         self.command_sub = self.create_subscription(
             Float64MultiArray, COMMANDS, self.command_callback, 10)

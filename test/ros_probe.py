@@ -26,7 +26,7 @@ CONFIG = ROOT / 'config' / 'default.yaml'
 
 def private_domain() -> int:
     """Pick a random domain id for one test (never the user's)."""
-    return random.randint(100, 200)
+    return random.SystemRandom().randint(100, 200)
 
 
 def isolated_env(domain_id: int) -> dict[str, str]:
