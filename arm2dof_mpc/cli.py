@@ -37,7 +37,7 @@ REGISTRY: tuple[str, ...] = (
     'arm2dof_mpc.open_loop',      # open-loop
     'arm2dof_mpc.closed_loop',    # simulate
     'arm2dof_mpc.recorder',       # record
-    # 'arm2dof_mpc.demo',         # demo
+    'arm2dof_mpc.demo',           # demo
     'arm2dof_mpc.plotting',       # plot
 )
 
