@@ -9,9 +9,11 @@ import time
 
 import numpy as np
 import pytest
-from ros_probe import CONFIG, isolated_env, private_domain, start_node
+from rclpy.qos import QoSProfile
+from ros_probe import CONFIG, isolated_env, private_domain, Probe, start_node
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
+from sensor_msgs.msg import JointState
 import yaml
 
 from arm2dof_mpc.errors import BagError, ConfigError
@@ -165,3 +167,57 @@ def test_parse_topics_and_counts():
             parse_topics([bad])
     text = 'recording 2 topics\nrecorded 5 messages in 1.0 s to b:\n  /a: 3\n  /b/c: 2\n'
     assert parse_counts(text) == {'/a': 3, '/b/c': 2}
+
+
+def test_recorder_started_late_gets_earlier_samples(tmp_path):
+    """sim_node keeps a history: a recorder started 3 s later still gets the samples before."""
+    env = isolated_env(private_domain())
+    sim = start_node('sim_node', ['--ros-args', '--params-file', str(CONFIG)], env, tmp_path)
+    rec = None
+    try:
+        assert sim.wait_for_output('simulating at', STARTUP), sim.output()
+        time.sleep(3.0)
+        t_start_ns = time.time_ns()
+        rec = _record(tmp_path / 'bag', env, tmp_path)
+        assert rec.wait_for_output(READY_LINE, STARTUP), rec.output()
+        time.sleep(2.0)
+        assert rec.stop(signal.SIGINT, timeout=20.0) == 0, rec.output()
+    finally:
+        if rec is not None:
+            rec.kill()
+            rec.close()
+        assert sim.stop(signal.SIGINT, timeout=20.0) == 0, sim.output()
+    _, _, msgs = _read(tmp_path / 'bag')
+    stamps = sorted(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+                    for _, m in msgs[GROUND_TRUTH])
+    before = sum(s < t_start_ns for s in stamps)
+    assert before >= 25, f'only {before} samples from before the recorder started'
+    gaps = np.diff(stamps) * 1e-9
+    assert gaps.max() < 0.25, f'samples missing: largest gap {gaps.max():.2f} s'
+
+
+def test_volatile_publisher_is_recorded(tmp_path):
+    """A /joint_states publisher without history (a real robot) is still recorded."""
+    domain = private_domain()
+    env = isolated_env(domain)
+    rec = _record(tmp_path / 'bag', env, tmp_path, '--topics', JOINT_STATES)
+    probe = Probe(domain)
+    try:
+        assert rec.wait_for_output(READY_LINE, STARTUP), rec.output()
+        pub = probe.node.create_publisher(JointState, JOINT_STATES, QoSProfile(depth=10))
+        end = time.monotonic() + 20.0
+        sent = 0
+        while time.monotonic() < end and 'subscribing VOLATILE' not in rec.output():
+            probe.spin_for(0.1)
+        assert probe.spin_until(lambda: pub.get_subscription_count() > 0, 20.0), rec.output()
+        for _ in range(20):
+            pub.publish(JointState(name=['joint1', 'joint2'], position=[0.0, 0.0],
+                                   velocity=[0.0, 0.0]))
+            sent += 1
+            probe.spin_for(0.05)
+        time.sleep(0.5)
+    finally:
+        probe.close()
+        code = rec.stop(signal.SIGINT, timeout=20.0)
+    assert code == 0, rec.output()
+    assert parse_counts(rec.output()) == {JOINT_STATES: sent}, rec.output()
