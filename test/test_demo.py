@@ -1,0 +1,147 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""`arm2dof demo` end to end: three real ROS 2 processes, the bag, the run folder from it."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+
+import numpy as np
+import pytest
+from ros_probe import CONFIG, isolated_env, private_domain
+
+from arm2dof_mpc.bag import read_messages, topic_counts
+from arm2dof_mpc.procs import ChildProcess, script
+from arm2dof_mpc.recorder import parse_counts
+from arm2dof_mpc.results import TRUE_COLUMNS
+from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH,
+                                JOINT_STATES, RECORDED_TOPICS)
+
+DEMO_TIMEOUT = 300.0  # [s] a 10 s run plus start-up and stop on a loaded 2-core machine
+
+
+@pytest.fixture(scope='module')
+def demo_run(tmp_path_factory):
+    """Run `arm2dof demo --config config/default.yaml --duration 10` once for this module."""
+    tmp = tmp_path_factory.mktemp('demo')
+    out = tmp / 'run'
+    child = ChildProcess('demo', [script('arm2dof'), 'demo', '--config', str(CONFIG),
+                                  '--duration', '10', '--out', str(out)],
+                         isolated_env(private_domain()), tmp / 'demo.log')
+    try:
+        code = child.wait(DEMO_TIMEOUT)
+    finally:
+        if child.alive():
+            child.stop(signal.SIGINT, timeout=60.0)  # the demo stops its own children
+        child.close()
+    assert code is not None, 'arm2dof demo did not finish:\n' + child.output()
+    return code, child.output(), out
+
+
+def test_demo_exits_cleanly(demo_run):
+    """Status 0, every child ended with 0, and it says where the outputs are."""
+    code, log, out = demo_run
+    assert code == 0, log
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['exit_codes'] == {'sim_node': 0, 'mpc_node': 0, 'record': 0}, summary
+    for what in ('bag', 'summary', 'figures'):
+        assert f'demo: {what}' in log
+    progress = [ln for ln in log.splitlines() if ln.startswith('demo: t = ')]
+    assert len(progress) >= 9, log
+
+
+def test_swing_up_quality(demo_run):
+    """The true arm reaches the target within 3 s and stays clear of the objects."""
+    _, log, out = demo_run
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['success'] and s['reach_time_s'] <= 3.0, s
+    assert s['min_clearance_m'] >= 0.0, s
+    assert 9.5 <= s['duration_s'] <= 10.5, s
+    for key in ('rms_error_after_reach_rad', 'max_abs_omega', 'max_abs_tau', 'solve_ms_median',
+                'solve_ms_p95', 'solve_ms_max', 'deadline_misses', 'solver_failures'):
+        assert key in s, key
+    assert s['max_abs_tau'] <= 10.0 + 1e-9
+
+
+def test_bag_opens_and_matches_recorder(demo_run):
+    """The bag holds every topic, and its counts are the ones the recorder reported."""
+    _, _, out = demo_run
+    bag = out / 'bag'
+    counts = topic_counts(bag)
+    printed = parse_counts((out / 'logs' / 'record.log').read_text())
+    assert counts == printed, (counts, printed)
+    assert set(counts) == set(RECORDED_TOPICS)
+    assert all(n > 0 for n in counts.values()), counts
+    msgs = read_messages(bag)
+    assert {t: len(v) for t, v in msgs.items()} == counts
+
+
+def test_rate_and_one_command_per_measurement(demo_run):
+    """/joint_states at 10 Hz +- 10 %, and one command per measurement while controlling."""
+    _, _, out = demo_run
+    msgs = read_messages(out / 'bag', [JOINT_STATES, GROUND_TRUTH, COMMANDS])
+    stamps = np.array(sorted(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+                             for _, m in msgs[JOINT_STATES]))
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    assert 9.0 <= rate <= 11.0, rate
+    s = json.loads((out / 'summary.json').read_text())
+    assert abs(s['commands'] - s['samples']) <= 2, s
+
+
+def test_diagnostics_keys(demo_run):
+    """Every controller status in /diagnostics carries the keys of DESIGN.md section 2."""
+    _, _, out = demo_run
+    statuses = [st for _, arr in read_messages(out / 'bag', [DIAGNOSTICS])[DIAGNOSTICS]
+                for st in arr.status if st.name == DIAG_NAME]
+    assert len(statuses) >= 90
+    for st in statuses:
+        keys = {kv.key for kv in st.values}
+        assert set(DIAG_KEYS) <= keys, set(DIAG_KEYS) - keys
+
+
+def test_run_folder(demo_run):
+    """trajectory.csv starts with the true columns; measurement, estimate, solve columns; PNGs."""
+    _, _, out = demo_run
+    with open(out / 'trajectory.csv', newline='') as fh:
+        rows = list(csv.reader(fh))
+    header = rows[0]
+    assert header[:7] == TRUE_COLUMNS
+    for name in ('meas_theta1', 'est_theta1', 'solve_ms', 'solver_status', 'slack'):
+        assert name in header
+    assert 95 <= len(rows) - 1 <= 105
+    assert float(rows[1][0]) == 0.0
+    assert rows[-1][header.index('tau1')] == ''  # nothing is applied after the last sample
+    pngs = sorted(p.name for p in out.glob('*.png'))
+    assert {'angles.png', 'torques.png'} <= set(pngs), pngs
+    assert (out / 'parameters.yaml').is_file()
+
+
+def test_demo_bad_config_is_one_line(tmp_path):
+    """A bad parameter file: one line naming the parameter, status 2, nothing started."""
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(CONFIG.read_text().replace('tau_max: 10.0', 'tau_max: -1.0'))
+    child = ChildProcess('demo', [script('arm2dof'), 'demo', '--config', str(bad), '--out',
+                                  str(tmp_path / 'run')], isolated_env(private_domain()),
+                         tmp_path / 'demo.log')
+    code = child.wait(120.0)
+    child.kill()
+    child.close()
+    lines = child.output().strip().splitlines()
+    assert code == 2 and len(lines) == 1 and 'tau_max' in lines[0], lines
+    assert not (tmp_path / 'run' / 'bag').exists()
+
+
+def test_demo_refuses_existing_bag(tmp_path):
+    """A run folder that already holds a bag is not overwritten."""
+    (tmp_path / 'run' / 'bag').mkdir(parents=True)
+    child = ChildProcess('demo', [script('arm2dof'), 'demo', '--config', str(CONFIG), '--out',
+                                  str(tmp_path / 'run')], isolated_env(private_domain()),
+                         tmp_path / 'demo.log')
+    code = child.wait(120.0)
+    child.kill()
+    child.close()
+    lines = child.output().strip().splitlines()
+    assert code == 2 and len(lines) == 1 and 'exists already' in lines[0], lines
+    assert list((tmp_path / 'run' / 'bag').iterdir()) == []
