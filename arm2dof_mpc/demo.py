@@ -276,7 +276,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--config', required=True, metavar='FILE',
                         help='ROS 2 parameter file for both nodes (e.g. config/default.yaml)')
     parser.add_argument('--duration', type=float, default=10.0, metavar='T',
-                        help='seconds of samples to run (default 10)')
+                        help='seconds of control to run, from the first solve (default 10)')
     parser.add_argument('--out', required=True, metavar='DIR',
                         help='run folder: bag/, summary.json, trajectory.csv, figures, logs/')
     parser.add_argument('--no-plots', action='store_true', help='skip the figures')
