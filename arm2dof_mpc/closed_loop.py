@@ -15,7 +15,7 @@ import numpy as np
 
 from arm2dof_mpc import results
 from arm2dof_mpc.config import load_settings, Settings
-from arm2dof_mpc.estimator import StateEstimator
+from arm2dof_mpc.control_loop import ControlLoop
 from arm2dof_mpc.mpc import MpcController
 from arm2dof_mpc.plant import Plant
 
@@ -40,9 +40,8 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     """
     s = settings
     plant = Plant.from_settings(s, seed)
-    estimator = StateEstimator.from_settings(s)
-    mpc = controller if controller is not None else MpcController(s)
-    mpc.reset()
+    loop = ControlLoop(s, controller)
+    mpc = loop.controller
     T = 1.0 / s.rate_hz
     n = int(round(duration * s.rate_hz))
     cols: dict[str, list] = {c: [] for c in (
@@ -50,30 +49,34 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         'meas_theta1', 'meas_theta2', 'meas_omega1', 'meas_omega2',
         'est_theta1', 'est_theta2', 'est_omega1', 'est_omega2',
         'solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fallback', 'slack')}
-    u_prev = None
     failures = 0
     next_report = 1.0
     for k in range(n + 1):
         t = k * T
         z = plant.measure()
-        xhat = estimator.update(z, u_prev)
         x_true = plant.x.copy()
         for name, v in zip(('theta1', 'theta2', 'omega1', 'omega2'), x_true):
             cols[name].append(v)
         for name, v in zip(('meas_theta1', 'meas_theta2', 'meas_omega1', 'meas_omega2'), z):
             cols[name].append(v)
-        for name, v in zip(('est_theta1', 'est_theta2', 'est_omega1', 'est_omega2'), xhat):
-            cols[name].append(v)
         cols['t'].append(t)
         if k == n:  # the last sample only closes the record
+            xhat = loop.coast(t) if loop.t_est is not None else z
+            for name, v in zip(('est_theta1', 'est_theta2', 'est_omega1', 'est_omega2'), xhat):
+                cols[name].append(v)
             for c in ('tau1', 'tau2', 'solve_ms', 'optimizer_ms', 'iterations', 'slack',
                       'fallback'):
                 cols[c].append(math.nan)
             cols['solver_status'].append('')
             break
-        step = mpc.solve(xhat)
+        sample = loop.sample(z, t, plant.u)
+        step = sample.step
+        for name, v in zip(('est_theta1', 'est_theta2', 'est_omega1', 'est_omega2'),
+                           sample.x_hat):
+            cols[name].append(v)
         failures += 0 if step.success else 1
         u = plant.set_torque(step.u)
+        loop.published(sample, t)  # in one process the torque acts at once
         cols['tau1'].append(u[0])
         cols['tau2'].append(u[1])
         cols['solve_ms'].append(step.solve_s * 1e3)
@@ -83,7 +86,6 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         cols['fallback'].append(int(step.fallback))
         cols['slack'].append(step.slack)
         plant.advance(T)
-        u_prev = u
         if progress is not None and t + T >= next_report - 1e-9:
             progress(f'simulate: t = {t + T:4.1f} s  theta = ({plant.x[0]:+.2f}, '
                      f'{plant.x[1]:+.2f}) rad  solve {step.solve_s * 1e3:5.1f} ms  '

@@ -154,6 +154,9 @@ class Settings:
                              'EKF: std of the prior initial_state, fused with a consistent '
                              'first measurement', length=4, low=0.0, low_open=True,
                              used_by='mpc')
+    delay_compensation: bool = _p(True, 'bool', '-',
+                                  'solve from the estimate predicted by the measured '
+                                  'computation delay', used_by='mpc')
     fallback_cold_start: int = _p(3, 'int', '-',
                                   'cold-start the solver after this many failures in a row',
                                   low=1, used_by='mpc')

@@ -72,16 +72,21 @@ class StateEstimator:
     def initialised(self) -> bool:
         return self.x is not None
 
+    def propagate(self, x, u, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Model prediction (state, Jacobian) of x over dt [s] under torque u; no update."""
+        xn, A = self._predict(np.asarray(x, float).reshape(NX),
+                              np.asarray(u, float).reshape(NU), float(dt))
+        return xn.full().ravel(), A.full()
+
     def predict(self, u, dt: float | None = None) -> np.ndarray | None:
         """Propagate the estimate over dt [s] under the applied torque u (no measurement)."""
         if self.x is None:
             return None
         h = self.dt if dt is None else float(dt)
-        xn, A = self._predict(self.x, np.asarray(u, float).reshape(NU), h)
-        self.x = xn.full().ravel()
-        A = A.full()
-        scale = h / self.dt
-        self.P = A @ self.P @ A.T + self.Qw * scale
+        if self.mode == 'none' or h <= 0:
+            return self.x
+        self.x, A = self.propagate(self.x, u, h)
+        self.P = A @ self.P @ A.T + self.Qw * (h / self.dt)
         return self.x
 
     def correct(self, z) -> np.ndarray:

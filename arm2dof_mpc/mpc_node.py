@@ -18,8 +18,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from arm2dof_mpc.estimator import StateEstimator
-from arm2dof_mpc.mpc import MpcController, MpcStep
+from arm2dof_mpc.control_loop import ControlLoop
+from arm2dof_mpc.mpc import MpcStep
 from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings,
                                     joint_state_to_arrays, LogThrottle, MessageError,
                                     ns_to_stamp, spin_node, torque_to_command)
@@ -42,8 +42,8 @@ class MpcNode(Node):
         self.settings = declare_settings(self, 'mpc')
         s = self.settings
         t0 = time.perf_counter()
-        self.estimator = StateEstimator.from_settings(s)
-        self.controller = MpcController(s)
+        self.loop = ControlLoop(s)
+        self.controller = self.loop.controller
         build_s = time.perf_counter() - t0
         self.deadline_ms = s.deadline * 1e3
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
@@ -51,7 +51,6 @@ class MpcNode(Node):
         self.rejected: dict[str, int] = {}
         self.throttle = LogThrottle(period=5.0)
         self.last_stamp_ns: int | None = None
-        self.last_command = np.zeros(2)
         # newest measurement only: a solve never works through a queue of stale samples
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE)
@@ -76,16 +75,13 @@ class MpcNode(Node):
         except MessageError as exc:
             self._reject(exc, now_ns)
             return
-        dt = None
-        if self.last_stamp_ns is not None:
-            dt = (stamp_ns - self.last_stamp_ns) * 1e-9
         self.last_stamp_ns = stamp_ns
-        u_applied = effort if effort is not None else self.last_command
-        xhat = self.estimator.update(x, u_applied, dt)
-        step = self.controller.solve(xhat)
+        sample = self.loop.sample(x, stamp_ns * 1e-9, effort)
+        step = sample.step
         self.command_pub.publish(torque_to_command(step.u))
         solve_ms = (time.perf_counter() - t_arrival) * 1e3
-        self.last_command = step.u
+        self.loop.published(sample, self.get_clock().now().nanoseconds * 1e-9)
+        xhat = sample.x_hat
         self.solve_ms.append(solve_ms)
         missed = solve_ms > self.deadline_ms
         if missed:
@@ -154,6 +150,7 @@ class MpcNode(Node):
             'measurement_stamp': stamp_ns * 1e-9,
             'slack': step.slack,
             'solves': self.controller.solves,
+            'delay_compensation_ms': self.loop.expected_delay * 1e3,
         }
         status = DiagnosticStatus(name=DIAG_NAME, hardware_id='arm2dof')
         if step.fallback and self.controller.plan[1] is None:
@@ -173,6 +170,8 @@ class MpcNode(Node):
             status.level = DiagnosticStatus.OK
             status.message = 'ok'
         status.values = [KeyValue(key=k, value=_fmt(values[k])) for k in DIAG_KEYS]
+        status.values.append(KeyValue(key='delay_compensation_ms',
+                                      value=_fmt(values['delay_compensation_ms'])))
         status.values += [KeyValue(key=f'rejected_{k}', value=str(v))
                           for k, v in sorted(self.rejected.items())]
         msg = DiagnosticArray()

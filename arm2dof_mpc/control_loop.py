@@ -1,0 +1,105 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""One controller sample, as `simulate` and `mpc_node` both run it: estimate, predict, solve.
+
+The torque computed from the measurement taken at t_k reaches the arm only at t_k + d, d the
+computation (and transport) delay; until then the previous torque still acts. With
+`delay_compensation` the loop therefore solves from the estimate predicted to t_k + d_hat
+(d_hat: the median of the recent delays) under the torque still applied, and afterwards
+integrates the estimator exactly: the old torque until the new one was published, the new
+one from then on. With d = 0 (the in-process simulation) this is the plain EKF + MPC loop.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.estimator import StateEstimator
+from arm2dof_mpc.model import NU
+from arm2dof_mpc.mpc import MpcController, MpcStep
+
+__all__ = ['ControlLoop', 'LoopSample']
+
+DELAY_WINDOW = 20     # samples in the running median of the delay
+MAX_DELAY_FRACTION = 0.5  # never predict further ahead than this part of a sample period
+
+
+@dataclass
+class LoopSample:
+    """What one sample produced."""
+
+    x_hat: np.ndarray       # estimate at the measurement time
+    x_solve: np.ndarray     # state the MPC started from (x_hat predicted by the delay)
+    delay_s: float          # predicted delay used
+    step: MpcStep
+
+
+class ControlLoop:
+    """Estimator + MPC with exact bookkeeping of which torque acted when."""
+
+    def __init__(self, settings: Settings, controller: MpcController | None = None,
+                 estimator: StateEstimator | None = None) -> None:
+        self.settings = settings
+        self.controller = controller if controller is not None else MpcController(settings)
+        self.estimator = (estimator if estimator is not None
+                          else StateEstimator.from_settings(settings))
+        self.compensate = settings.delay_compensation
+        self.period = 1.0 / settings.rate_hz
+        self.reset()
+
+    def reset(self) -> None:
+        """Start over: estimator back to its prior, no warm start, no torque history."""
+        self.estimator.reset(*self.estimator.default_prior)
+        self.controller.reset()
+        self.u_applied = np.zeros(NU)     # torque acting on the arm now (as far as we know)
+        self.t_est: float | None = None   # time [s] the estimate refers to
+        self.delays: deque[float] = deque(maxlen=DELAY_WINDOW)
+
+    @property
+    def expected_delay(self) -> float:
+        """[s] median of the recent measurement-to-command delays (0 without compensation)."""
+        if not self.compensate or not self.delays:
+            return 0.0
+        return min(float(np.median(self.delays)), MAX_DELAY_FRACTION * self.period)
+
+    def sample(self, z, t: float, u_applied=None) -> LoopSample:
+        """Fuse the measurement z taken at time t [s] and solve.
+
+        `u_applied`: the torque the arm reports acting at t (e.g. JointState.effort); default:
+        the last torque this loop published.
+        """
+        if u_applied is not None:
+            self.u_applied = np.asarray(u_applied, float).reshape(NU)
+        est = self.estimator
+        if self.t_est is not None and est.initialised:
+            est.predict(self.u_applied, max(t - self.t_est, 0.0))
+        x_hat = est.correct(z).copy()
+        self.t_est = t
+        d = self.expected_delay
+        x_solve = x_hat
+        if d > 0:
+            x_solve, _ = est.propagate(x_hat, self.u_applied, d)
+        step = self.controller.solve(x_solve)
+        return LoopSample(x_hat, x_solve, d, step)
+
+    def published(self, sample: LoopSample, t_published: float) -> None:
+        """The torque of `sample` started acting at t_published [s]: advance the estimate."""
+        if self.t_est is None:
+            return
+        d = max(t_published - self.t_est, 0.0)
+        self.delays.append(d)
+        if d > 0 and self.estimator.initialised:
+            self.estimator.predict(self.u_applied, d)
+            self.t_est += d
+        self.u_applied = np.asarray(sample.step.u, float).copy()
+
+    def coast(self, t: float) -> np.ndarray | None:
+        """Estimate at time t without a measurement (prediction under the applied torque)."""
+        if self.t_est is None or not self.estimator.initialised:
+            return None
+        x, _ = self.estimator.propagate(self.estimator.x, self.u_applied, max(t - self.t_est, 0))
+        return x
