@@ -32,7 +32,8 @@ class SimulationResult:
 
 def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0,
              progress: Callable[[str], None] | None = None,
-             controller: MpcController | None = None) -> SimulationResult:
+             controller: MpcController | None = None,
+             compute_delay: float = 0.0) -> SimulationResult:
     """Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
 
     At each sample t_k = k / rate_hz: measure (true state + noise), update the estimator with
@@ -75,8 +76,11 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
                            sample.x_hat):
             cols[name].append(v)
         failures += 0 if step.success else 1
+        d = min(max(compute_delay, 0.0), T)
+        if d > 0:
+            plant.advance(d)  # the previous torque acts while the solve runs
         u = plant.set_torque(step.u)
-        loop.published(sample, t)  # in one process the torque acts at once
+        loop.published(sample, t + d)
         cols['tau1'].append(u[0])
         cols['tau2'].append(u[1])
         cols['solve_ms'].append(step.solve_s * 1e3)
@@ -85,7 +89,7 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         cols['solver_status'].append(step.status)
         cols['fallback'].append(int(step.fallback))
         cols['slack'].append(step.slack)
-        plant.advance(T)
+        plant.advance(T - d)
         if progress is not None and t + T >= next_report - 1e-9:
             progress(f'simulate: t = {t + T:4.1f} s  theta = ({plant.x[0]:+.2f}, '
                      f'{plant.x[1]:+.2f}) rad  solve {step.solve_s * 1e3:5.1f} ms  '

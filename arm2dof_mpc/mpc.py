@@ -18,6 +18,10 @@ from arm2dof_mpc.solvers import make_solver, SolveResult
 
 __all__ = ['MpcController', 'MpcStep']
 
+# a state this far from the start of the warm start (e.g. the arm was reset) is solved cold
+JUMP_ANGLE = 0.5   # [rad]
+JUMP_SPEED = 3.0   # [rad/s]
+
 
 @dataclass
 class MpcStep:
@@ -118,7 +122,8 @@ class MpcController:
         self.solves += 1
         if not np.all(np.isfinite(x)):
             return self._fallback('non-finite state', t0, 0.0, 0)
-        cold = self._warm is None or self.consecutive_failures >= self.settings.fallback_cold_start
+        cold = (self._warm is None or self.consecutive_failures >= self.settings.fallback_cold_start
+                or self._jumped(x))
         if cold:
             w0 = self.cold_guess(x)
             lam_x0 = lam_g0 = None
@@ -144,6 +149,12 @@ class MpcController:
         self.u_prev = u
         return MpcStep(u, res.status, True, False, res.iterations, time.perf_counter() - t0,
                        res.wall_s, float(np.max(S)) if S.size else 0.0, cold, X, U)
+
+    def _jumped(self, x: np.ndarray) -> bool:
+        """Whether x is so far from where the warm start begins that a cold start is better."""
+        x_w = self._warm[0][self.ocp.x_index[0]]
+        d_angle = np.abs((x[:2] - x_w[:2] + np.pi) % (2 * np.pi) - np.pi).max()
+        return bool(d_angle > JUMP_ANGLE or np.abs(x[2:] - x_w[2:]).max() > JUMP_SPEED)
 
     def advance_plan(self) -> None:
         """Note that one sample passed without a solve (the plan ages by one step)."""
