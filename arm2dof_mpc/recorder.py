@@ -179,8 +179,12 @@ class RecorderNode(Node):
         for topic in list(self.pending):
             if types.get(topic):
                 msgtype = types[topic][0]
+                # like `ros2 bag record`: ask for history when every publisher keeps one
+                infos = self.get_publishers_info_by_topic(topic)
+                history = bool(infos) and all(
+                    i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
                 try:
-                    self._subscribe(topic, msgtype, history=False)
+                    self._subscribe(topic, msgtype, history=history)
                 except BagError as exc:
                     self.get_logger().error(str(exc))
                 else:
