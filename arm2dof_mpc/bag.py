@@ -124,7 +124,7 @@ def _float(text: str | None) -> float:
 
 
 def _running_total(values: Sequence[float]) -> int | None:
-    """Final value of a running counter, adding up across restarts (when it drops)."""
+    """Add up a running counter across restarts (when it drops); its final total."""
     vals = [v for v in values if math.isfinite(v)]
     if not vals:
         return None
@@ -153,7 +153,7 @@ def _controller_solves(diag: Sequence[tuple[int, Any]]) -> list[tuple[int, dict[
 
 
 def _sim_status(diag: Sequence[tuple[int, Any]]) -> dict[str, str]:
-    """The last status the sim reported (its counters and command latency)."""
+    """Return the last status the sim reported (its counters and command latency)."""
     last: dict[str, str] = {}
     for _, arr in diag:
         for st in arr.status:

@@ -50,7 +50,7 @@ _ROS_OWNED = re.compile(r'^(use_sim_time|start_type_description_service|qos_over
 
 
 def sample_qos() -> Any:
-    """QoS of the sim's joint-state publishers: reliable, TRANSIENT_LOCAL, last 100 samples.
+    """Return the sim's joint-state QoS: reliable, TRANSIENT_LOCAL, the last 100 samples.
 
     DDS discovery of a newly started node can take most of a second; a TRANSIENT_LOCAL
     subscriber (the recorder) matched that late still receives every sample from the first.

@@ -34,7 +34,7 @@ def _stamp_ns(msg) -> int:
 
 
 def sim_latency(bag: Path) -> dict[str, float]:
-    """The sim's own figures (last status it published): stamp of the newest sample to arrival."""
+    """Return the sim's own figures (its last status): newest sample stamp to arrival."""
     last = {}
     for _, arr in read_messages(bag, [DIAGNOSTICS])[DIAGNOSTICS]:
         for st in arr.status:
