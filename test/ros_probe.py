@@ -54,9 +54,11 @@ class Probe:
     """A node in the test process on the test's private domain, recording what arrives."""
 
     def __init__(self, domain_id: int, name: str = 'test_probe') -> None:
-        for key, value in DDS_ENV.items():
-            os.environ[key] = value
-        os.environ['ROS_DOMAIN_ID'] = str(domain_id)
+        # DDS reads these when the participant is made; restored in close() so that they do
+        # not leak into other tests of the session
+        wanted = dict(DDS_ENV, ROS_DOMAIN_ID=str(domain_id))
+        self._saved_env = {key: os.environ.get(key) for key in wanted}
+        os.environ.update(wanted)
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         self.node = Node(name, context=self.context)
@@ -104,6 +106,11 @@ class Probe:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+        for key, value in self._saved_env.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def stop(child: ChildProcess, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
