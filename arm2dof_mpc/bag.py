@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""A run from a rosbag2 bag alone: trajectory columns and summary (DESIGN.md section 3).
+"""
+A run from a rosbag2 bag alone: trajectory columns and summary (DESIGN.md section 3).
 
 Decoded with the rosbags typestore for ROS 2 Jazzy; needs neither rclpy nor a ROS graph.
 One row per ground-truth sample (`/ground_truth/joint_states`), t = 0 at the first one.
@@ -12,13 +13,12 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-import numpy as np
-
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.errors import BagError
 from arm2dof_mpc.results import summarize
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE,
                                 GROUND_TRUTH, JOINT_NAMES, JOINT_STATES)
+import numpy as np
 
 __all__ = ['read_run', 'topic_counts', 'read_messages', 'STATE_NAMES', 'SIM_DIAG_NAME']
 
@@ -168,7 +168,8 @@ def _sim_status(diag: Sequence[tuple[int, Any]]) -> dict[str, str]:
 
 def read_run(bag_path: str | Path, settings: Settings | None = None,
              t_max: float | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(trajectory columns, summary) of a bag recorded from sim_node and mpc_node.
+    """
+    (trajectory columns, summary) of a bag recorded from sim_node and mpc_node.
 
     t = 0 is the sample of the controller's first solve (as in `simulate`; samples before it,
     while mpc_node was still being discovered, are dropped and counted in the summary as

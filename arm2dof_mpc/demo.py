@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""`arm2dof demo`: sim_node, mpc_node and the recorder as real ROS 2 processes, then the run.
+"""
+`arm2dof demo`: sim_node, mpc_node and the recorder as real ROS 2 processes, then the run.
 
 The three children run with the DDS settings of DESIGN.md section 2 (shared memory,
 localhost discovery, a private domain unless the environment sets one), each in its own
@@ -22,13 +23,6 @@ import signal
 import time
 from typing import Any, Callable
 
-from diagnostic_msgs.msg import DiagnosticArray
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import JointState
-
 from arm2dof_mpc import bag as bagmod, results
 from arm2dof_mpc.cli import Command, prepare_out_dir, write_run_parameters
 from arm2dof_mpc.config import load_settings, Settings
@@ -38,6 +32,12 @@ from arm2dof_mpc.recorder import MATCHED_LINE, parse_counts, READY_LINE
 from arm2dof_mpc.ros_common import child_env, DDS_ENV, sample_qos, stamp_to_ns
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE,
                                 GROUND_TRUTH, PREDICTED_TRAJECTORY)
+from diagnostic_msgs.msg import DiagnosticArray
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
 
 __all__ = ['DemoResult', 'run_demo', 'COMMAND', 'add_arguments', 'run']
 

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Child ROS processes for the demo, the tests and the benchmarks: own process group, clean stop.
+"""
+Child ROS processes for the demo, the tests and the benchmarks: own process group, clean stop.
 
 A background child ignores a terminal's SIGINT unless it runs in its own process group, so
 every child is started with `start_new_session=True` and stopped with a signal to its group,

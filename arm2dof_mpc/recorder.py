@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""`arm2dof record`: write the system's topics to a rosbag2 bag (mcap) with the rosbags library.
+"""
+`arm2dof record`: write the system's topics to a rosbag2 bag (mcap) with the rosbags library.
 
 Messages are subscribed with `raw=True` and stored as the CDR bytes that arrived, stamped with
 their receive time; re-serialising them with rclpy would add padding that rosbags rejects.
@@ -15,16 +16,15 @@ import sys
 import time
 from typing import Any, Mapping, Sequence
 
+from arm2dof_mpc.cli import Command
+from arm2dof_mpc.errors import BagError, ConfigError
+from arm2dof_mpc.ros_common import install_stop_handlers, stop_requested
+from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-from arm2dof_mpc.cli import Command
-from arm2dof_mpc.errors import BagError, ConfigError
-from arm2dof_mpc.ros_common import install_stop_handlers, stop_requested
-from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
 
 __all__ = ['BagSink', 'RecorderNode', 'COMMAND', 'parse_topics', 'record', 'RECORDER_NODE',
            'BAG_VERSION', 'READY_LINE', 'MATCHED_LINE', 'parse_counts']
@@ -102,7 +102,8 @@ def _message_class(msgtype: str) -> Any:
 
 
 def parse_topics(specs: Sequence[str] | None) -> dict[str, str | None]:
-    """Topic -> type from `--topics` entries 'TOPIC' or 'TOPIC:pkg/msg/Type' (None: default).
+    """
+    Topic -> type from `--topics` entries 'TOPIC' or 'TOPIC:pkg/msg/Type' (None: default).
 
     A type left out is the one of RECORDED_TOPICS, or else looked up in the ROS graph once
     a publisher appears.

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""What both nodes share: parameters into Settings, the main() idiom, message conversion, DDS env.
+"""
+What both nodes share: parameters into Settings, the main() idiom, message conversion, DDS env.
 
 Nothing here does control or model math; the nodes stay thin.
 """
@@ -16,6 +17,9 @@ import sys
 import threading
 from typing import Any, Callable, Mapping, Sequence
 
+from arm2dof_mpc.config import param_specs, Settings
+from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.topics import JOINT_NAMES
 from builtin_interfaces.msg import Time
 import numpy as np
 import rclpy
@@ -23,15 +27,11 @@ from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from arm2dof_mpc.config import param_specs, Settings
-from arm2dof_mpc.errors import ConfigError
-from arm2dof_mpc.topics import JOINT_NAMES
-
 __all__ = ['declare_settings', 'spin_node', 'install_stop_handlers', 'stop_requested',
-           'child_env', 'DDS_ENV', 'EXIT_BAD_PARAMETER', 'MessageError', 'LogThrottle',
-           'joint_state_to_arrays', 'arrays_to_joint_state', 'command_to_torque',
-           'torque_to_command', 'stamp_to_ns', 'ns_to_stamp', 'stamp_to_sec', 'sample_qos',
-           'SAMPLE_HISTORY']
+           'child_env', 'reserve_domain', 'release_domain', 'DDS_ENV', 'EXIT_BAD_PARAMETER',
+           'MessageError', 'LogThrottle', 'joint_state_to_arrays', 'arrays_to_joint_state',
+           'command_to_torque', 'torque_to_command', 'stamp_to_ns', 'ns_to_stamp',
+           'stamp_to_sec', 'sample_qos', 'SAMPLE_HISTORY']
 
 EXIT_BAD_PARAMETER = 2
 
@@ -50,7 +50,8 @@ _ROS_OWNED = re.compile(r'^(use_sim_time|start_type_description_service|qos_over
 
 
 def sample_qos() -> Any:
-    """Return the sim's joint-state QoS: reliable, TRANSIENT_LOCAL, the last 100 samples.
+    """
+    Return the sim's joint-state QoS: reliable, TRANSIENT_LOCAL, the last 100 samples.
 
     DDS discovery of a newly started node can take most of a second; a TRANSIENT_LOCAL
     subscriber (the recorder) matched that late still receives every sample from the first.
@@ -76,7 +77,8 @@ def _descriptor(spec: Any) -> Any:
 
 
 def declare_settings(node: Any, role: str, exit_on_error: bool = True) -> Settings:
-    """Declare the parameters this node uses (role 'sim' or 'mpc') and return them validated.
+    """
+    Declare the parameters this node uses (role 'sim' or 'mpc') and return them validated.
 
     Parameters used by the other node only keep their defaults. On a bad value the node logs
     one error line naming the parameter and its allowed range, then raises SystemExit(2)
@@ -127,7 +129,8 @@ def _request_stop(signum: int, frame: Any) -> None:
 
 
 def install_stop_handlers() -> None:
-    """Make SIGINT and SIGTERM only set a flag at the Python level (call before rclpy.init).
+    """
+    Make SIGINT and SIGTERM only set a flag at the Python level (call before rclpy.init).
 
     rclpy 7.1 installs its own C handlers for both signals in `rclpy.init`; they shut the
     context down (so `spin` returns or raises ExternalShutdownException) and then chain to the
@@ -146,7 +149,8 @@ def stop_requested() -> bool:
 
 
 def spin_node(node_cls: Callable[[], Any], args: Sequence[str] | None = None) -> int:
-    """Run one node the Jazzy way; return the exit status (0 on SIGINT/SIGTERM, 2 bad input).
+    """
+    Run one node the Jazzy way; return the exit status (0 on SIGINT/SIGTERM, 2 bad input).
 
     `rclpy.init`, build the node, `rclpy.spin`, KeyboardInterrupt/ExternalShutdownException,
     `destroy_node`, `rclpy.try_shutdown` (STYLE.md), with install_stop_handlers first so that
@@ -190,11 +194,53 @@ def _rcl_message(exc: BaseException) -> str:
 # environment of the processes the package starts itself
 # ---------------------------------------------------------------------------
 
+_DOMAIN_LOCKS: dict[tuple[str, int], Any] = {}  # open lock files, held until process end
+
+
+def reserve_domain(lock_dir: str | None = None) -> int:
+    """
+    Pick a random private domain id that no other run of this package on the machine holds.
+
+    Each id is claimed with an exclusive lock on `<tmp>/arm2dof_mpc-domain-<id>.lock`, held
+    while this process lives (the kernel drops it when the process ends, even on SIGKILL), so
+    concurrent demos, tests and benchmarks never share a domain.
+    """
+    import fcntl
+    import tempfile
+
+    folder = lock_dir or tempfile.gettempdir()
+    ids = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
+    random.SystemRandom().shuffle(ids)  # independent of any seeding of the global generator
+    for domain in ids:
+        if (folder, domain) in _DOMAIN_LOCKS:
+            continue
+        fh = open(os.path.join(folder, f'arm2dof_mpc-domain-{domain}.lock'), 'a')
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue
+        _DOMAIN_LOCKS[(folder, domain)] = fh
+        return domain
+    raise RuntimeError(f'no free ROS domain id in {DOMAIN_ID_RANGE}')
+
+
+def release_domain(domain: int, lock_dir: str | None = None) -> None:
+    """Give a domain id from reserve_domain back (its processes have ended)."""
+    import tempfile
+
+    fh = _DOMAIN_LOCKS.pop((lock_dir or tempfile.gettempdir(), domain), None)
+    if fh is not None:
+        fh.close()
+
+
 def child_env(base: Mapping[str, str] | None = None, domain_id: int | None = None
               ) -> dict[str, str]:
-    """Environment for child ROS processes: SHM transport, localhost discovery, own domain.
+    """
+    Environment for child ROS processes: SHM transport, localhost discovery, own domain.
 
-    Values already present in `base` (default: os.environ) are kept; `domain_id` forces one.
+    Values already present in `base` (default: os.environ) are kept; `domain_id` forces one;
+    otherwise a private id is taken with reserve_domain.
     """
     env = dict(os.environ if base is None else base)
     for key, value in DDS_ENV.items():
@@ -202,8 +248,7 @@ def child_env(base: Mapping[str, str] | None = None, domain_id: int | None = Non
     if domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(int(domain_id))
     elif not env.get('ROS_DOMAIN_ID'):
-        # SystemRandom: independent of any seeding of the global generator by other code
-        env['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(*DOMAIN_ID_RANGE))
+        env['ROS_DOMAIN_ID'] = str(reserve_domain())
     return env
 
 
@@ -253,7 +298,8 @@ def ns_to_stamp(ns: int) -> Time:
 
 def joint_state_to_arrays(msg: JointState, names: Sequence[str] = JOINT_NAMES
                           ) -> tuple[np.ndarray, np.ndarray | None, int]:
-    """(x = [positions..., velocities...], effort or None, stamp [ns]) ordered as `names`.
+    """
+    (x = [positions..., velocities...], effort or None, stamp [ns]) ordered as `names`.
 
     Joints are matched by name (other joints in the message are ignored). Raises MessageError
     with kind 'names' (missing/duplicate names), 'length' (arrays do not match the names),

@@ -7,17 +7,16 @@ from __future__ import annotations
 from collections import deque
 from typing import Sequence
 
+from arm2dof_mpc.plant import Plant
+from arm2dof_mpc.ros_common import (arrays_to_joint_state, command_to_torque, declare_settings,
+                                    LogThrottle, MessageError, sample_qos, spin_node)
+from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
-
-from arm2dof_mpc.plant import Plant
-from arm2dof_mpc.ros_common import (arrays_to_joint_state, command_to_torque, declare_settings,
-                                    LogThrottle, MessageError, sample_qos, spin_node)
-from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
 
 __all__ = ['SimNode', 'main', 'SIM_DIAG_NAME', 'SIM_DIAG_KEYS']
 
@@ -38,7 +37,7 @@ class SimNode(Node):
         s = self.settings
         self.plant = Plant.from_settings(s)
         self.timeout_ns = int(s.command_timeout * 1e9)
-        self.counts = {k: 0 for k in SIM_DIAG_KEYS[:7]}
+        self.counts = dict.fromkeys(SIM_DIAG_KEYS[:7], 0)
         # latency: stamp of the latest published sample to the arrival of a valid command [ms]
         self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.sample_ns: int | None = None

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Control latency of the ROS 2 system: measurement stamp to command arrival at the sim.
+"""
+Control latency of the ROS 2 system: measurement stamp to command arrival at the sim.
 
 Runs sim_node, mpc_node and the recorder as real processes (the `arm2dof demo` machinery,
 private DDS domain) for 10 s and prints the figures against the targets of issue 4
@@ -16,12 +17,11 @@ import shutil
 import sys
 import tempfile
 
-import numpy as np
-
 from arm2dof_mpc.bag import read_messages
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.demo import run_demo
 from arm2dof_mpc.topics import COMMANDS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_MEDIAN_MS = 10.0

@@ -6,27 +6,25 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-import random
 import signal
 import sys
 import time
 from typing import Any, Callable
 
+from arm2dof_mpc.procs import ChildProcess, script
+from arm2dof_mpc.ros_common import child_env, DDS_ENV, reserve_domain
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-from arm2dof_mpc.procs import ChildProcess, script
-from arm2dof_mpc.ros_common import child_env, DDS_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'default.yaml'
 
 
 def private_domain() -> int:
-    """Pick a random domain id for one test (never the user's)."""
-    return random.SystemRandom().randint(100, 200)
+    """Reserve a random domain id for one test, held by this process (see reserve_domain)."""
+    return reserve_domain()
 
 
 def isolated_env(domain_id: int) -> dict[str, str]:

@@ -8,16 +8,15 @@ import csv
 import json
 import signal
 
-import numpy as np
-import pytest
-from ros_probe import CONFIG, isolated_env, private_domain
-
 from arm2dof_mpc.bag import read_messages, topic_counts
 from arm2dof_mpc.procs import ChildProcess, script
 from arm2dof_mpc.recorder import parse_counts
 from arm2dof_mpc.results import TRUE_COLUMNS
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH,
                                 JOINT_STATES, RECORDED_TOPICS)
+import numpy as np
+import pytest
+from ros_probe import CONFIG, isolated_env, private_domain
 
 DEMO_TIMEOUT = 300.0  # [s] a 10 s run plus start-up and stop on a loaded 2-core machine
 

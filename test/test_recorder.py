@@ -7,6 +7,10 @@ from __future__ import annotations
 import signal
 import time
 
+from arm2dof_mpc.errors import BagError, ConfigError
+from arm2dof_mpc.procs import ChildProcess, script
+from arm2dof_mpc.recorder import BagSink, MATCHED_LINE, parse_counts, parse_topics, READY_LINE
+from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
 import numpy as np
 import pytest
 from rclpy.qos import QoSProfile
@@ -15,11 +19,6 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import JointState
 import yaml
-
-from arm2dof_mpc.errors import BagError, ConfigError
-from arm2dof_mpc.procs import ChildProcess, script
-from arm2dof_mpc.recorder import BagSink, MATCHED_LINE, parse_counts, parse_topics, READY_LINE
-from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 STARTUP = 30.0  # [s]
@@ -31,7 +30,7 @@ def _record(out, env, tmp_path, *extra) -> ChildProcess:
 
 
 def _read(bag) -> tuple[dict[str, int], dict[str, int], dict[str, list]]:
-    """(counts in metadata, counts iterated, decoded messages per topic) of a bag."""
+    """Read a bag: (counts in metadata, counts iterated, decoded messages per topic)."""
     meta, seen, msgs = {}, {}, {}
     with Reader(bag) as reader:
         for conn in reader.connections:
@@ -130,7 +129,7 @@ def test_bad_output_path(tmp_path):
 
 
 def test_bag_sink_round_trip(tmp_path):
-    """BagSink stores CDR bytes as given; rosbags reads them back; closing twice is fine."""
+    """Store CDR bytes as given with BagSink; rosbags reads them back; closing twice is fine."""
     msg = TYPESTORE.types['std_msgs/msg/Float64MultiArray'](
         layout=TYPESTORE.types['std_msgs/msg/MultiArrayLayout'](dim=[], data_offset=0),
         data=np.array([1.5, -2.5]))

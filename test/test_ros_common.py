@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-import pytest
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
-
 from arm2dof_mpc.config import param_specs, Settings
 from arm2dof_mpc.ros_common import (arrays_to_joint_state, child_env, command_to_torque,
                                     joint_state_to_arrays, LogThrottle, MessageError,
                                     ns_to_stamp, stamp_to_ns, torque_to_command)
+import numpy as np
+import pytest
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
 
 def _js(names, pos, vel, eff=(), stamp_ns=1_700_000_000_123_456_789):
@@ -25,7 +24,7 @@ def _js(names, pos, vel, eff=(), stamp_ns=1_700_000_000_123_456_789):
 
 
 def test_round_trip():
-    """arrays -> JointState -> arrays gives the same state, torque and stamp."""
+    """Round trip arrays -> JointState -> arrays: the same state, torque and stamp."""
     x = np.array([0.1, -0.2, 0.3, -0.4])
     msg = arrays_to_joint_state(x, [1.5, -2.5], 12_345_678_901)
     assert list(msg.name) == ['joint1', 'joint2']
@@ -127,7 +126,7 @@ def test_every_parameter_belongs_to_a_node_or_the_tool():
 
 @pytest.fixture
 def ros_context(monkeypatch):
-    """A private rclpy context on an isolated domain (no other process involved)."""
+    """Yield a private rclpy context on an isolated domain (no other process involved)."""
     import rclpy
 
     from ros_probe import private_domain
@@ -185,3 +184,26 @@ def test_declare_settings_bad_value(ros_context):
         assert info.value.code == 2
     finally:
         node.destroy_node()
+
+
+def test_reserve_domain_is_exclusive_across_processes(tmp_path):
+    """An id held by one process is never handed to another; a process's ids end with it."""
+    import subprocess
+    import sys
+
+    from arm2dof_mpc.ros_common import release_domain, reserve_domain
+
+    mine = [reserve_domain(str(tmp_path)) for _ in range(20)]
+    assert len(set(mine)) == 20 and all(100 <= d <= 200 for d in mine)
+    code = ('import sys; from arm2dof_mpc.ros_common import reserve_domain\n'
+            'ids = [reserve_domain(sys.argv[1]) for _ in range(81)]\n'
+            'try:\n    reserve_domain(sys.argv[1])\nexcept RuntimeError:\n'
+            '    ids.append("exhausted")\nprint(*ids)')
+    other = subprocess.run([sys.executable, '-c', code, str(tmp_path)], capture_output=True,
+                           text=True, timeout=60, check=True).stdout.split()
+    assert other[-1] == 'exhausted' and len(other) == 82, other
+    assert not set(mine) & {int(d) for d in other[:-1]}
+    rest = [reserve_domain(str(tmp_path)) for _ in range(81)]  # the child's ended with it
+    assert sorted(mine + rest) == list(range(100, 201))
+    for d in mine + rest:
+        release_domain(d, str(tmp_path))

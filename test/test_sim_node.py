@@ -8,6 +8,9 @@ import math
 import signal
 import time
 
+from arm2dof_mpc.ros_common import joint_state_to_arrays
+from arm2dof_mpc.sim_node import SIM_DIAG_NAME
+from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
@@ -16,16 +19,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from arm2dof_mpc.ros_common import joint_state_to_arrays
-from arm2dof_mpc.sim_node import SIM_DIAG_NAME
-from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
-
 STARTUP = 30.0  # [s] generous: casadi import and DDS discovery on a loaded 2-core machine
 
 
 @pytest.fixture
 def sim(tmp_path, request):
-    """A running sim_node (default parameter file) and a probe on its private domain."""
+    """Start sim_node (default parameter file) and a probe on its private domain."""
     domain = private_domain()
     env = isolated_env(domain)
     extra = list(getattr(request, 'param', []))
