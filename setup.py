@@ -1,3 +1,5 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
 """ament_python package setup for arm2dof_mpc."""
 
 from glob import glob
@@ -19,7 +21,8 @@ setup(
     zip_safe=True,
     maintainer='arm2dof_mpc maintainers',
     maintainer_email='arm2dof-mpc@example.com',
-    description='Nonlinear MPC swing-up of a two-link arm past two round objects (CasADi + IPOPT).',
+    description=('Nonlinear MPC swing-up of a two-link arm past two round objects '
+                 '(CasADi + IPOPT).'),
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={

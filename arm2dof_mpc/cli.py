@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The `arm2dof` command line tool: a registry of subcommands, each owned by its module.
+"""
+The `arm2dof` command line tool: a registry of subcommands, each owned by its module.
 
 To add a subcommand, give its module a module-level
 
@@ -47,7 +48,7 @@ class Command:
     """One subcommand: name, one-line help, argument declaration and the action."""
 
     name: str
-    help: str
+    help: str  # noqa: A003 (argparse's name for it)
     add_arguments: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
 

@@ -11,13 +11,12 @@ from pathlib import Path
 import sys
 from typing import Callable
 
-import numpy as np
-
 from arm2dof_mpc import results
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control_loop import ControlLoop
 from arm2dof_mpc.mpc import MpcController
 from arm2dof_mpc.plant import Plant
+import numpy as np
 
 __all__ = ['SimulationResult', 'simulate', 'run_simulation', 'COMMAND']
 
@@ -34,7 +33,8 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
              progress: Callable[[str], None] | None = None,
              controller: MpcController | None = None,
              compute_delay: float = 0.0) -> SimulationResult:
-    """Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
+    """
+    Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
 
     At each sample t_k = k / rate_hz: measure (true state + noise), update the estimator with
     the torque applied since t_{k-1}, solve the MPC, apply its torque until t_{k+1}.
@@ -100,14 +100,14 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     X = np.column_stack([arr['theta1'], arr['theta2'], arr['omega1'], arr['omega2']])
     tau = np.column_stack([arr['tau1'], arr['tau2']])
     summary = results.summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
-                        solver_failures=failures,
-                        extra={'fallbacks': mpc.fallbacks, 'seed': plant.seed,
-                               'duration_s': n * T, 'solver': s.solver,
-                               'estimator': s.estimator,
-                               'max_slack': float(np.nanmax(arr['slack']))
-                               if np.any(np.isfinite(arr['slack'])) else None,
-                               'est_rms_error': _rms(arr, 'est_'),
-                               'meas_rms_error': _rms(arr, 'meas_')})
+                                solver_failures=failures,
+                                extra={'fallbacks': mpc.fallbacks, 'seed': plant.seed,
+                                       'duration_s': n * T, 'solver': s.solver,
+                                       'estimator': s.estimator,
+                                       'max_slack': float(np.nanmax(arr['slack']))
+                                       if np.any(np.isfinite(arr['slack'])) else None,
+                                       'est_rms_error': _rms(arr, 'est_'),
+                                       'meas_rms_error': _rms(arr, 'meas_')})
     return SimulationResult(arr, summary)
 
 
@@ -151,7 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--config', required=True, metavar='FILE',
                         help='ROS 2 parameter file (e.g. config/default.yaml)')
     parser.add_argument('--seed', type=int, default=None, metavar='S',
-                        help='noise seed (default: the file\'s `seed`)')
+                        help="noise seed (default: the file's `seed`)")
     parser.add_argument('--duration', type=float, default=10.0, metavar='T',
                         help='simulated time [s] (default 10)')
     parser.add_argument('--out', required=True, metavar='DIR', help='run folder to write')

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Every parameter of the package: defaults, units, allowed ranges, validation, file loading.
+"""
+Every parameter of the package: defaults, units, allowed ranges, validation, file loading.
 
 One table (the fields of `Settings`) serves the command-line tool, both ROS 2 nodes (which
 declare exactly these parameters) and the README's parameter reference.
@@ -14,9 +15,8 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from arm2dof_mpc.errors import ConfigError
+import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
            'SOLVERS', 'ESTIMATORS']
@@ -110,7 +110,7 @@ class Settings:
     r_diag: list = _p([1e-2, 1e-2], 'floats', '-', 'diagonal of the torque weight R',
                       length=2, low=0.0, low_open=True, used_by='mpc')
     r_rate: list = _p([0.0, 0.0], 'floats', '-',
-                      'weight on torque changes (u_k - u_k-1); 0 = the paper\'s cost', length=2,
+                      "weight on torque changes (u_k - u_k-1); 0 = the paper's cost", length=2,
                       low=0.0, used_by='mpc')
     solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
@@ -243,7 +243,7 @@ class Settings:
         return np.array(self.target, float)
 
     def arm(self):
-        """The arm's ArmParams."""
+        """Return the arm's ArmParams."""
         from arm2dof_mpc.model import ArmParams
         return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
                          lc2=self.lc2, g=self.g)
@@ -358,7 +358,7 @@ def load_parameter_file(path: str | Path) -> dict[str, Any]:
 
 
 def load_settings(path: str | Path | None = None, **overrides: Any) -> Settings:
-    """Settings from a ROS 2 parameter file (None: the defaults), then `overrides`."""
+    """Load Settings from a ROS 2 parameter file (None: the defaults), then `overrides`."""
     values = load_parameter_file(path) if path is not None else {}
     values.update({k: v for k, v in overrides.items() if v is not None})
     return Settings.from_dict(values, source=str(path) if path is not None else 'parameters')

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""One controller sample, as `simulate` and `mpc_node` both run it: estimate, predict, solve.
+"""
+One controller sample, as `simulate` and `mpc_node` both run it: estimate, predict, solve.
 
 The torque computed from the measurement taken at t_k reaches the arm only at t_k + d, d the
 computation (and transport) delay; until then the previous torque still acts. With
@@ -15,12 +16,11 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-import numpy as np
-
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.estimator import StateEstimator
 from arm2dof_mpc.model import NU
 from arm2dof_mpc.mpc import MpcController, MpcStep
+import numpy as np
 
 __all__ = ['ControlLoop', 'LoopSample']
 
@@ -67,7 +67,8 @@ class ControlLoop:
         return min(float(np.median(self.delays)), MAX_DELAY_FRACTION * self.period)
 
     def sample(self, z, t: float, u_applied=None) -> LoopSample:
-        """Fuse the measurement z taken at time t [s] and solve.
+        """
+        Fuse the measurement z taken at time t [s] and solve.
 
         `u_applied`: the torque the arm reports acting at t (e.g. JointState.effort); default:
         the last torque this loop published.
@@ -87,7 +88,7 @@ class ControlLoop:
         return LoopSample(x_hat, x_solve, d, step)
 
     def published(self, sample: LoopSample, t_published: float) -> None:
-        """The torque of `sample` started acting at t_published [s]: advance the estimate."""
+        """Note that the torque of `sample` acts from t_published [s]; advance the estimate."""
         if self.t_est is None:
             return
         d = max(t_published - self.t_est, 0.0)

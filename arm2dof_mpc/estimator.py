@@ -4,13 +4,12 @@
 
 from __future__ import annotations
 
-import casadi as ca
-import numpy as np
-
 from arm2dof_mpc import model
 from arm2dof_mpc.config import ESTIMATORS, Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import ArmParams, NU, NX
+import casadi as ca
+import numpy as np
 
 __all__ = ['StateEstimator']
 
@@ -18,7 +17,8 @@ _CHI2_4DOF_999 = 18.47  # 99.9 % quantile of the chi-square distribution with 4 
 
 
 class StateEstimator:
-    """`ekf`: extended Kalman filter with the applied torques; `none`: the raw measurement.
+    """
+    `ekf`: extended Kalman filter with the applied torques; `none`: the raw measurement.
 
     EKF model: x_{k+1} = F(x_k, u_k) + w_k (F = one RK4 step over the sample time), w_k with
     std `process_std`; z_k = x_k + v_k with std `measurement_std` (the sensor noise).
@@ -47,14 +47,15 @@ class StateEstimator:
 
     @classmethod
     def from_settings(cls, s: Settings) -> StateEstimator:
-        """The estimator a parameter file describes (sample time 1 / rate_hz)."""
+        """Build the estimator a parameter file describes (sample time 1 / rate_hz)."""
         est = cls(s.arm(), 1.0 / s.rate_hz, s.estimator, s.noise_std, s.ekf_process_std)
         est.default_prior = (s.x0, s.ekf_prior_std)
         est.reset(*est.default_prior)
         return est
 
     def reset(self, prior=None, prior_std=None) -> None:
-        """Forget everything; the next measurement initialises the estimate.
+        """
+        Forget everything; the next measurement initialises the estimate.
 
         With a `prior` (e.g. the known resting start state) and its std, the first measurement
         is fused with it when it is consistent with it (chi-square test at 99.9 %), and taken
@@ -120,5 +121,5 @@ class StateEstimator:
 
     @property
     def std(self) -> np.ndarray:
-        """Standard deviation of the estimate per state (the filter's own belief)."""
+        """Return the standard deviation of the estimate per state (the filter's belief)."""
         return np.sqrt(np.diag(self.P))

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The two-link arm: Lagrangian dynamics, RK4, kinematics, energy and clearance to circles.
+"""
+The two-link arm: Lagrangian dynamics, RK4, kinematics, energy and clearance to circles.
 
 Conventions (DESIGN.md section 1): x = [theta1, theta2, omega1, omega2], u = [tau1, tau2];
 theta1 from the negative y axis counter-clockwise (0 = hanging), theta2 relative to link 1.
@@ -17,10 +18,9 @@ import functools
 import math
 from typing import Any
 
+from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
-
-from arm2dof_mpc.errors import ConfigError
 
 __all__ = ['ArmParams', 'forward_dynamics', 'mass_matrix', 'bias_forces',
            'dynamics_expr', 'rk4_step', 'rk4_expr', 'elbow', 'tip', 'link2_points',
@@ -155,7 +155,7 @@ def elbow(theta1: Any, p: ArmParams, lib: Any = np) -> tuple:
 
 def link2_points(theta1: Any, theta2: Any, p: ArmParams, n_points: int = 5,
                  lib: Any = np) -> list[tuple]:
-    """The P+1 points p = 0..P of link 2, elbow first, tip last, as (x, y) pairs."""
+    """Return the P+1 points p = 0..P of link 2, elbow first, tip last, as (x, y) pairs."""
     ex, ey = elbow(theta1, p, lib)
     s12 = lib.sin(theta1 + theta2)
     c12 = lib.cos(theta1 + theta2)
@@ -180,7 +180,8 @@ def energy(x: Any, p: ArmParams = ArmParams(), lib: Any = np) -> Any:
 
 def clearances(theta1: Any, theta2: Any, p: ArmParams, obstacles: Any, n_points: int = 5,
                lib: Any = np, eps: float = 0.0) -> list:
-    """Distance to the surface of each object of each link-2 point (negative = inside).
+    """
+    Distance to the surface of each object of each link-2 point (negative = inside).
 
     `obstacles` rows are [x, y, r]; entries are ordered object-major, point-minor.
     `eps` smooths the square root for symbolic use.

@@ -8,13 +8,12 @@ from dataclasses import dataclass, field
 import math
 import time
 
-import numpy as np
-
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import NU, NX
 from arm2dof_mpc.ocp import MultipleShooting, OcpDims, weight_matrix
 from arm2dof_mpc.solvers import make_solver, SolveResult
+import numpy as np
 
 __all__ = ['MpcController', 'MpcStep']
 
@@ -43,7 +42,8 @@ class MpcStep:
 
 
 class MpcController:
-    """Nonlinear MPC on the shared multiple-shooting transcription.
+    """
+    Nonlinear MPC on the shared multiple-shooting transcription.
 
     Torque bounds are hard; the speed bounds and the object clearances on nodes 1..N are
     softened by one slack per node under an L1 penalty (`slack_weight`), so a measured state
@@ -60,7 +60,8 @@ class MpcController:
                        link_points=s.link_points, soft=True, first_constrained_node=1)
         self.ocp = MultipleShooting(s.arm(), dims, s.tau_max)
         # tol 1e-4: measured 2 instead of 3 median iterations, same closed-loop result
-        kw = dict(max_iter=s.max_iter, max_wall_time=s.solve_budget, jit=s.jit, tol=MPC_TOL)
+        kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
+              'tol': MPC_TOL}
         self.solver = make_solver(self.ocp, s.solver, warm=True, **kw)
         self.cold_solver = (make_solver(self.ocp, s.solver, warm=False, **kw)
                             if s.solver != 'rti' else self.solver)
@@ -93,7 +94,8 @@ class MpcController:
         self.solves = 0
 
     def set_problem(self, **changes) -> None:
-        """Change the target, objects, weights or margins without rebuilding the solver.
+        """
+        Change the target, objects, weights or margins without rebuilding the solver.
 
         Keys: x_target, obstacles ((n, 3) rows [x, y, r], same n), Q, R (diagonals or
         matrices), obstacle_margin, omega_limit, slack_weight. Raises ConfigError.
@@ -114,7 +116,7 @@ class MpcController:
         self._values = values
 
     def parameters(self, x: np.ndarray) -> np.ndarray:
-        """The NLP parameter vector for the initial state x."""
+        """Return the NLP parameter vector for the initial state x."""
         return self.ocp.parameters(x, u_prev=self.u_prev, **self._values)
 
     # ------------------------------------------------------------------
@@ -125,7 +127,8 @@ class MpcController:
         self.solves += 1
         if not np.all(np.isfinite(x)):
             return self._fallback('non-finite state', t0, 0.0, 0)
-        cold = (self._warm is None or self.consecutive_failures >= self.settings.fallback_cold_start
+        cold = (self._warm is None
+                or self.consecutive_failures >= self.settings.fallback_cold_start
                 or self._jumped(x))
         if cold:
             w0 = self.cold_guess(x)
@@ -188,7 +191,8 @@ class MpcController:
                        cold, X, U)
 
     def cold_guess(self, x: np.ndarray) -> np.ndarray:
-        """Cold start: the state held at x over the horizon, zero torque.
+        """
+        Cold start: the state held at x over the horizon, zero torque.
 
         (A straight-line interpolation to the target converges faster from mid-swing states
         but drags the straight arm through near objects into a local minimum with slack.)

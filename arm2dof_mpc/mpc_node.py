@@ -9,6 +9,13 @@ import math
 import time
 from typing import Sequence
 
+from arm2dof_mpc.control_loop import ControlLoop
+from arm2dof_mpc.mpc import MpcStep
+from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings,
+                                    joint_state_to_arrays, LogThrottle, MessageError,
+                                    ns_to_stamp, spin_node, torque_to_command)
+from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
+                                JOINT_STATES, MPC_NODE)
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
@@ -17,14 +24,6 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-from arm2dof_mpc.control_loop import ControlLoop
-from arm2dof_mpc.mpc import MpcStep
-from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings,
-                                    joint_state_to_arrays, LogThrottle, MessageError,
-                                    ns_to_stamp, spin_node, torque_to_command)
-from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
-                                JOINT_STATES, MPC_NODE)
 
 __all__ = ['MpcNode', 'main']
 
@@ -104,7 +103,7 @@ class MpcNode(Node):
             raise MessageError('stale', 'stamp not newer than the previous measurement')
         if stamp_ns - now_ns > FUTURE_TOLERANCE * 1e9:
             raise MessageError('future', f'stamp {(stamp_ns - now_ns) * 1e-9:.1f} s ahead of '
-                                         f'this node\'s clock')
+                                         f"this node's clock")
 
     def _reject(self, exc: MessageError, now_ns: int) -> None:
         self.rejected[exc.kind] = self.rejected.get(exc.kind, 0) + 1

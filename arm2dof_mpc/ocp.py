@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Direct multiple-shooting transcription shared by the open-loop problem and the MPC.
+"""
+Direct multiple-shooting transcription shared by the open-loop problem and the MPC.
 
 Decision vector, stage-wise (the order a structure-exploiting solver expects):
     w = [x_0, u_0, (s_0), x_1, u_1, (s_1), ..., x_N, (s_N)]
@@ -19,12 +20,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 
-import casadi as ca
-import numpy as np
-
 from arm2dof_mpc import model
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import ArmParams, NU, NX
+import casadi as ca
+import numpy as np
 
 __all__ = ['OcpDims', 'MultipleShooting', 'weight_matrix']
 
@@ -111,7 +111,7 @@ class MultipleShooting:
         obstacles = [(p_obs[3 * j], p_obs[3 * j + 1], p_obs[3 * j + 2]) for j in range(n_obs)]
 
         def path(x, s):
-            """g >= 0 form: speed bounds (4), then clearances (object-major)."""
+            """Return g in g >= 0 form: speed bounds (4), then clearances (object-major)."""
             slack = s[0] if ns else 0
             g = [p_wmax - x[2] + slack, p_wmax + x[2] + slack,
                  p_wmax - x[3] + slack, p_wmax + x[3] + slack]
@@ -191,13 +191,13 @@ class MultipleShooting:
     # ------------------------------------------------------------------
     @property
     def nlp(self) -> dict:
-        """The NLP dictionary for ca.nlpsol."""
+        """Return the NLP dictionary for ca.nlpsol."""
         return {'x': self.w, 'p': self.p, 'f': self.f, 'g': self.g}
 
     def parameters(self, x_init, x_target, obstacles, Q, R, obstacle_margin: float = 0.0,
                    omega_limit: float = math.inf, slack_weight: float = 1e4,
                    r_rate=(0.0, 0.0), u_prev=(0.0, 0.0)) -> np.ndarray:
-        """The numeric parameter vector p (obstacles: (n, 3) rows [x, y, r])."""
+        """Return the numeric parameter vector p (obstacles: (n, 3) rows [x, y, r])."""
         obstacles = np.asarray(obstacles, float).reshape(-1, 3)
         if obstacles.shape[0] != self.dims.n_obstacles:
             raise ConfigError(f'the problem was built for {self.dims.n_obstacles} objects, '

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The paper's open-loop optimal control problem (section III-A) and `arm2dof open-loop`.
+"""
+The paper's open-loop optimal control problem (section III-A) and `arm2dof open-loop`.
 
 The problem is the shared multiple-shooting transcription of `arm2dof_mpc.ocp` with the
 open-loop settings: N = `open_loop_steps` intervals of `dt`, unweighted cost, hard state
@@ -35,14 +36,13 @@ from pathlib import Path
 import time
 from typing import Any, Callable, Sequence
 
-import numpy as np
-
 from arm2dof_mpc import model, results
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import ArmParams, NU, NX
 from arm2dof_mpc.ocp import MultipleShooting, OcpDims
 from arm2dof_mpc.solvers import NlpSolver, SolveResult
+import numpy as np
 
 __all__ = ['Guess', 'GUESSES', 'GUESS_NAMES', 'OpenLoopProblem', 'Attempt', 'OpenLoopResult',
            'build_problem', 'solve_open_loop', 'check_solution', 'replay', 'run_open_loop',
@@ -244,7 +244,8 @@ class OpenLoopResult:
 
 def check_solution(settings: Settings, X: np.ndarray, U: np.ndarray,
                    tol: float = CHECK_TOL) -> list[str]:
-    """Independent check of a solution; returns what is wrong (empty = valid).
+    """
+    Independent check of a solution; returns what is wrong (empty = valid).
 
     Initial state, terminal hold, torque and speed limits, object clearance of every node,
     and each node following from the previous one by one RK4 step of the model.
@@ -321,7 +322,8 @@ def _solve_guess(prob: OpenLoopProblem, guess: Guess) -> tuple[SolveResult, Atte
 def solve_open_loop(settings: Settings, guesses: Sequence[str] | None = None,
                     max_iter: int = DEFAULT_MAX_ITER,
                     problem: OpenLoopProblem | None = None) -> OpenLoopResult:
-    """Solve the open-loop OCP, trying the initial guesses in order (all of GUESSES: None).
+    """
+    Solve the open-loop OCP, trying the initial guesses in order (all of GUESSES: None).
 
     Returns at the first converged solution that passes `check_solution`; when none does,
     the result has success False, the last status and a one-line message.
@@ -382,7 +384,8 @@ def _final_errors(x: np.ndarray, settings: Settings) -> tuple[float, float]:
 
 
 def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
-    """States at the sample times when the torques U (N, 2) drive the plant open loop.
+    """
+    States at the sample times when the torques U (N, 2) drive the plant open loop.
 
     The plant integrates the true model with RK4 at `plant_dt` (DESIGN: finer than the
     controller's one step of `dt`), holding each torque for `dt`.
@@ -400,7 +403,8 @@ def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> n
 
 def replay_summary(settings: Settings, U: np.ndarray,
                    seeds: int = REPLAY_SEEDS) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Summary keys and trajectory columns of the open-loop replays.
+    """
+    Summary keys and trajectory columns of the open-loop replays.
 
     Nominal: from the exact initial state. Noisy: from the initial state plus Gaussian noise
     of std `noise_std` (the paper's 0.25), seeds seed .. seed + seeds - 1.

@@ -6,12 +6,11 @@ from __future__ import annotations
 
 import math
 
-import casadi as ca
-import numpy as np
-
 from arm2dof_mpc import model
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.model import ArmParams, NU, NX
+import casadi as ca
+import numpy as np
 
 __all__ = ['Plant']
 
@@ -36,7 +35,7 @@ class Plant:
 
     @classmethod
     def from_settings(cls, s: Settings, seed: int | None = None) -> Plant:
-        """The plant that a parameter file describes."""
+        """Build the plant that a parameter file describes."""
         return cls(s.arm(), s.x0, s.tau_max, s.noise_std, s.seed if seed is None else seed,
                    s.plant_dt)
 
@@ -78,5 +77,5 @@ class Plant:
         return self.x
 
     def measure(self) -> np.ndarray:
-        """The true state plus independent Gaussian noise (std per state)."""
+        """Return the true state plus independent Gaussian noise (std per state)."""
         return self.x + self.rng.standard_normal(NX) * self.noise_std

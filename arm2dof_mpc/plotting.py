@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Figures of any run (open loop, closed loop, bag) from its trajectory columns; `arm2dof plot`.
+"""
+Figures of any run (open loop, closed loop, bag) from its trajectory columns; `arm2dof plot`.
 
 Everything works on the column dict of `results.read_trajectory` (`t`, the true state and
 torques, optionally `meas_*`, `est_*`, `solve_ms`, `slack`), so every producer of a run
@@ -19,11 +20,10 @@ import argparse
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
-
 from arm2dof_mpc import model
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.errors import ConfigError
+import numpy as np
 
 __all__ = ['plot_run', 'plot_replay', 'snapshot_times', 'load_source', 'COMMAND',
            'add_arguments', 'run']
@@ -246,7 +246,8 @@ def plot_replay(columns: Mapping[str, Any], reference: Mapping[str, Any], settin
 
 def load_source(source: str | Path, config: str | Path | None = None
                 ) -> tuple[dict[str, np.ndarray], Settings]:
-    """Trajectory columns and settings of a run folder, a trajectory.csv, or a rosbag2 bag.
+    """
+    Trajectory columns and settings of a run folder, a trajectory.csv, or a rosbag2 bag.
 
     A directory holding `metadata.yaml` is a rosbag2 bag and is read by
     `arm2dof_mpc.bag.read_run(path)`, which returns the column dict (or a tuple

@@ -10,10 +10,9 @@ import math
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
-
 from arm2dof_mpc import model
 from arm2dof_mpc.config import Settings
+import numpy as np
 
 __all__ = ['TRUE_COLUMNS', 'reach_time', 'summarize', 'write_trajectory', 'read_trajectory',
            'write_summary', 'read_summary', 'REACH_TOL']
@@ -35,7 +34,7 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
               solve_ms: np.ndarray | None = None, solver_failures: int | None = None,
               deadline_misses: int | None = None, extra: Mapping[str, Any] | None = None
               ) -> dict[str, Any]:
-    """The summary.json keys of DESIGN.md section 3 from the TRUE states X and torques tau."""
+    """Compute the summary.json keys of DESIGN.md section 3 from the TRUE X and tau."""
     t = np.asarray(t, float)
     X = np.asarray(X, float)
     tau = np.asarray(tau, float)
@@ -81,7 +80,8 @@ def _finite_or_none(v: float) -> float | None:
 
 
 def write_trajectory(path: str | Path, columns: Mapping[str, Any]) -> None:
-    """Write trajectory.csv: the TRUE_COLUMNS first, then the rest in the given order.
+    """
+    Write trajectory.csv: the TRUE_COLUMNS first, then the rest in the given order.
 
     Non-finite numbers and None are written as empty cells.
     """

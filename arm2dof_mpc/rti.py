@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Real-time iteration: one Gauss-Newton SQP step per sample with a structure-exploiting QP.
+"""
+Real-time iteration: one Gauss-Newton SQP step per sample with a structure-exploiting QP.
 
 The QP of one SQP step is posed in the stage-wise form HPIPM (and FATROP's QP interface)
 expect: stage k holds the state x'_k = [x_k, s_k] and the control u'_k = [u_k, v_k], where
@@ -24,13 +25,12 @@ from __future__ import annotations
 import math
 import time
 
-import casadi as ca
-import numpy as np
-
 from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.model import NU, NX
 from arm2dof_mpc.ocp import MultipleShooting
 from arm2dof_mpc.solvers import jit_options, SolveResult
+import casadi as ca
+import numpy as np
 
 __all__ = ['RtiSolver', 'QP_SOLVERS', 'HESSIANS']
 
@@ -136,7 +136,7 @@ class RtiSolver:
         self.lbc, self.ubc = lbc, ubc
 
     def _build_functions(self, jit: bool, regularisation: float) -> None:
-        """CasADi functions: the QP data at z, and cost and constraints for the merit."""
+        """Build the CasADi functions: QP data at z, cost and constraints for the merit."""
         ocp = self.ocp
         N = self.N
         z = ca.SX.sym('z', self.nz)
@@ -186,7 +186,7 @@ class RtiSolver:
         self.J_sp = J.sparsity()
 
     def _build_qp(self, print_level: int) -> None:
-        """The QP solver on the stage-wise sparsity."""
+        """Build the QP solver on the stage-wise sparsity."""
         qp = {'h': self.H_sp, 'a': self.J_sp}
         opts: dict = {'error_on_fail': False, 'print_time': False}
         name = self.qp_solver
@@ -223,7 +223,6 @@ class RtiSolver:
               lam_g0: np.ndarray | None = None) -> SolveResult:
         """One SQP step when warm (multipliers given), SQP iterations to tol when cold."""
         t0 = time.perf_counter()
-        ocp = self.ocp
         p = np.asarray(p, float)
         z = self.to_z(np.asarray(w0, float), p[-NU:])
         lam_c = np.zeros(self.nc)

@@ -8,12 +8,11 @@ from dataclasses import dataclass
 import math
 import time
 
-import casadi as ca
-import numpy as np
-
 from arm2dof_mpc.config import SOLVERS
 from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.ocp import MultipleShooting
+import casadi as ca
+import numpy as np
 
 __all__ = ['SolveResult', 'NlpSolver', 'make_solver']
 
@@ -107,7 +106,7 @@ class NlpSolver:
 
 
 def make_solver(ocp: MultipleShooting, backend: str, **kw) -> NlpSolver:
-    """The back-end named by the `solver` parameter."""
+    """Build the back-end named by the `solver` parameter."""
     if backend not in SOLVERS:
         raise ConfigError(f'solver = {backend!r}: unknown back-end; allowed: {", ".join(SOLVERS)}')
     if backend == 'rti':
@@ -117,7 +116,7 @@ def make_solver(ocp: MultipleShooting, backend: str, **kw) -> NlpSolver:
 
 
 def jit_options() -> dict:
-    """CasADi just-in-time compilation options, or a clear error without a C compiler."""
+    """Return CasADi just-in-time compilation options (a clear error without a C compiler)."""
     import shutil
     if shutil.which('gcc') is None and shutil.which('cc') is None:
         raise ConfigError('jit = true needs a C compiler (gcc or cc) on PATH; none found')

@@ -1,6 +1,7 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Closed-loop benchmark (issue 3): seeds x {far, near} with the paper's noise, EKF on/off.
+"""
+Closed-loop benchmark (issue 3): seeds x {far, near} with the paper's noise, EKF on/off.
 
 Prints one row per run and one summary row per variant: success, reach time, holding error,
 TRUE clearance, speeds, torques, solve times (median/p95/max), deadline misses, failures,
@@ -14,14 +15,14 @@ import argparse
 from pathlib import Path
 import time
 
-import numpy as np
-
 from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.mpc import MpcController
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = {'far': ROOT / 'config' / 'default.yaml', 'near': ROOT / 'config' / 'near_obstacles.yaml'}
+CONFIGS = {'far': ROOT / 'config' / 'default.yaml',
+           'near': ROOT / 'config' / 'near_obstacles.yaml'}
 VARIANTS = {
     'ekf': {},                                   # the paper's noise, EKF on
     'none': {'estimator': 'none'},               # the paper's noise, raw measurement (paper)
@@ -62,7 +63,8 @@ def main() -> int:
                 solve_ms.extend(res.columns['solve_ms'][:-1].tolist())
                 rows.append(m)
                 print(f'{variant:8s} {case:4s} {seed:4d}  {"yes" if m["success"] else "NO ":3s} '
-                      f'{_f(m["reach_time_s"], "7.1f")}  {_f(m["rms_error_after_reach_rad"], "7.3f")}'
+                      f'{_f(m["reach_time_s"], "7.1f")}  '
+                      f'{_f(m["rms_error_after_reach_rad"], "7.3f")}'
                       f'  {_f(m["min_clearance_m"], "+7.3f")}  {m["max_abs_omega"]:6.2f}  '
                       f'{m["max_abs_tau"]:8.2f}  {m["solve_ms_median"]:6.1f}  '
                       f'{m["solve_ms_p95"]:6.1f}  {m["solve_ms_max"]:6.1f}  '
@@ -94,11 +96,12 @@ def main() -> int:
           '|w|max  |tau|max  med_ms  p95_ms  max_ms  misses  failures  fallbacks')
     for t in totals:
         print(f'{t["variant"]:10s}  {t["success"]:3d}/{t["runs"]:<3d}  {t["reach_le_3"]:6d}     '
-              f'{_f(t["reach_max"], "7.1f")}    {t["rms_le_015"]:6d}   {_f(t["rms_max"], "6.3f")}  '
+              f'{_f(t["reach_max"], "7.1f")}    {t["rms_le_015"]:6d}   '
+              f'{_f(t["rms_max"], "6.3f")}  '
               f'{t["clear_min"]:+8.3f}  {t["omega_max"]:6.2f}  {t["tau_max"]:8.2f}  '
               f'{t["med"]:6.1f}  {t["p95"]:6.1f}  {t["max"]:6.1f}  {t["miss"]:6d}  '
               f'{t["fail"]:8d}  {t["fallbacks"]:9d}')
-    print("\n# paper: MPC 140 ms (far) / 170 ms (near) per step, over its own 100 ms deadline")
+    print('\n# paper: MPC 140 ms (far) / 170 ms (near) per step, over its own 100 ms deadline')
     return 0
 
 

@@ -3,8 +3,8 @@
 """Shared test fixtures."""
 
 import os
-import sys
 from pathlib import Path
+import sys
 
 import pytest
 

@@ -11,9 +11,8 @@ from pathlib import Path
 import re
 import subprocess
 
-import pytest
-
 from conftest import venv_bin
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / 'config' / 'default.yaml'

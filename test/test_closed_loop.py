@@ -5,9 +5,6 @@
 import math
 import subprocess
 
-import numpy as np
-import pytest
-
 from arm2dof_mpc import model
 from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings
@@ -16,8 +13,9 @@ from arm2dof_mpc.estimator import StateEstimator
 from arm2dof_mpc.mpc import MpcController
 from arm2dof_mpc.ocp import weight_matrix
 from arm2dof_mpc.plant import Plant
-
 from conftest import CONFIG, venv_bin
+import numpy as np
+import pytest
 
 # a budget that never triggers, so that runs are deterministic on a loaded machine
 NO_BUDGET = {'solve_budget': 5.0, 'deadline': 5.0}
@@ -118,7 +116,8 @@ def test_forced_solver_failure_falls_back_to_shifted_plan(far):
     capped._warm = good._warm        # same plan as the good controller
     capped._plan_U, capped._plan_X, capped._plan_age = first.U, first.X, 0
     x1 = model.rk4_step(x, first.u, s.dt)
-    step = capped.solve(x1 + np.array([0.2, -0.2, 0.5, 0.5]))  # perturbed: 1 iteration is not enough
+    # perturbed: 1 iteration is not enough
+    step = capped.solve(x1 + np.array([0.2, -0.2, 0.5, 0.5]))
     assert not step.success and step.fallback
     np.testing.assert_allclose(step.u, first.U[1])
     step2 = capped.solve(x1)
@@ -152,7 +151,7 @@ def test_ekf_beats_raw_measurement(far):
 
 
 def test_estimator_none_passes_measurement_through():
-    """estimator = none returns the raw measurement."""
+    """Estimator none returns the raw measurement."""
     s = load_settings(CONFIG / 'default.yaml', estimator='none')
     est = StateEstimator.from_settings(s)
     z = np.array([0.3, -0.2, 0.1, 0.4])

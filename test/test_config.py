@@ -8,11 +8,10 @@ import math
 from pathlib import Path
 import re
 
-import numpy as np
-import pytest
-
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.errors import ConfigError
+import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / 'config' / 'default.yaml'

@@ -4,13 +4,12 @@
 
 import math
 
-import casadi as ca
-import numpy as np
-import pytest
-
 from arm2dof_mpc import model
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import ArmParams
+import casadi as ca
+import numpy as np
+import pytest
 
 PARAMS = [ArmParams(), ArmParams(m1=2.0, m2=0.7, l1=1.3, l2=0.8, lc1=0.4, lc2=0.6, g=9.0)]
 
@@ -145,7 +144,7 @@ def test_clearance_signs_and_symbolic_agrees():
     ({'m1': -1.0}, 'm1'), ({'l2': 0.0}, 'l2'), ({'lc1': 1.5}, 'lc1'), ({'m2': float('nan')}, 'm2'),
 ])
 def test_bad_arm_params(kw, match):
-    """ArmParams rejects non-physical values and names the field."""
+    """Reject non-physical ArmParams values, naming the field."""
     with pytest.raises(ConfigError, match=match):
         ArmParams(**kw)
 

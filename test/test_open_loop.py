@@ -9,11 +9,10 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
-import pytest
-
 from arm2dof_mpc import model, open_loop
 from arm2dof_mpc.config import load_settings
+import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TOL = 1e-6
@@ -80,7 +79,7 @@ def near_run(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def far_solution():
-    """(settings, OpenLoopResult) of the far-object problem."""
+    """Solve the far-object problem once: (settings, OpenLoopResult)."""
     settings = load_settings(ROOT / 'config' / 'default.yaml')
     return settings, open_loop.solve_open_loop(settings)
 

@@ -4,10 +4,9 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from arm2dof_mpc import plotting, results
 from arm2dof_mpc.config import Settings
+import numpy as np
 
 
 def closed_loop_columns(n: int = 60) -> dict:
