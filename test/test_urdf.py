@@ -9,12 +9,11 @@ from pathlib import Path
 import runpy
 import xml.etree.ElementTree as ET
 
+from arm2dof_mpc import model
+from arm2dof_mpc.config import Settings
 import numpy as np
 import pytest
 import setuptools
-
-from arm2dof_mpc import model
-from arm2dof_mpc.config import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 URDF = ROOT / 'urdf' / 'arm2dof.urdf'
