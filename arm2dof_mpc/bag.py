@@ -144,10 +144,13 @@ def _controller_solves(diag: Sequence[tuple[int, Any]]) -> list[tuple[int, dict[
             if st.name != DIAG_NAME:
                 continue
             kv = _kv(st)
-            # the header stamp is the measurement's arrival; minus its age gives its stamp
-            age = _float(kv.get('measurement_age_ms'))
-            arrival = _stamp_ns(arr)
-            stamp = arrival - int(round(age * 1e6)) if math.isfinite(age) else arrival
+            raw = kv.get('measurement_stamp', '')
+            if raw.isdigit():  # integer nanoseconds
+                stamp = int(raw)
+            else:  # older bags: the header stamp is the arrival; minus the age gives the stamp
+                age = _float(kv.get('measurement_age_ms'))
+                arrival = _stamp_ns(arr)
+                stamp = arrival - int(round(age * 1e6)) if math.isfinite(age) else arrival
             out.append((stamp, kv))
     return out
 

@@ -146,7 +146,7 @@ class MpcNode(Node):
             'fallbacks': self.controller.fallbacks,
             'solver_failures': self.controller.failures,
             'measurement_age_ms': (now_ns - stamp_ns) * 1e-6,
-            'measurement_stamp': stamp_ns * 1e-9,
+            'measurement_stamp': stamp_ns,  # integer nanoseconds (a float loses them)
             'slack': step.slack,
             'solves': self.controller.solves,
             'delay_compensation_ms': self.loop.expected_delay * 1e3,

@@ -14,6 +14,8 @@ import numpy as np
 
 __all__ = ['Plant']
 
+CHUNK = 25  # fine RK4 steps per CasADi call
+
 
 class Plant:
     """True arm state, advanced under a zero-order-held torque, measured with Gaussian noise."""
@@ -30,6 +32,9 @@ class Plant:
         us = ca.SX.sym('u', NU)
         hs = ca.SX.sym('h')
         self._step = ca.Function('plant_step', [xs, us, hs], [model.rk4_expr(xs, us, hs, arm)])
+        # CHUNK steps of length h in one call (h the input): 15x fewer calls per sample
+        self._chunk = ca.Function('plant_chunk', [xs, us, hs], [
+            model.rk4_expr(xs, us, hs * CHUNK, arm, steps=CHUNK)])
         self.saturations = 0
         self.reset()
 
@@ -67,7 +72,9 @@ class Plant:
         n = max(1, math.ceil(duration / self.plant_dt - 1e-9))
         h = duration / n
         x = self.x
-        for _ in range(n):
+        for _ in range(n // CHUNK):
+            x = self._chunk(x, self.u, h)
+        for _ in range(n % CHUNK):
             x = self._step(x, self.u, h)
         x = np.asarray(x, float).reshape(NX)
         if not np.all(np.isfinite(x)):  # cannot happen with bounded torque; keep the state sane

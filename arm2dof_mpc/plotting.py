@@ -250,9 +250,9 @@ def load_source(source: str | Path, config: str | Path | None = None
     Trajectory columns and settings of a run folder, a trajectory.csv, or a rosbag2 bag.
 
     A directory holding `metadata.yaml` is a rosbag2 bag and is read by
-    `arm2dof_mpc.bag.read_run(path)`, which returns the column dict (or a tuple
-    `(columns, settings)`). The settings are, in order: `config`, what read_run returned,
-    the run folder's `parameters.yaml` (next to the bag or the CSV), the defaults.
+    `arm2dof_mpc.bag.read_run(path)`, which returns `(columns, summary)`. The settings are,
+    in order: `config`, the run folder's `parameters.yaml` (next to the bag or the CSV), the
+    defaults.
     """
     from arm2dof_mpc.cli import find_run_parameters
     from arm2dof_mpc.config import load_settings
@@ -268,8 +268,7 @@ def load_source(source: str | Path, config: str | Path | None = None
         except ImportError as exc:
             raise ConfigError(f'{src}: reading a rosbag2 bag needs arm2dof_mpc.bag '
                               f'({exc})') from None
-        got = read_run(src)
-        columns, settings = got if isinstance(got, tuple) else (got, None)
+        columns, _summary = read_run(src)  # (columns, summary); settings from parameters.yaml
     else:
         csv_path = src / 'trajectory.csv' if src.is_dir() else src
         if not csv_path.is_file():

@@ -45,7 +45,7 @@ DIAG_KEYS = (
     'fallbacks',            # running count of solves that used the shifted previous plan
     'solver_failures',      # running count of solves without a usable solution
     'measurement_age_ms',   # measurement stamp to its arrival here [ms]
-    'measurement_stamp',    # header stamp of the measurement this solve used [s]
+    'measurement_stamp',    # header stamp of the measurement this solve used [ns, integer]
     'slack',                # largest slack of the state constraints in this plan
     'solves',               # running count
 )
