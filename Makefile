@@ -18,10 +18,11 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
-# For now the paper's open-loop solve with its plant replay; `arm2dof demo` (the ROS 2 run)
-# replaces this line once it exists.
+# The main job: sim_node, mpc_node and the recorder as real ROS 2 processes (shared-memory
+# transport, localhost discovery, a private domain), 10 s of swing-up, then the summary,
+# trajectory and figures from the bag.
 demo: venv
-	$(VENV)/bin/arm2dof open-loop --config $(CONFIG) --out $(RUN) --replay
+	$(VENV)/bin/arm2dof demo --config $(CONFIG) --duration 10 --out $(RUN)
 
 test: venv
 	$(PY) -m pytest test
