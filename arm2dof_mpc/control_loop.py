@@ -98,6 +98,45 @@ class ControlLoop:
             self.t_est += d
         self.u_applied = np.asarray(sample.step.u, float).copy()
 
+    def innovation_nis(self, z, t: float, u_applied=None) -> float | None:
+        """
+        Return the normalised innovation squared of z at t against the prediction.
+
+        z - x_pred weighted by (P_pred + R)^-1: chi-square with 4 degrees of freedom while the
+        filter is consistent, far larger after a jump of the arm (a reset or restart of the
+        plant). Nothing changes; None before the first measurement or without the EKF.
+        """
+        est = self.estimator
+        if self.t_est is None or not est.initialised or est.mode != 'ekf':
+            return None
+        u = self.u_applied if u_applied is None else np.asarray(u_applied, float).reshape(NU)
+        h = max(t - self.t_est, 0.0)
+        x, P = est.x, est.P
+        if h > 0:
+            x, A = est.propagate(x, u, h)
+            P = A @ P @ A.T + est.Qw * (h / est.dt)
+        d = np.asarray(z, float).reshape(-1) - x
+        return float(d @ np.linalg.solve(P + est.R, d))
+
+    def predicted_sample(self, t: float) -> LoopSample | None:
+        """
+        Solve from the estimate predicted to time t [s], without a measurement (coasting).
+
+        The estimator is advanced to t under the applied torque (its covariance grows, so the
+        next measurement weighs more); None before the first measurement.
+        """
+        est = self.estimator
+        if self.t_est is None or not est.initialised:
+            return None
+        if t > self.t_est:
+            est.predict(self.u_applied, t - self.t_est)
+            self.t_est = t
+        x_hat = est.x.copy()
+        d = self.expected_delay
+        x_solve = est.propagate(x_hat, self.u_applied, d)[0] if d > 0 else x_hat
+        step = self.controller.solve(x_solve)
+        return LoopSample(x_hat, x_solve, d, step)
+
     def coast(self, t: float) -> np.ndarray | None:
         """Estimate at time t without a measurement (prediction under the applied torque)."""
         if self.t_est is None or not self.estimator.initialised:
