@@ -165,6 +165,13 @@ class Settings:
                                     low=0.0, low_open=True, used_by='mpc')
     jit: bool = _p(False, 'bool', '-', 'compile the CasADi functions with the C compiler',
                    used_by='mpc')
+    # ---- test hooks (fault suite; 0 = off) ----
+    inject_solver_failures: int = _p(0, 'int', 'solves',
+                                     'TEST HOOK: report this many solves as failed (0: off)',
+                                     low=0, used_by='mpc')
+    inject_failures_after: int = _p(0, 'int', 'solves',
+                                    'TEST HOOK: the injected failures start after this many '
+                                    'solves', low=0, used_by='mpc')
     # ---- open loop (paper III-A) ----
     open_loop_steps: int = _p(100, 'int', 'steps', 'open-loop horizon N', low=2, high=10000,
                               used_by='none')

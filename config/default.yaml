@@ -39,5 +39,7 @@
     fallback_cold_start: 3  # [-] cold-start the solver after this many failures in a row
     max_measurement_gap: 0.5  # [s] predict without measurements at most this long, then stop
     jit: false  # [-] compile the CasADi functions with the C compiler
+    inject_solver_failures: 0  # [solves] TEST HOOK: report this many solves as failed (0: off)
+    inject_failures_after: 0  # [solves] TEST HOOK: the injected failures start after this many solves
     open_loop_steps: 100  # [steps] open-loop horizon N
     terminal_nodes: 10  # [steps] open loop: x_k = target for k = N - terminal_nodes .. N
