@@ -31,7 +31,7 @@ from arm2dof_mpc.procs import ChildProcess, script
 from arm2dof_mpc.recorder import MATCHED_LINE, parse_counts, READY_LINE
 from arm2dof_mpc.ros_common import child_env, DDS_ENV, sample_qos, stamp_to_ns
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE,
-                                GROUND_TRUTH, PREDICTED_TRAJECTORY)
+                                GROUND_TRUTH, MPC_MARKERS, PREDICTED_TRAJECTORY)
 from diagnostic_msgs.msg import DiagnosticArray
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -48,7 +48,8 @@ MATCH_WAIT = 15.0       # recorder matching mpc_node's topics
 STOP_TIMEOUT = 20.0     # SIGINT, then SIGKILL
 MPC_READY = 'MPC ready'
 SIM_READY = 'simulating at'
-MPC_TOPICS_FOR_RECORDER = (COMMANDS, ESTIMATED_STATE, PREDICTED_TRAJECTORY, DIAGNOSTICS)
+MPC_TOPICS_FOR_RECORDER = (COMMANDS, ESTIMATED_STATE, PREDICTED_TRAJECTORY, DIAGNOSTICS,
+                           MPC_MARKERS)
 
 
 class DemoError(Arm2dofError, RuntimeError):

@@ -10,6 +10,8 @@ import time
 from typing import Sequence
 
 from arm2dof_mpc.control_loop import ControlLoop
+from arm2dof_mpc.live_params import parameters_callback, problem_changes
+from arm2dof_mpc.markers import plan_markers
 from arm2dof_mpc.mpc import MpcStep
 from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings,
                                     joint_state_to_arrays, LogThrottle, MessageError,
@@ -24,6 +26,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from visualization_msgs.msg import MarkerArray
 
 __all__ = ['MpcNode', 'main']
 
@@ -57,8 +60,14 @@ class MpcNode(Node):
         self.estimate_pub = self.create_publisher(JointState, '~/estimated_state', 10)
         self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', 10)
+        self.arm = s.arm()
         self.state_sub = self.create_subscription(JointState, JOINT_STATES,
                                                   self.joint_state_callback, qos)
+        # objects, target and weights at run time: re-parameterised, never rebuilt
+        self.add_on_set_parameters_callback(parameters_callback(
+            self, 'mpc', lambda old, new: self.controller.set_problem(
+                **problem_changes(old, new))))
         self.get_logger().info(
             f'MPC ready ({s.solver}, N = {s.horizon}, dt = {s.dt:g} s, estimator '
             f'{s.estimator}, deadline {self.deadline_ms:g} ms, built in {build_s:.2f} s)')
@@ -93,6 +102,7 @@ class MpcNode(Node):
                                    f'previous plan ({self.controller.fallbacks} fallbacks)')
         self.estimate_pub.publish(arrays_to_joint_state(xhat, step.u, stamp_ns))
         self.plan_pub.publish(self._plan_message(step, stamp_ns))
+        self.marker_pub.publish(plan_markers(step.X, self.arm, ns_to_stamp(stamp_ns)))
         self.diag_pub.publish(self._diagnostics(step, solve_ms, missed, stamp_ns, now_ns))
 
     def _check_measurement(self, x: np.ndarray, stamp_ns: int, now_ns: int) -> None:

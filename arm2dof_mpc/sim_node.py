@@ -7,9 +7,12 @@ from __future__ import annotations
 from collections import deque
 from typing import Sequence
 
+from arm2dof_mpc.live_params import parameters_callback
+from arm2dof_mpc.markers import sim_markers
 from arm2dof_mpc.plant import Plant
 from arm2dof_mpc.ros_common import (arrays_to_joint_state, command_to_torque, declare_settings,
-                                    LogThrottle, MessageError, sample_qos, spin_node)
+                                    LogThrottle, MessageError, ns_to_stamp, sample_qos,
+                                    spin_node)
 from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
@@ -17,6 +20,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 __all__ = ['SimNode', 'main', 'SIM_DIAG_NAME', 'SIM_DIAG_KEYS']
 
@@ -46,12 +50,16 @@ class SimNode(Node):
         self.meas_pub = self.create_publisher(JointState, JOINT_STATES, sample_qos())
         self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, sample_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', 10)
+        self.arm = s.arm()
         self.command_sub = self.create_subscription(
             Float64MultiArray, COMMANDS, self.command_callback, 10)
         self.reset_srv = self.create_service(Trigger, '~/reset', self.reset_callback)
         self.sim_ns = self._now_ns()     # the plant state is the true state at this instant
         self.command_ns: int | None = None  # arrival of the last valid command
         self.timer = self.create_timer(1.0 / s.rate_hz, self.tick_callback)
+        # the objects can move at run time (markers; the bag's clearance reads them back)
+        self.add_on_set_parameters_callback(parameters_callback(self, 'sim'))
         self.diag_timer = self.create_timer(DIAG_PERIOD, self.diag_callback)
         self.get_logger().info(
             f'simulating at {s.rate_hz:g} Hz from x0 = {list(s.initial_state)}, '
@@ -95,6 +103,8 @@ class SimNode(Node):
         u = self.plant.u.copy()
         self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
         self.truth_pub.publish(arrays_to_joint_state(self.plant.x, u, now))
+        self.marker_pub.publish(sim_markers(self.plant.x, self.arm, self.settings.obstacles,
+                                            ns_to_stamp(now)))
         self.sample_ns = now
         self.counts['samples'] += 1
 

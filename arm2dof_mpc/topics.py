@@ -5,8 +5,8 @@
 from __future__ import annotations
 
 __all__ = ['JOINT_NAMES', 'SIM_NODE', 'MPC_NODE', 'JOINT_STATES', 'GROUND_TRUTH', 'COMMANDS',
-           'DIAGNOSTICS', 'ESTIMATED_STATE', 'PREDICTED_TRAJECTORY', 'RECORDED_TOPICS',
-           'DIAG_NAME', 'DIAG_KEYS']
+           'DIAGNOSTICS', 'ESTIMATED_STATE', 'PREDICTED_TRAJECTORY', 'SIM_MARKERS',
+           'MPC_MARKERS', 'RECORDED_TOPICS', 'DIAG_NAME', 'DIAG_KEYS']
 
 JOINT_NAMES = ('joint1', 'joint2')
 
@@ -19,6 +19,8 @@ COMMANDS = '/effort_controller/commands'              # std_msgs/Float64MultiArr
 DIAGNOSTICS = '/diagnostics'                          # diagnostic_msgs/DiagnosticArray
 ESTIMATED_STATE = f'/{MPC_NODE}/estimated_state'      # sensor_msgs/JointState (~/estimated_state)
 PREDICTED_TRAJECTORY = f'/{MPC_NODE}/predicted_trajectory'  # trajectory_msgs/JointTrajectory
+SIM_MARKERS = f'/{SIM_NODE}/markers'   # visualization_msgs/MarkerArray: links (true), objects
+MPC_MARKERS = f'/{MPC_NODE}/markers'   # visualization_msgs/MarkerArray: predicted tip path
 
 # topic -> message type, what `arm2dof record` records by default
 RECORDED_TOPICS = {
@@ -28,6 +30,8 @@ RECORDED_TOPICS = {
     DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
     ESTIMATED_STATE: 'sensor_msgs/msg/JointState',
     PREDICTED_TRAJECTORY: 'trajectory_msgs/msg/JointTrajectory',
+    SIM_MARKERS: 'visualization_msgs/msg/MarkerArray',
+    MPC_MARKERS: 'visualization_msgs/msg/MarkerArray',
 }
 
 # the controller's DiagnosticStatus: name and the KeyValue keys it carries after every solve

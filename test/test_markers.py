@@ -1,0 +1,78 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Marker building and run-time parameter validation as plain functions (no ROS graph)."""
+
+from __future__ import annotations
+
+import math
+
+from arm2dof_mpc import live_params, markers, model
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.errors import ConfigError
+from builtin_interfaces.msg import Time
+import numpy as np
+import pytest
+from visualization_msgs.msg import Marker
+
+ARM = model.ArmParams()
+STAMP = Time(sec=12, nanosec=5)
+
+
+def test_sim_markers_links_and_objects():
+    """Two line strips pivot-elbow-tip of the state, one cylinder (diameter 2 r) per object."""
+    s = Settings()
+    x = [0.3, -0.4, 0.0, 0.0]
+    arr = markers.sim_markers(x, ARM, s.obstacles, STAMP)
+    assert len(arr.markers) == 2 + len(s.obstacle_r)
+    assert {m.header.frame_id for m in arr.markers} == {'world'}
+    assert all(m.header.stamp == STAMP for m in arr.markers)
+    link1, link2 = arr.markers[:2]
+    assert (link1.ns, link1.id, link2.id) == ('links', 0, 1)
+    assert (link1.points[0].x, link1.points[0].y) == (0.0, 0.0)
+    ex, ey = model.elbow(0.3, ARM)
+    tx, ty = model.tip(0.3, -0.4, ARM)
+    assert np.allclose([link1.points[1].x, link1.points[1].y], [ex, ey])
+    assert np.allclose([link2.points[1].x, link2.points[1].y], [tx, ty])
+    cyl = arr.markers[2]
+    assert cyl.type == Marker.CYLINDER and cyl.scale.x == cyl.scale.y == 1.0
+    assert np.allclose(markers.markers_to_objects(arr), s.obstacles)
+
+
+def test_plan_markers_tip_path_and_delete():
+    """The plan is the tip path of the finite states; no plan is a DELETE of the marker."""
+    X = np.array([[0.0, 0.0, 0, 0], [0.5, 0.1, 0, 0], [1.0, 0.2, 0, 0]])
+    (m,) = markers.plan_markers(X, ARM, STAMP).markers
+    assert m.type == Marker.LINE_STRIP and m.ns == 'plan' and len(m.points) == 3
+    assert np.allclose([m.points[2].x, m.points[2].y], model.tip(1.0, 0.2, ARM))
+    (gone,) = markers.plan_markers(np.full((21, 4), math.nan), ARM, STAMP).markers
+    assert gone.action == Marker.DELETE and gone.ns == 'plan'
+
+
+def test_apply_changes_validates():
+    """Accept the run-time names with valid values; say why anything else is refused."""
+    s = Settings()
+    new = live_params.apply_changes(s, {'obstacle_x': [1.6, 1.75], 'q_diag': [1, 2, 3, 4]},
+                                    'mpc')
+    assert new.obstacle_x == [1.6, 1.75] and s.obstacle_x == [1.75, 1.75]
+    with pytest.raises(ConfigError, match='obstacle_r'):
+        live_params.apply_changes(s, {'obstacle_r': [-0.5, 0.5]}, 'mpc')
+    with pytest.raises(ConfigError, match='horizon: fixed while the node runs'):
+        live_params.apply_changes(s, {'horizon': 30}, 'mpc')
+    with pytest.raises(ConfigError, match='target: fixed'):
+        live_params.apply_changes(s, {'target': [0.0, 0.0, 0.0, 0.0]}, 'sim')
+    with pytest.raises(ConfigError, match='number of objects cannot change'):
+        live_params.apply_changes(s, {'obstacle_x': [1, 2, 3], 'obstacle_y': [1, 2, 3],
+                                      'obstacle_r': [0.5, 0.5, 0.5]}, 'mpc')
+    with pytest.raises(ConfigError, match='same length'):
+        live_params.apply_changes(s, {'obstacle_x': [1, 2, 3]}, 'mpc')
+
+
+def test_problem_changes_map_onto_set_problem():
+    """Only what differs, under MpcController.set_problem's names."""
+    s = Settings()
+    new = s.replace(obstacle_y=[1.5, -1.75], target=[math.pi, 0.1, 0, 0], r_diag=[0.1, 0.1])
+    kw = live_params.problem_changes(s, new)
+    assert set(kw) == {'obstacles', 'x_target', 'R'}
+    assert np.allclose(kw['obstacles'], [[1.75, 1.5, 0.5], [1.75, -1.75, 0.5]])
+    assert np.allclose(kw['x_target'], [math.pi, 0.1, 0, 0])
+    assert live_params.problem_changes(s, s) == {}
