@@ -1,0 +1,378 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+What mpc_node does with measurements it cannot trust, with missing ones and with test faults.
+
+`MeasurementSupervisor` stands in front of the ControlLoop. It rejects a bad measurement
+without solving (counted per kind), keeps controlling from the estimator's prediction while
+measurements are missing (coasting), stops commanding once no valid measurement arrived for
+`max_measurement_gap`, and re-initialises the loop (estimator and warm start) when the arm
+jumped (a reset or restarted plant: several measurements in a row far outside the
+prediction, or stamps that went back) or when measurements return after an outage. It knows
+no ROS: the node hands it arrays and integer-nanosecond times and publishes what it returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+import math
+from typing import Any, Sequence
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control_loop import ControlLoop, LoopSample
+from arm2dof_mpc.ros_common import joint_state_to_arrays, MessageError
+from arm2dof_mpc.topics import JOINT_NAMES
+import numpy as np
+
+__all__ = ['MeasurementSupervisor', 'Solved', 'Event', 'read_joint_state', 'FailureInjector',
+           'REJECT_KINDS', 'RESET_REASONS', 'MEASUREMENT_DIAG_NAME', 'WAITING', 'MEASURED',
+           'COASTING', 'STOPPED', 'OK', 'WARN', 'ERROR']
+
+# the supervisor's own DiagnosticStatus on /diagnostics (next to the controller's)
+MEASUREMENT_DIAG_NAME = 'arm2dof_mpc: measurements'
+
+# why a /joint_states message is not used (each kind counted on its own)
+REJECT_KINDS = (
+    'duplicate_names',   # a joint name appears twice
+    'missing_joints',    # joint1 or joint2 absent (unknown names only, or too few)
+    'position_count',    # len(position) != len(name)
+    'velocity_count',    # len(velocity) != len(name)
+    'effort_count',      # effort neither empty nor len(name)
+    'nonfinite',         # NaN or Inf in position, velocity or effort
+    'absurd',            # finite but no real arm gets there (|angle| or |speed| > 1e3)
+    'stale',             # stamp not newer than the previous measurement
+    'future',            # stamp ahead of this node's clock by more than half a period
+    'outlier',           # far outside the EKF's prediction (chi-square on the innovation)
+)
+# why the loop was re-initialised
+RESET_REASONS = ('resume', 'jump', 'clock')
+
+ABSURD_ANGLE = 1e3          # [rad]
+ABSURD_SPEED = 1e3          # [rad/s]
+ABSURD_EFFORT = 1e3         # [N m]
+FUTURE_PERIODS = 0.5        # a stamp further ahead than this part of a period is rejected
+COAST_AFTER_PERIODS = 1.5   # coast when no valid measurement arrived for this long
+COAST_SPACING_PERIODS = 0.5  # at least this long after the end of the previous solve
+JUMP_SAMPLES = 3            # outliers (or stamps gone back) in a row that mean a jump
+NIS_THRESHOLD = 23.5        # chi-square, 4 degrees of freedom, 99.99 %
+WARN_HOLD = 5.0             # [s] WARN for this long after a rejected or dropped measurement
+
+WAITING, MEASURED, COASTING, STOPPED = 'waiting', 'measured', 'coasting', 'stopped'
+OK, WARN, ERROR = 0, 1, 2   # diagnostic_msgs/DiagnosticStatus levels (as numbers)
+
+
+@dataclass
+class Event:
+    """Something the node should log: a throttling key, a level and the line."""
+
+    key: str
+    level: str          # 'info', 'warn' or 'error'
+    text: str
+
+
+@dataclass
+class Solved:
+    """A solve to publish: the loop sample, the time it refers to, how it was started."""
+
+    sample: LoopSample
+    stamp_ns: int       # measurement stamp, or the predicted instant when coasting
+    coasted: bool       # solved from the prediction, without a measurement
+
+
+def read_joint_state(msg: Any, names: Sequence[str] = JOINT_NAMES
+                     ) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """
+    Return (x, effort or None, stamp [ns]) of a JointState ordered as names.
+
+    Like ros_common.joint_state_to_arrays (joints matched by name, other joints ignored), with
+    a MessageError kind from REJECT_KINDS that says exactly what is wrong.
+    """
+    try:
+        return joint_state_to_arrays(msg, names)
+    except MessageError as exc:
+        raise MessageError(_refine(exc.kind, msg), str(exc)) from None
+
+
+def _refine(kind: str, msg: Any) -> str:
+    n = len(msg.name)
+    if kind == 'names':
+        return 'duplicate_names' if len(set(msg.name)) != n else 'missing_joints'
+    if kind == 'length':
+        if len(msg.position) != n:
+            return 'position_count'
+        return 'velocity_count' if len(msg.velocity) != n else 'effort_count'
+    return kind
+
+
+class MeasurementSupervisor:
+    """
+    Gate measurements into a ControlLoop; coast, stop and re-initialise it as needed.
+
+    Times are integer nanoseconds: `stamp_ns` on the plant's clock, `now_ns` / `arrival_ns`
+    on this node's clock (the same clock on one machine; only differences of node times and
+    differences of stamps are used, apart from the `future` check).
+    """
+
+    def __init__(self, loop: ControlLoop, rate_hz: float, max_gap: float,
+                 jump_samples: int = JUMP_SAMPLES, nis_threshold: float = NIS_THRESHOLD) -> None:
+        self.loop = loop
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.max_gap_ns = int(round(max_gap * 1e9))
+        self.jump_samples = int(jump_samples)
+        self.nis_threshold = float(nis_threshold)
+        self.mode = WAITING
+        self.rejected = dict.fromkeys(REJECT_KINDS, 0)
+        self.resets = dict.fromkeys(RESET_REASONS, 0)
+        self.dropped = 0              # samples that never arrived (stamp gaps), e.g. under load
+        self.coast_solves = 0
+        self.outages = 0              # times commanding stopped for want of measurements
+        self.last_nis: float | None = None
+        self.last_stamp_ns: int | None = None
+        self.last_valid_ns: int | None = None   # arrival of the last valid measurement
+        self.last_solve_end_ns: int | None = None
+        self.last_trouble_ns: int | None = None  # last rejected or dropped measurement
+        self.events: list[Event] = []
+        self._rejected_since_valid = 0
+        self._stale_run: list[int] = []
+        self._outlier_run = 0
+
+    @classmethod
+    def from_settings(cls, loop: ControlLoop, settings: Settings) -> MeasurementSupervisor:
+        """Supervise `loop` at the sample rate and gap of a parameter file."""
+        return cls(loop, settings.rate_hz, settings.max_measurement_gap)
+
+    # ------------------------------------------------------------------
+    def reject(self, kind: str, text: str, now_ns: int) -> MessageError:
+        """Count a rejected measurement of `kind`; return the error to raise."""
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+        self._rejected_since_valid += 1
+        self.last_trouble_ns = now_ns
+        self.events.append(Event(
+            'reject-' + kind, 'warn',
+            f'rejected /joint_states ({kind}): {text} [{self.rejected[kind]} so far]; '
+            + ('controlling from the prediction' if self.mode in (MEASURED, COASTING)
+               else 'not controlling')))
+        return MessageError(kind, text)
+
+    def measurement(self, x: Any, effort: Any, stamp_ns: int, arrival_ns: int) -> Solved:
+        """Check a parsed measurement and solve on it; MessageError (counted) if rejected."""
+        x = np.asarray(x, float).reshape(-1)
+        if effort is not None:
+            effort = np.asarray(effort, float).reshape(-1)
+        if not np.all(np.isfinite(x)) or (effort is not None and not np.all(np.isfinite(effort))):
+            raise self.reject('nonfinite', 'NaN or Inf in the joint state', arrival_ns)
+        if (np.any(np.abs(x[:2]) > ABSURD_ANGLE) or np.any(np.abs(x[2:]) > ABSURD_SPEED)
+                or (effort is not None and np.any(np.abs(effort) > ABSURD_EFFORT))):
+            raise self.reject('absurd', f'implausible joint state {_short(x)}', arrival_ns)
+        ahead = stamp_ns - arrival_ns
+        if ahead > FUTURE_PERIODS * self.period_ns:
+            raise self.reject('future', f"stamp {ahead * 1e-9:.3f} s ahead of this node's "
+                                        'clock', arrival_ns)
+        reason = None
+        if self.mode == STOPPED:
+            reason = 'resume'
+        elif self.mode in (MEASURED, COASTING):
+            reason = self._check_continuity(x, effort, stamp_ns, arrival_ns)
+        if reason is not None:
+            self._reset(reason, arrival_ns)
+        elif self.mode in (MEASURED, COASTING):
+            missing = round((stamp_ns - self.last_stamp_ns) / self.period_ns) - 1
+            lost = max(0, missing - self._rejected_since_valid)
+            if lost:
+                self.dropped += lost
+                self.last_trouble_ns = arrival_ns
+            if self.mode == COASTING:
+                self.events.append(Event('coast-end', 'info', 'valid measurements again after '
+                                         f'{(arrival_ns - self.last_valid_ns) * 1e-6:.0f} ms '
+                                         'of coasting'))
+        self.mode = MEASURED
+        self.last_stamp_ns = stamp_ns
+        self.last_valid_ns = arrival_ns
+        self._rejected_since_valid = 0
+        self._stale_run.clear()
+        self._outlier_run = 0
+        return Solved(self.loop.sample(x, stamp_ns * 1e-9, effort), stamp_ns, False)
+
+    def _check_continuity(self, x: np.ndarray, effort: np.ndarray | None, stamp_ns: int,
+                          arrival_ns: int) -> str | None:
+        """Reject a stale stamp or an outlier; a run of them is a jump (the reset reason)."""
+        if stamp_ns <= self.last_stamp_ns:
+            run = self._stale_run
+            if run and stamp_ns > run[-1]:
+                run.append(stamp_ns)
+            else:
+                run[:] = [stamp_ns]
+            if len(run) < self.jump_samples:
+                raise self.reject('stale', f'stamp {(self.last_stamp_ns - stamp_ns) * 1e-9:.3f}'
+                                           ' s older than the previous measurement', arrival_ns)
+            return 'clock'
+        self._stale_run.clear()
+        nis = self.loop.innovation_nis(x, stamp_ns * 1e-9, effort)
+        self.last_nis = nis
+        if nis is None or nis <= self.nis_threshold:
+            self._outlier_run = 0
+            return None
+        self._outlier_run += 1
+        if self._outlier_run < self.jump_samples:
+            raise self.reject('outlier', f'{_short(x)} is far outside the prediction '
+                                         f'(chi-square {nis:.0f} > {self.nis_threshold:g})',
+                              arrival_ns)
+        return 'jump'
+
+    def _reset(self, reason: str, now_ns: int) -> None:
+        gap = (now_ns - self.last_valid_ns) * 1e-9 if self.last_valid_ns is not None else 0.0
+        why = {
+            'resume': f'valid measurements again after {gap:.1f} s without',
+            'jump': f'{self.jump_samples} measurements in a row far outside the prediction '
+                    '(the arm was reset or moved)',
+            'clock': f'{self.jump_samples} measurements in a row with stamps older than the '
+                     'last one (the plant restarted on another clock)',
+        }[reason]
+        self.loop.reset()
+        self.resets[reason] += 1
+        self.events.append(Event('reset-' + reason, 'warn' if reason != 'resume' else 'info',
+                                 f'{why}: estimator and warm start re-initialised, '
+                                 'controlling again'))
+
+    # ------------------------------------------------------------------
+    def tick(self, now_ns: int) -> Solved | None:
+        """Coast when a measurement is overdue, stop past max_measurement_gap."""
+        if self.mode in (WAITING, STOPPED):
+            return None
+        since = now_ns - self.last_valid_ns
+        if since > self.max_gap_ns:
+            self.mode = STOPPED
+            self.outages += 1
+            self.events.append(Event('stopped', 'error', f'no valid measurement for '
+                                     f'{since * 1e-9:.2f} s (max_measurement_gap '
+                                     f'{self.max_gap_ns * 1e-9:g} s): commands stopped'))
+            return None
+        if since <= COAST_AFTER_PERIODS * self.period_ns:
+            return None
+        if (self.last_solve_end_ns is not None
+                and now_ns - self.last_solve_end_ns < COAST_SPACING_PERIODS * self.period_ns):
+            return None  # a solve just ended (the solver is slower than the sample rate)
+        sample = self.loop.predicted_sample((self.last_stamp_ns + since) * 1e-9)
+        if sample is None:
+            return None
+        if self.mode != COASTING:
+            self.mode = COASTING
+            self.events.append(Event('coasting', 'warn', f'no valid measurement for '
+                                     f'{since * 1e-6:.0f} ms: controlling from the prediction'))
+        self.coast_solves += 1
+        return Solved(sample, self.last_stamp_ns + since, True)
+
+    def published(self, solved: Solved, now_ns: int) -> None:
+        """Note that the torque of `solved` was published at now_ns (node clock)."""
+        self.loop.published(solved.sample, now_ns * 1e-9)
+        self.last_solve_end_ns = now_ns
+
+    def take_events(self) -> list[Event]:
+        """Return the events since the last call (the node logs them)."""
+        events, self.events = self.events, []
+        return events
+
+    # ------------------------------------------------------------------
+    @property
+    def commanding(self) -> bool:
+        """Tell whether the node should be publishing commands."""
+        return self.mode in (MEASURED, COASTING)
+
+    def gap_s(self, now_ns: int) -> float:
+        """Return the time since the last valid measurement arrived [s] (nan before one)."""
+        return math.nan if self.last_valid_ns is None else (now_ns - self.last_valid_ns) * 1e-9
+
+    def status(self, now_ns: int) -> tuple[int, str]:
+        """Return (level OK/WARN/ERROR, message) for the diagnostics."""
+        gap = self.gap_s(now_ns)
+        if self.mode == WAITING:
+            return WARN, 'waiting for a valid measurement'
+        if self.mode == STOPPED:
+            return ERROR, (f'cannot control: no valid measurement for {gap:.1f} s '
+                           f'(> max_measurement_gap {self.max_gap_ns * 1e-9:g} s)')
+        if self.mode == COASTING:
+            return WARN, f'coasting on the prediction: no valid measurement for {gap * 1e3:.0f} ms'
+        recent = (self.last_trouble_ns is not None
+                  and now_ns - self.last_trouble_ns < WARN_HOLD * 1e9)
+        if recent:
+            parts = [f'{k} {v}' for k, v in self.rejected.items() if v]
+            if self.dropped:
+                parts.append(f'dropped {self.dropped}')
+            return WARN, 'measurements rejected or dropped: ' + ', '.join(parts)
+        return OK, 'measurements ok'
+
+    def values(self, now_ns: int) -> dict[str, Any]:
+        """Return the counters for the diagnostics (every kind, zeros included)."""
+        out: dict[str, Any] = {'mode': self.mode}
+        out.update({f'rejected_{k}': v for k, v in self.rejected.items()})
+        out['rejected_total'] = sum(self.rejected.values())
+        out['measurements_dropped'] = self.dropped
+        out['coast_solves'] = self.coast_solves
+        out['outages'] = self.outages
+        out.update({f'resets_{k}': v for k, v in self.resets.items()})
+        gap = self.gap_s(now_ns)
+        out['measurement_gap_ms'] = gap * 1e3 if math.isfinite(gap) else math.nan
+        out['innovation_nis'] = self.last_nis if self.last_nis is not None else math.nan
+        return out
+
+
+def _short(x: np.ndarray) -> str:
+    return '[' + ', '.join(f'{v:.3g}' for v in x) + ']'
+
+
+# ---------------------------------------------------------------------------
+# test hook: solver failures on demand
+# ---------------------------------------------------------------------------
+
+class FailureInjector:
+    """
+    TEST HOOK: make solves after+1 .. after+count report failure (`inject_solver_failures`).
+
+    The real solve still runs (its time counts), only its result is marked failed, so the
+    controller takes its fallback path exactly as on a real IPOPT failure.
+    """
+
+    STATUS = 'Injected_Failure (test hook)'
+
+    def __init__(self, count: int, after: int = 0) -> None:
+        self.count = int(count)
+        self.after = int(after)
+        self.calls = 0
+        self.injected = 0
+
+    @property
+    def active(self) -> bool:
+        """Tell whether any failure is configured."""
+        return self.count > 0
+
+    def install(self, controller: Any) -> None:
+        """Wrap the controller's warm and cold solvers (one shared count)."""
+        warm, cold = controller.solver, controller.cold_solver
+        controller.solver = _FailingSolver(warm, self)
+        controller.cold_solver = (controller.solver if cold is warm
+                                  else _FailingSolver(cold, self))
+
+    def next_fails(self) -> bool:
+        """Count one solve; tell whether it is to fail."""
+        self.calls += 1
+        fail = self.after < self.calls <= self.after + self.count
+        self.injected += int(fail)
+        return fail
+
+
+class _FailingSolver:
+    """A solver whose results the FailureInjector may mark as failed."""
+
+    def __init__(self, inner: Any, injector: FailureInjector) -> None:
+        self._inner = inner
+        self._injector = injector
+
+    def solve(self, *args: Any, **kwargs: Any) -> Any:
+        """Solve with the real back-end, then maybe mark the result failed."""
+        res = self._inner.solve(*args, **kwargs)
+        if self._injector.next_fails():
+            return replace(res, success=False, status=FailureInjector.STATUS)
+        return res
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)

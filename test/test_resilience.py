@@ -1,0 +1,192 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""MeasurementSupervisor and FailureInjector without ROS: rejects, coasting, stop, resets."""
+
+from __future__ import annotations
+
+import math
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control_loop import ControlLoop
+from arm2dof_mpc.mpc import MpcController
+from arm2dof_mpc.resilience import (COASTING, ERROR, FailureInjector, MEASURED,
+                                    MeasurementSupervisor, OK, read_joint_state, REJECT_KINDS,
+                                    STOPPED, WARN)
+from arm2dof_mpc.ros_common import MessageError, ns_to_stamp
+import numpy as np
+import pytest
+from sensor_msgs.msg import JointState
+
+T_NS = 100_000_000  # one sample period at 10 Hz [ns]
+T0 = 1_700_000_000 * 1_000_000_000  # an epoch stamp [ns]
+ZERO = np.zeros(2)
+
+
+@pytest.fixture(scope='module')
+def loop():
+    """Build one ControlLoop (the solver build is the slow part) for the module."""
+    return ControlLoop(Settings())
+
+
+@pytest.fixture
+def sup(loop):
+    """Return a fresh supervisor on the shared, reset loop."""
+    loop.reset()
+    return MeasurementSupervisor.from_settings(loop, Settings())
+
+
+def _feed(sup, k, x=None, rng=np.random.default_rng(0)):
+    """Measurement k of an arm at rest at x0 (noise 0.25), arriving 2 ms after its stamp."""
+    z = rng.normal(0.0, 0.25, 4) if x is None else np.asarray(x, float)
+    stamp = T0 + k * T_NS
+    return sup.measurement(z, ZERO, stamp, stamp + 2_000_000)
+
+
+def _js(**kw) -> JointState:
+    msg = JointState(name=['joint1', 'joint2'], position=[0.1, 0.2], velocity=[0.3, 0.4],
+                     effort=[1.0, 2.0])
+    for key, value in kw.items():
+        setattr(msg, key, value)
+    msg.header.stamp = ns_to_stamp(T0)
+    return msg
+
+
+@pytest.mark.parametrize('changes, kind', [
+    ({'name': ['joint1', 'joint1']}, 'duplicate_names'),
+    ({'name': ['a', 'b']}, 'missing_joints'),
+    ({'name': ['joint1']}, 'missing_joints'),
+    ({'position': [0.1]}, 'position_count'),
+    ({'velocity': [0.1, 0.2, 0.3]}, 'velocity_count'),
+    ({'effort': [1.0]}, 'effort_count'),
+    ({'position': [math.nan, 0.0]}, 'nonfinite'),
+    ({'velocity': [0.0, -math.inf]}, 'nonfinite'),
+])
+def test_read_joint_state_kinds(changes, kind):
+    """Each structural defect has its own kind, one of REJECT_KINDS."""
+    with pytest.raises(MessageError) as info:
+        read_joint_state(_js(**changes))
+    assert info.value.kind == kind and kind in REJECT_KINDS
+
+
+def test_read_joint_state_reorders_and_ignores_extra_joints():
+    """Names in another order are reordered; a third joint is ignored."""
+    msg = _js(name=['joint2', 'gripper', 'joint1'], position=[0.2, 9.0, 0.1],
+              velocity=[0.4, 9.0, 0.3], effort=[2.0, 9.0, 1.0])
+    x, effort, stamp = read_joint_state(msg)
+    assert np.allclose(x, [0.1, 0.2, 0.3, 0.4]) and np.allclose(effort, [1.0, 2.0])
+    assert stamp == T0
+
+
+def test_bad_values_rejected_without_solving(sup, loop):
+    """Absurd values, future, stale and duplicate stamps: rejected, counted, no solve."""
+    _feed(sup, 0)
+    solves = loop.controller.solves
+    for x, stamp, kind in (([1e9, 0, 0, 0], T0 + T_NS, 'absurd'),
+                           ([0, 0, 0, 0], T0 + 10 * T_NS, 'future'),
+                           ([0, 0, 0, 0], T0 - T_NS, 'stale'),
+                           ([0, 0, 0, 0], T0, 'stale'),
+                           ([0, 0, math.nan, 0], T0 + T_NS, 'nonfinite')):
+        with pytest.raises(MessageError) as info:
+            sup.measurement(np.array(x, float), ZERO, stamp, T0 + T_NS)
+        assert info.value.kind == kind
+    assert loop.controller.solves == solves
+    assert sup.rejected['absurd'] == 1 and sup.rejected['future'] == 1
+    assert sup.rejected['stale'] == 2 and sup.rejected['nonfinite'] == 1
+    level, message = sup.status(T0 + T_NS)
+    assert level == WARN and 'stale 2' in message
+    assert sup.status(T0 + 60 * T_NS)[0] == OK  # the warning ends
+    assert {e.key for e in sup.take_events()} >= {'reject-absurd', 'reject-stale'}
+    # the next good sample is used; the rejected ones do not count as dropped
+    assert not _feed(sup, 1).coasted and sup.dropped == 0
+
+
+def test_coast_then_stop_then_resume(sup, loop):
+    """Missing samples: coast on the prediction, stop past the gap, resume re-initialised."""
+    for k in range(5):
+        solved = _feed(sup, k)
+        sup.published(solved, solved.stamp_ns + 10_000_000)
+    last_arrival = T0 + 4 * T_NS + 2_000_000
+    assert sup.tick(last_arrival + T_NS) is None  # one period: not overdue yet
+    coasts = []
+    for i in range(2, 6):
+        now = last_arrival + i * T_NS
+        solved = sup.tick(now)
+        assert solved is not None and solved.coasted, i
+        assert solved.stamp_ns == T0 + 4 * T_NS + i * T_NS
+        assert np.all(np.isfinite(solved.sample.step.u))
+        sup.published(solved, now + 5_000_000)
+        coasts.append(solved)
+    assert sup.mode == COASTING and sup.status(now)[0] == WARN
+    assert sup.tick(last_arrival + 6 * T_NS) is None  # past max_measurement_gap 0.5 s
+    assert sup.mode == STOPPED and not sup.commanding
+    level, message = sup.status(last_arrival + 7 * T_NS)
+    assert level == ERROR and 'cannot control' in message
+    assert sup.tick(last_arrival + 8 * T_NS) is None and sup.outages == 1
+    solved = _feed(sup, 30)
+    assert sup.resets['resume'] == 1 and sup.mode == MEASURED and not solved.coasted
+    assert sup.coast_solves == 4 and sup.dropped == 0
+    assert [e.key for e in sup.take_events()][-3:] == ['coasting', 'stopped', 'reset-resume']
+
+
+def test_dropped_samples_counted(sup):
+    """A stamp two periods after the previous one: one sample was dropped."""
+    _feed(sup, 0)
+    _feed(sup, 1)
+    _feed(sup, 3)
+    _feed(sup, 7)
+    assert sup.dropped == 4 and sup.values(T0)['measurements_dropped'] == 4
+
+
+def test_jump_detected_after_three_outliers(sup, loop):
+    """An arm that jumped (plant reset): two outliers rejected, the third resets the loop."""
+    for k in range(10):
+        _feed(sup, k)
+    moved = [math.pi, 0.0, 0.0, 0.0]
+    for k in (10, 11):
+        with pytest.raises(MessageError, match='far outside the prediction') as info:
+            _feed(sup, k, moved)
+        assert info.value.kind == 'outlier'
+    solved = _feed(sup, 12, moved)
+    assert sup.resets['jump'] == 1 and sup.rejected['outlier'] == 2
+    assert np.allclose(solved.sample.x_hat, moved)  # re-initialised from the measurement
+    # a single outlier between good samples is only rejected
+    for k in range(13, 20):
+        _feed(sup, k, moved)
+    with pytest.raises(MessageError):
+        _feed(sup, 20, [0.0, 0.0, 0.0, 0.0])
+    _feed(sup, 21, moved)
+    assert sup.resets['jump'] == 1 and sup.rejected['outlier'] == 3
+
+
+def test_clock_going_back_resets(sup):
+    """Stamps that go back and keep increasing (a plant restarted on another clock)."""
+    for k in range(100, 105):
+        _feed(sup, k)
+    for k in (0, 1):
+        with pytest.raises(MessageError):
+            _feed(sup, k)
+    _feed(sup, 2)
+    assert sup.resets['clock'] == 1 and sup.rejected['stale'] == 2
+    _feed(sup, 3)
+    assert sup.resets['clock'] == 1
+
+
+def test_values_have_every_kind(sup):
+    """The diagnostics carry a counter for every kind, zeros included."""
+    values = sup.values(T0)
+    assert all(values[f'rejected_{k}'] == 0 for k in REJECT_KINDS)
+    assert values['mode'] == 'waiting' and sup.status(T0)[0] == WARN
+
+
+def test_failure_injector():
+    """Solves 3..5 report failure (fallback, finite bounded torque), then the solver recovers."""
+    s = Settings()
+    mpc = MpcController(s)
+    inj = FailureInjector(count=3, after=2)
+    inj.install(mpc)
+    steps = [mpc.solve(np.zeros(4)) for _ in range(8)]
+    assert [st.fallback for st in steps] == [False, False, True, True, True, False, False,
+                                             False]
+    assert all(st.status == FailureInjector.STATUS for st in steps[2:5])
+    assert all(np.all(np.isfinite(st.u)) and np.all(np.abs(st.u) <= s.tau_max) for st in steps)
+    assert inj.injected == 3 and mpc.fallbacks == 3 and mpc.consecutive_failures == 0
