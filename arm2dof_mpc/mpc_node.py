@@ -13,9 +13,10 @@ from arm2dof_mpc.control_loop import ControlLoop
 from arm2dof_mpc.live_params import parameters_callback, problem_changes
 from arm2dof_mpc.markers import plan_markers
 from arm2dof_mpc.mpc import MpcStep
-from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings,
-                                    joint_state_to_arrays, LogThrottle, MessageError,
-                                    ns_to_stamp, spin_node, torque_to_command)
+from arm2dof_mpc.resilience import (FailureInjector, MEASUREMENT_DIAG_NAME,
+                                    MeasurementSupervisor, read_joint_state, Solved)
+from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings, LogThrottle,
+                                    MessageError, ns_to_stamp, spin_node, torque_to_command)
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
                                 JOINT_STATES, MPC_NODE)
 from builtin_interfaces.msg import Duration
@@ -31,9 +32,7 @@ from visualization_msgs.msg import MarkerArray
 __all__ = ['MpcNode', 'main']
 
 STATS_WINDOW = 100          # solves in the rolling mean / p95 / max
-ABSURD_ANGLE = 1e3          # [rad] a measured angle beyond this is a broken sensor
-ABSURD_SPEED = 1e3          # [rad/s]
-FUTURE_TOLERANCE = 1.0      # [s] a stamp further ahead of this node's clock is rejected
+STOPPED_STATUS_PERIOD = 1.0  # [s] how often the ERROR status repeats while not commanding
 
 
 class MpcNode(Node):
@@ -50,9 +49,16 @@ class MpcNode(Node):
         self.deadline_ms = s.deadline * 1e3
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
         self.deadline_misses = 0
-        self.rejected: dict[str, int] = {}
         self.throttle = LogThrottle(period=5.0)
-        self.last_stamp_ns: int | None = None
+        # bad, missing and jumping measurements (resilience.py); coasting runs on the timer
+        self.supervisor = MeasurementSupervisor.from_settings(self.loop, s)
+        self.status_ns: int | None = None  # last measurement status published
+        self.injector = FailureInjector(s.inject_solver_failures, s.inject_failures_after)
+        if self.injector.active:
+            self.injector.install(self.controller)
+            self.get_logger().warning(
+                f'TEST HOOK inject_solver_failures: solves {self.injector.after + 1} .. '
+                f'{self.injector.after + self.injector.count} will report failure')
         # newest measurement only: a solve never works through a queue of stale samples
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE)
@@ -64,6 +70,7 @@ class MpcNode(Node):
         self.arm = s.arm()
         self.state_sub = self.create_subscription(JointState, JOINT_STATES,
                                                   self.joint_state_callback, qos)
+        self.watchdog = self.create_timer(1.0 / s.rate_hz, self.watchdog_callback)
         # objects, target and weights at run time: re-parameterised, never rebuilt
         self.add_on_set_parameters_callback(parameters_callback(
             self, 'mpc', lambda old, new: self.controller.set_problem(
@@ -74,21 +81,54 @@ class MpcNode(Node):
 
     # ------------------------------------------------------------------
     def joint_state_callback(self, msg: JointState) -> None:
-        """Estimate, solve, publish the torque; the deadline runs from here."""
+        """Check the measurement, estimate, solve, publish the torque; the deadline runs here."""
         t_arrival = time.perf_counter()
         now_ns = self.get_clock().now().nanoseconds
         try:
-            x, effort, stamp_ns = joint_state_to_arrays(msg, JOINT_NAMES)
-            self._check_measurement(x, stamp_ns, now_ns)
+            x, effort, stamp_ns = read_joint_state(msg, JOINT_NAMES)
         except MessageError as exc:
-            self._reject(exc, now_ns)
+            self.supervisor.reject(exc.kind, str(exc), now_ns)
+            self._log_events(now_ns)
             return
-        self.last_stamp_ns = stamp_ns
-        sample = self.loop.sample(x, stamp_ns * 1e-9, effort)
+        try:
+            solved = self.supervisor.measurement(x, effort, stamp_ns, now_ns)
+        except MessageError:  # counted by the supervisor; no solve
+            self._log_events(now_ns)
+            return
+        self._log_events(now_ns)
+        self._publish(solved, t_arrival, now_ns)
+
+    def watchdog_callback(self) -> None:
+        """Coast on the prediction while a measurement is overdue; ERROR once stopped."""
+        t_start = time.perf_counter()
+        now_ns = self.get_clock().now().nanoseconds
+        solved = self.supervisor.tick(now_ns)
+        self._log_events(now_ns)
+        if solved is not None:
+            self._publish(solved, t_start, now_ns)
+        elif not self.supervisor.commanding and (
+                self.status_ns is None
+                or now_ns - self.status_ns >= STOPPED_STATUS_PERIOD * 1e9):
+            msg = DiagnosticArray(status=[self._measurement_status(now_ns)])
+            msg.header.stamp = ns_to_stamp(now_ns)
+            self.diag_pub.publish(msg)
+
+    def _log_events(self, now_ns: int) -> None:
+        """Log what the supervisor noticed (rejects and coasting throttled per kind)."""
+        log = self.get_logger()
+        for ev in self.supervisor.take_events():
+            throttled = ev.key.startswith(('reject-', 'coast'))
+            if throttled and not self.throttle.ready(ev.key, now_ns):
+                continue
+            {'info': log.info, 'warn': log.warning, 'error': log.error}[ev.level](ev.text)
+
+    def _publish(self, solved: Solved, t_start: float, now_ns: int) -> None:
+        """Publish the torque of a solve, then the estimate, plan, markers and diagnostics."""
+        sample, stamp_ns = solved.sample, solved.stamp_ns
         step = sample.step
         self.command_pub.publish(torque_to_command(step.u))
-        solve_ms = (time.perf_counter() - t_arrival) * 1e3
-        self.loop.published(sample, self.get_clock().now().nanoseconds * 1e-9)
+        solve_ms = (time.perf_counter() - t_start) * 1e3
+        self.supervisor.published(solved, self.get_clock().now().nanoseconds)
         xhat = sample.x_hat
         self.solve_ms.append(solve_ms)
         missed = solve_ms > self.deadline_ms
@@ -103,23 +143,18 @@ class MpcNode(Node):
         self.estimate_pub.publish(arrays_to_joint_state(xhat, step.u, stamp_ns))
         self.plan_pub.publish(self._plan_message(step, stamp_ns))
         self.marker_pub.publish(plan_markers(step.X, self.arm, ns_to_stamp(stamp_ns)))
-        self.diag_pub.publish(self._diagnostics(step, solve_ms, missed, stamp_ns, now_ns))
+        self.diag_pub.publish(self._diagnostics(step, solve_ms, missed, stamp_ns, now_ns,
+                                                solved.coasted))
 
-    def _check_measurement(self, x: np.ndarray, stamp_ns: int, now_ns: int) -> None:
-        """Reject values and stamps that no real arm produces."""
-        if np.any(np.abs(x[:2]) > ABSURD_ANGLE) or np.any(np.abs(x[2:]) > ABSURD_SPEED):
-            raise MessageError('absurd', f'implausible joint state {x.tolist()}')
-        if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
-            raise MessageError('stale', 'stamp not newer than the previous measurement')
-        if stamp_ns - now_ns > FUTURE_TOLERANCE * 1e9:
-            raise MessageError('future', f'stamp {(stamp_ns - now_ns) * 1e-9:.1f} s ahead of '
-                                         f"this node's clock")
-
-    def _reject(self, exc: MessageError, now_ns: int) -> None:
-        self.rejected[exc.kind] = self.rejected.get(exc.kind, 0) + 1
-        if self.throttle.ready('reject-' + exc.kind, now_ns):
-            self.get_logger().warn(f'rejected /joint_states ({exc.kind}): {exc} '
-                                   f'[{self.rejected[exc.kind]} so far]')
+    def _measurement_status(self, now_ns: int) -> DiagnosticStatus:
+        """Return the supervisor's status: rejects per kind, drops, coasting, outages."""
+        level, message = self.supervisor.status(now_ns)
+        status = DiagnosticStatus(name=MEASUREMENT_DIAG_NAME, hardware_id='arm2dof',
+                                  level=bytes([level]), message=message)
+        status.values = [KeyValue(key=k, value=_fmt(v))
+                         for k, v in self.supervisor.values(now_ns).items()]
+        self.status_ns = now_ns
+        return status
 
     # ------------------------------------------------------------------
     def _plan_message(self, step: MpcStep, stamp_ns: int) -> JointTrajectory:
@@ -141,7 +176,7 @@ class MpcNode(Node):
         return msg
 
     def _diagnostics(self, step: MpcStep, solve_ms: float, missed: bool, stamp_ns: int,
-                     now_ns: int) -> DiagnosticArray:
+                     now_ns: int, coasted: bool = False) -> DiagnosticArray:
         window = np.array(self.solve_ms)
         values = {
             'solve_time_ms': solve_ms,
@@ -171,21 +206,19 @@ class MpcNode(Node):
         elif missed:
             status.level = DiagnosticStatus.WARN
             status.message = f'deadline missed ({solve_ms:.1f} ms)'
-        elif self.rejected:
+        elif coasted:
             status.level = DiagnosticStatus.WARN
-            status.message = 'rejected measurements: ' + ', '.join(
-                f'{k} {v}' for k, v in sorted(self.rejected.items()))
+            status.message = 'solved from the prediction: no valid measurement'
         else:
             status.level = DiagnosticStatus.OK
             status.message = 'ok'
         status.values = [KeyValue(key=k, value=_fmt(values[k])) for k in DIAG_KEYS]
         status.values.append(KeyValue(key='delay_compensation_ms',
                                       value=_fmt(values['delay_compensation_ms'])))
-        status.values += [KeyValue(key=f'rejected_{k}', value=str(v))
-                          for k, v in sorted(self.rejected.items())]
+        status.values.append(KeyValue(key='coasted', value=str(coasted).lower()))
         msg = DiagnosticArray()
         msg.header.stamp = ns_to_stamp(now_ns)
-        msg.status = [status]
+        msg.status = [status, self._measurement_status(now_ns)]
         return msg
 
 
