@@ -13,17 +13,21 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+from arm2dof_mpc import model
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.errors import BagError
 from arm2dof_mpc.results import summarize
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE,
-                                GROUND_TRUTH, JOINT_NAMES, JOINT_STATES)
+                                GROUND_TRUTH, JOINT_NAMES, JOINT_STATES, PREDICTED_TRAJECTORY,
+                                SIM_MARKERS)
 import numpy as np
 
-__all__ = ['read_run', 'topic_counts', 'read_messages', 'STATE_NAMES', 'SIM_DIAG_NAME']
+__all__ = ['read_run', 'topic_counts', 'read_messages', 'objects_per_sample', 'read_overlays',
+           'STATE_NAMES', 'SIM_DIAG_NAME']
 
 STATE_NAMES = ('theta1', 'theta2', 'omega1', 'omega2')
 SIM_DIAG_NAME = 'arm2dof_sim: plant'  # the sim's own status on /diagnostics (sim_node.py)
+_OBJECT_NS = 'objects'  # markers.OBJECT_NS (not imported: this module needs no ROS packages)
 
 
 def _typestore() -> Any:
@@ -191,7 +195,7 @@ def read_run(bag_path: str | Path, settings: Settings | None = None,
     if settings is None:
         settings = _run_settings(bag_path)
     msgs = read_messages(bag_path, [GROUND_TRUTH, JOINT_STATES, ESTIMATED_STATE, DIAGNOSTICS,
-                                    COMMANDS])
+                                    COMMANDS, SIM_MARKERS])
     truth = _by_stamp(msgs.get(GROUND_TRUTH, []))
     if not truth:
         raise BagError(f'{bag_path}: no {GROUND_TRUTH} samples, nothing to evaluate')
@@ -255,6 +259,7 @@ def read_run(bag_path: str | Path, settings: Settings | None = None,
         'source': 'bag', 'samples': n, 'duration_s': float(t[-1]),
         'samples_before_control': first,
         'control_start_s': float((stamps[0] - all_stamps[0]) * 1e-9),
+        't0_stamp_ns': int(stamps[0]),
         'commands': sum(1 for t_ns, _ in msgs.get(COMMANDS, [])
                         if stamps[0] - half <= t_ns <= stamps[-1] + 2 * half)}
     for key in ('latency_median_ms', 'latency_p99_ms', 'latency_max_ms'):
@@ -268,7 +273,70 @@ def read_run(bag_path: str | Path, settings: Settings | None = None,
         solver_failures=_running_total([_float(kv.get('solver_failures')) for _, kv in solves]),
         deadline_misses=_running_total([_float(kv.get('deadline_misses')) for _, kv in solves]),
         extra=extra)
+    # objects moved at run time (`ros2 param set /arm2dof_sim obstacle_x ...`): the clearance
+    # of each sample is to the objects the sim drew at that sample
+    objects = objects_per_sample(msgs.get(SIM_MARKERS, []), stamps, settings.obstacles)
+    moved = [float(t[i]) for i in range(1, n) if not _same(objects[i], objects[i - 1])]
+    if moved or not _same(objects[0], settings.obstacles):
+        arm = settings.arm()
+        summary['min_clearance_m'] = min(
+            model.min_clearance(X[i:i + 1], arm, objects[i], settings.link_points)
+            for i in range(n))
+        summary['objects_moved_at_s'] = moved
     return columns, summary
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and bool(np.allclose(a, b))
+
+
+def _marker_objects(arr: Any) -> np.ndarray | None:
+    """Return the objects (n, 3) [x, y, r] of a sim MarkerArray (ns 'objects'), or None."""
+    rows = sorted((int(m.id), float(m.pose.position.x), float(m.pose.position.y),
+                   0.5 * float(m.scale.x))
+                  for m in arr.markers if m.ns == _OBJECT_NS and int(m.action) == 0)
+    return np.array([r[1:] for r in rows], float).reshape(-1, 3) if rows else None
+
+
+def objects_per_sample(entries: Sequence[tuple[int, Any]], stamps: np.ndarray,
+                       default: np.ndarray) -> list[np.ndarray]:
+    """
+    Return the objects in force at each sample stamp [ns], from the sim's markers.
+
+    A sample takes the objects of the newest marker array stamped at or before it; samples
+    before the first one (the recorder matched the markers late) take `default`.
+    """
+    found = sorted((_stamp_ns(arr.markers[0]), objs) for _, arr in entries
+                   if arr.markers and (objs := _marker_objects(arr)) is not None)
+    keys = np.array([k for k, _ in found], dtype=np.int64)
+    default = np.asarray(default, float).reshape(-1, 3)
+    out = []
+    for s in np.asarray(stamps, dtype=np.int64):
+        i = int(np.searchsorted(keys, s, side='right')) - 1
+        out.append(found[i][1] if i >= 0 else default)
+    return out
+
+
+def read_overlays(bag_path: str | Path, summary: dict[str, Any], t: np.ndarray,
+                  settings: Settings) -> dict[str, list]:
+    """
+    Return the plan and the objects of each row of read_run's columns (for the animation).
+
+    `plans[k]`: the predicted states (N+1, 4) of the solve on sample k (None without one);
+    `objects[k]`: the objects in force, as `objects_per_sample`.
+    """
+    msgs = read_messages(bag_path, [PREDICTED_TRAJECTORY, SIM_MARKERS])
+    t0 = int(summary.get('t0_stamp_ns', 0))
+    stamps = t0 + np.round(np.asarray(t, float) * 1e9).astype(np.int64)
+    half = period_half(settings)
+    plans: list[np.ndarray | None] = [None] * len(stamps)
+    for _, msg in msgs.get(PREDICTED_TRAJECTORY, []):
+        k = _nearest(stamps, _stamp_ns(msg), half)
+        if k is not None and msg.points:
+            plans[k] = np.array([[*pt.positions[:2], *pt.velocities[:2]] for pt in msg.points],
+                                float)
+    objects = objects_per_sample(msgs.get(SIM_MARKERS, []), stamps, settings.obstacles)
+    return {'plans': plans, 'objects': objects}
 
 
 def _nearest(stamps: np.ndarray, stamp: int, tol: float) -> int | None:

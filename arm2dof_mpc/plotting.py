@@ -295,6 +295,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='parameter file for limits and objects (default: the run '
                              "folder's parameters.yaml, else the defaults)")
     parser.add_argument('--title', default=None, help='figure title prefix')
+    parser.add_argument('--animate', action='store_true',
+                        help='also write animation.gif: the arm, the objects and (from a bag) '
+                             'the predicted tip path, moving')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -306,6 +309,10 @@ def run(args: argparse.Namespace) -> int:
     title = args.title if args.title is not None else Path(args.source).resolve().name
     for path in plot_run(columns, settings, out, title):
         print(path)
+    if getattr(args, 'animate', False):
+        from arm2dof_mpc.animation import animate_source
+
+        print(animate_source(args.source, columns, settings, out, title)['path'])
     return 0
 
 
