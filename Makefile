@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.yaml
 RUN    := runs/$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test bench docs clean
 
 venv: $(STAMP)
 
@@ -26,6 +26,14 @@ demo: venv
 
 test: venv
 	$(PY) -m pytest test
+
+# The README's parameter reference (generated from arm2dof_mpc/config.py) and the figures in
+# doc/ (angles, speeds, torques, solve time, snapshots, animation.gif) from a fresh 8 s ROS 2
+# demo run; figures are never placed there by hand.
+docs: venv
+	$(PY) -m arm2dof_mpc.docs
+	$(VENV)/bin/arm2dof demo --config config/default.yaml --duration 8 --no-plots --out $(RUN)-docs
+	$(VENV)/bin/arm2dof plot $(RUN)-docs --out doc --animate --title 'ROS 2 demo, far objects'
 
 bench: venv
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

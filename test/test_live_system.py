@@ -16,6 +16,7 @@ import signal
 
 from arm2dof_mpc import model
 from arm2dof_mpc.config import param_specs, Settings
+from arm2dof_mpc.docs import README, readme_parameter_rows
 from arm2dof_mpc.markers import arm_points, FRAME_ID, markers_to_objects, tip_path
 from arm2dof_mpc.ros_common import arrays_to_joint_state, joint_state_to_arrays, stamp_to_ns
 from arm2dof_mpc.topics import (GROUND_TRUTH, MPC_MARKERS, MPC_NODE, PREDICTED_TRAJECTORY,
@@ -149,7 +150,7 @@ def test_markers_in_world_frame(system):
 
 
 def test_nodes_declare_their_parameters(system):
-    """Each node declares exactly the package parameters for its role (config.param_specs)."""
+    """Each node declares exactly the parameters of its role, as the README documents them."""
     probe = system[0]
     for node, role in ((SIM_NODE, 'sim'), (MPC_NODE, 'mpc')):
         reply = probe.call(ListParameters, f'/{node}/list_parameters',
@@ -158,6 +159,9 @@ def test_nodes_declare_their_parameters(system):
         declared = set(reply.result.names) & set(param_specs())
         expected = {n for n, spec in param_specs().items() if spec.used_by in (role, 'both')}
         assert declared == expected, (node, declared ^ expected)
+        documented = {n for n, row in readme_parameter_rows(README.read_text()).items()
+                      if role in row['declared by'].split(', ')}
+        assert declared == documented, (node, declared ^ documented)
 
 
 def test_move_object_at_run_time(system):

@@ -1,0 +1,43 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""The README's parameter reference is the one `python -m arm2dof_mpc.docs` makes from the code."""
+
+from __future__ import annotations
+
+from arm2dof_mpc import docs
+from arm2dof_mpc.config import param_specs, Settings
+from arm2dof_mpc.live_params import RUNTIME_PARAMETERS
+import pytest
+
+
+def test_readme_table_is_up_to_date():
+    """The marked section equals the table rendered from param_specs() (run make docs)."""
+    text = docs.README.read_text()
+    assert docs.update_readme(text) == text, 'README.md out of date: run make docs'
+    assert docs.main(['--check']) == 0
+
+
+def test_readme_rows_match_param_specs():
+    """One row per parameter with its default, unit, range, declaring nodes, run-time nodes."""
+    rows = docs.readme_parameter_rows(docs.README.read_text())
+    specs = param_specs()
+    assert list(rows) == list(specs)
+    defaults = Settings().to_dict()
+    for name, spec in specs.items():
+        row = rows[name]
+        assert row['unit'] == spec.unit and row['allowed'] == spec.allowed().replace('|', '\\|')
+        assert row['declared by'] == docs.NODE_COLUMN[spec.used_by], name
+        assert row['default'].strip('`') == docs._fmt_default(defaults[name])
+        runtime = {r for r in ('sim', 'mpc') if name in RUNTIME_PARAMETERS[r]}
+        assert set(row['settable at run time'].split(', ')) - {'-'} == runtime, name
+
+
+def test_check_fails_on_a_stale_readme(tmp_path, capsys):
+    """`--check` exits 1 when someone edited the table by hand; a rewrite fixes it."""
+    readme = tmp_path / 'README.md'
+    readme.write_text(docs.README.read_text().replace('| `m1` | `1.0` |', '| `m1` | `2.0` |'))
+    assert docs.main(['--readme', str(readme), '--check']) == 1
+    assert docs.main(['--readme', str(readme)]) == 0
+    assert docs.main(['--readme', str(readme), '--check']) == 0
+    with pytest.raises(ValueError, match='markers'):
+        docs.update_readme('no table here')
