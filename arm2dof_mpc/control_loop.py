@@ -98,13 +98,14 @@ class ControlLoop:
             self.t_est += d
         self.u_applied = np.asarray(sample.step.u, float).copy()
 
-    def innovation_nis(self, z, t: float, u_applied=None) -> float | None:
+    def innovation_nis(self, z, t: float, u_applied=None, components=None) -> float | None:
         """
         Return the normalised innovation squared of z at t against the prediction.
 
-        z - x_pred weighted by (P_pred + R)^-1: chi-square with 4 degrees of freedom while the
-        filter is consistent, far larger after a jump of the arm (a reset or restart of the
-        plant). Nothing changes; None before the first measurement or without the EKF.
+        z - x_pred weighted by (P_pred + R)^-1 over `components` (indices, default all):
+        chi-square with that many degrees of freedom while the filter is consistent, far
+        larger after a jump of the arm (a reset or restart of the plant). Nothing changes;
+        None before the first measurement or without the EKF.
         """
         est = self.estimator
         if self.t_est is None or not est.initialised or est.mode != 'ekf':
@@ -115,8 +116,9 @@ class ControlLoop:
         if h > 0:
             x, A = est.propagate(x, u, h)
             P = A @ P @ A.T + est.Qw * (h / est.dt)
-        d = np.asarray(z, float).reshape(-1) - x
-        return float(d @ np.linalg.solve(P + est.R, d))
+        idx = list(range(NX)) if components is None else list(components)
+        d = (np.asarray(z, float).reshape(-1) - x)[idx]
+        return float(d @ np.linalg.solve((P + est.R)[np.ix_(idx, idx)], d))
 
     def predicted_sample(self, t: float) -> LoopSample | None:
         """

@@ -13,8 +13,9 @@ from arm2dof_mpc.control_loop import ControlLoop
 from arm2dof_mpc.live_params import parameters_callback, problem_changes
 from arm2dof_mpc.markers import plan_markers
 from arm2dof_mpc.mpc import MpcStep
-from arm2dof_mpc.resilience import (FailureInjector, MEASUREMENT_DIAG_NAME,
-                                    MeasurementSupervisor, read_joint_state, Solved)
+from arm2dof_mpc.resilience import (COAST_ON_REJECT_PERIODS, FailureInjector,
+                                    MEASUREMENT_DIAG_NAME, MeasurementSupervisor,
+                                    read_joint_state, Solved)
 from arm2dof_mpc.ros_common import (arrays_to_joint_state, declare_settings, LogThrottle,
                                     MessageError, ns_to_stamp, spin_node, torque_to_command)
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
@@ -88,21 +89,24 @@ class MpcNode(Node):
             x, effort, stamp_ns = read_joint_state(msg, JOINT_NAMES)
         except MessageError as exc:
             self.supervisor.reject(exc.kind, str(exc), now_ns)
-            self._log_events(now_ns)
+            self._coast(t_arrival, now_ns, COAST_ON_REJECT_PERIODS)
             return
         try:
             solved = self.supervisor.measurement(x, effort, stamp_ns, now_ns)
-        except MessageError:  # counted by the supervisor; no solve
-            self._log_events(now_ns)
+        except MessageError:  # counted by the supervisor; solve on the prediction instead
+            self._coast(t_arrival, now_ns, COAST_ON_REJECT_PERIODS)
             return
         self._log_events(now_ns)
         self._publish(solved, t_arrival, now_ns)
 
     def watchdog_callback(self) -> None:
         """Coast on the prediction while a measurement is overdue; ERROR once stopped."""
-        t_start = time.perf_counter()
-        now_ns = self.get_clock().now().nanoseconds
-        solved = self.supervisor.tick(now_ns)
+        self._coast(time.perf_counter(), self.get_clock().now().nanoseconds)
+
+    def _coast(self, t_start: float, now_ns: int, after_periods: float | None = None) -> None:
+        """Solve on the prediction if a measurement is overdue; the status when stopped."""
+        solved = (self.supervisor.tick(now_ns) if after_periods is None
+                  else self.supervisor.tick(now_ns, after_periods))
         self._log_events(now_ns)
         if solved is not None:
             self._publish(solved, t_start, now_ns)
@@ -120,7 +124,13 @@ class MpcNode(Node):
             throttled = ev.key.startswith(('reject-', 'coast'))
             if throttled and not self.throttle.ready(ev.key, now_ns):
                 continue
-            {'info': log.info, 'warn': log.warning, 'error': log.error}[ev.level](ev.text)
+            # one call site per severity: rclpy refuses a site whose severity changes
+            if ev.level == 'error':
+                log.error(ev.text)
+            elif ev.level == 'warn':
+                log.warning(ev.text)
+            else:
+                log.info(ev.text)
 
     def _publish(self, solved: Solved, t_start: float, now_ns: int) -> None:
         """Publish the torque of a solve, then the estimate, plan, markers and diagnostics."""

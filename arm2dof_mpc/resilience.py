@@ -7,9 +7,10 @@ What mpc_node does with measurements it cannot trust, with missing ones and with
 without solving (counted per kind), keeps controlling from the estimator's prediction while
 measurements are missing (coasting), stops commanding once no valid measurement arrived for
 `max_measurement_gap`, and re-initialises the loop (estimator and warm start) when the arm
-jumped (a reset or restarted plant: several measurements in a row far outside the
-prediction, or stamps that went back) or when measurements return after an outage. It knows
-no ROS: the node hands it arrays and integer-nanosecond times and publishes what it returns.
+jumped (the plant was reset: several measurements in a row far outside the prediction) or
+when measurements return after an outage (a restarted plant, also one whose clock went
+back). It knows no ROS: the node hands it arrays and integer-nanosecond times and publishes
+what it returns.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from arm2dof_mpc.topics import JOINT_NAMES
 import numpy as np
 
 __all__ = ['MeasurementSupervisor', 'Solved', 'Event', 'read_joint_state', 'FailureInjector',
-           'REJECT_KINDS', 'RESET_REASONS', 'MEASUREMENT_DIAG_NAME', 'WAITING', 'MEASURED',
+           'REJECT_KINDS', 'RESET_REASONS', 'COAST_ON_REJECT_PERIODS', 'MEASUREMENT_DIAG_NAME', 'WAITING', 'MEASURED',
            'COASTING', 'STOPPED', 'OK', 'WARN', 'ERROR']
 
 # the supervisor's own DiagnosticStatus on /diagnostics (next to the controller's)
@@ -42,19 +43,24 @@ REJECT_KINDS = (
     'absurd',            # finite but no real arm gets there (|angle| or |speed| > 1e3)
     'stale',             # stamp not newer than the previous measurement
     'future',            # stamp ahead of this node's clock by more than half a period
-    'outlier',           # far outside the EKF's prediction (chi-square on the innovation)
+    'outlier',           # angles far outside the EKF's prediction (chi-square)
 )
 # why the loop was re-initialised
-RESET_REASONS = ('resume', 'jump', 'clock')
+RESET_REASONS = ('resume', 'jump')
 
 ABSURD_ANGLE = 1e3          # [rad]
 ABSURD_SPEED = 1e3          # [rad/s]
 ABSURD_EFFORT = 1e3         # [N m]
 FUTURE_PERIODS = 0.5        # a stamp further ahead than this part of a period is rejected
 COAST_AFTER_PERIODS = 1.5   # coast when no valid measurement arrived for this long
+COAST_ON_REJECT_PERIODS = 0.5  # a rejected measurement is replaced by a coast solve at once
 COAST_SPACING_PERIODS = 0.5  # at least this long after the end of the previous solve
-JUMP_SAMPLES = 3            # outliers (or stamps gone back) in a row that mean a jump
-NIS_THRESHOLD = 23.5        # chi-square, 4 degrees of freedom, 99.99 %
+JUMP_SAMPLES = 3            # outliers in a row that mean the arm jumped
+# The consistency test looks at the two angles only: a reset or restarted plant moves them by
+# up to pi (chi-square ~ 150), while the speeds' innovations also grow with every error in
+# the torque timing (a late solve on a loaded machine), which is no reason to reject.
+NIS_COMPONENTS = (0, 1)
+NIS_THRESHOLD = 30.0        # chi-square, 2 degrees of freedom: p = 3e-7 (a 1.5 rad error)
 WARN_HOLD = 5.0             # [s] WARN for this long after a rejected or dropped measurement
 
 WAITING, MEASURED, COASTING, STOPPED = 'waiting', 'measured', 'coasting', 'stopped'
@@ -133,7 +139,6 @@ class MeasurementSupervisor:
         self.last_trouble_ns: int | None = None  # last rejected or dropped measurement
         self.events: list[Event] = []
         self._rejected_since_valid = 0
-        self._stale_run: list[int] = []
         self._outlier_run = 0
 
     @classmethod
@@ -189,25 +194,21 @@ class MeasurementSupervisor:
         self.last_stamp_ns = stamp_ns
         self.last_valid_ns = arrival_ns
         self._rejected_since_valid = 0
-        self._stale_run.clear()
         self._outlier_run = 0
         return Solved(self.loop.sample(x, stamp_ns * 1e-9, effort), stamp_ns, False)
 
     def _check_continuity(self, x: np.ndarray, effort: np.ndarray | None, stamp_ns: int,
                           arrival_ns: int) -> str | None:
-        """Reject a stale stamp or an outlier; a run of them is a jump (the reset reason)."""
+        """
+        Reject a stale stamp or an outlier; a run of outliers is a jump ('jump', reset).
+
+        Stamps that went back for good (a plant restarted on another clock) are rejected
+        until max_measurement_gap has passed; the first one after that resumes.
+        """
         if stamp_ns <= self.last_stamp_ns:
-            run = self._stale_run
-            if run and stamp_ns > run[-1]:
-                run.append(stamp_ns)
-            else:
-                run[:] = [stamp_ns]
-            if len(run) < self.jump_samples:
-                raise self.reject('stale', f'stamp {(self.last_stamp_ns - stamp_ns) * 1e-9:.3f}'
-                                           ' s older than the previous measurement', arrival_ns)
-            return 'clock'
-        self._stale_run.clear()
-        nis = self.loop.innovation_nis(x, stamp_ns * 1e-9, effort)
+            raise self.reject('stale', f'stamp {(self.last_stamp_ns - stamp_ns) * 1e-9:.3f} s '
+                                       'older than the previous measurement', arrival_ns)
+        nis = self.loop.innovation_nis(x, stamp_ns * 1e-9, effort, NIS_COMPONENTS)
         self.last_nis = nis
         if nis is None or nis <= self.nis_threshold:
             self._outlier_run = 0
@@ -225,8 +226,6 @@ class MeasurementSupervisor:
             'resume': f'valid measurements again after {gap:.1f} s without',
             'jump': f'{self.jump_samples} measurements in a row far outside the prediction '
                     '(the arm was reset or moved)',
-            'clock': f'{self.jump_samples} measurements in a row with stamps older than the '
-                     'last one (the plant restarted on another clock)',
         }[reason]
         self.loop.reset()
         self.resets[reason] += 1
@@ -235,8 +234,16 @@ class MeasurementSupervisor:
                                  'controlling again'))
 
     # ------------------------------------------------------------------
-    def tick(self, now_ns: int) -> Solved | None:
-        """Coast when a measurement is overdue, stop past max_measurement_gap."""
+    def tick(self, now_ns: int, after_periods: float = COAST_AFTER_PERIODS) -> Solved | None:
+        """
+        Coast when a measurement is overdue, stop past max_measurement_gap.
+
+        Overdue: no valid measurement for `after_periods` sample periods (the node's timer
+        uses 1.5; right after a rejected measurement the node asks with 0.5, so the rejected
+        sample is replaced by a solve on the prediction when it was due). Never closer than
+        half a period to the end of the previous solve, so neither a flood of bad messages
+        nor a solver slower than the sample rate makes the solves pile up.
+        """
         if self.mode in (WAITING, STOPPED):
             return None
         since = now_ns - self.last_valid_ns
@@ -247,7 +254,7 @@ class MeasurementSupervisor:
                                      f'{since * 1e-9:.2f} s (max_measurement_gap '
                                      f'{self.max_gap_ns * 1e-9:g} s): commands stopped'))
             return None
-        if since <= COAST_AFTER_PERIODS * self.period_ns:
+        if since <= after_periods * self.period_ns:
             return None
         if (self.last_solve_end_ns is not None
                 and now_ns - self.last_solve_end_ns < COAST_SPACING_PERIODS * self.period_ns):

@@ -128,6 +128,20 @@ def test_coast_then_stop_then_resume(sup, loop):
     assert [e.key for e in sup.take_events()][-3:] == ['coasting', 'stopped', 'reset-resume']
 
 
+def test_rejected_sample_replaced_by_a_coast_solve(sup):
+    """Right after a rejected sample the node may coast at once (0.5 periods), not before."""
+    solved = _feed(sup, 0)
+    sup.published(solved, T0 + 10_000_000)
+    arrival = T0 + T_NS + 2_000_000
+    with pytest.raises(MessageError):
+        sup.measurement(np.array([1e9, 0, 0, 0]), ZERO, T0 + T_NS, arrival)
+    assert sup.tick(arrival) is None  # the default: 1.5 periods
+    coast = sup.tick(arrival, 0.5)
+    assert coast is not None and coast.coasted and sup.coast_solves == 1
+    sup.published(coast, arrival + 10_000_000)
+    assert sup.tick(arrival + 20_000_000, 0.5) is None  # a flood: not closer than 0.5 periods
+
+
 def test_dropped_samples_counted(sup):
     """A stamp two periods after the previous one: one sample was dropped."""
     _feed(sup, 0)
@@ -158,17 +172,18 @@ def test_jump_detected_after_three_outliers(sup, loop):
     assert sup.resets['jump'] == 1 and sup.rejected['outlier'] == 3
 
 
-def test_clock_going_back_resets(sup):
-    """Stamps that go back and keep increasing (a plant restarted on another clock)."""
+def test_clock_going_back_resumes_after_the_gap(sup):
+    """Stamps that went back for good: rejected as stale until the gap, then a resume."""
     for k in range(100, 105):
         _feed(sup, k)
-    for k in (0, 1):
+    for k in (0, 1, 2):
         with pytest.raises(MessageError):
             _feed(sup, k)
-    _feed(sup, 2)
-    assert sup.resets['clock'] == 1 and sup.rejected['stale'] == 2
+    assert sup.rejected['stale'] == 3 and sup.resets['resume'] == 0
+    sup.tick(T0 + 104 * T_NS + 600_000_000)  # past max_measurement_gap
+    assert sup.mode == STOPPED
     _feed(sup, 3)
-    assert sup.resets['clock'] == 1
+    assert sup.resets['resume'] == 1 and sup.mode == MEASURED
 
 
 def test_values_have_every_kind(sup):
@@ -180,7 +195,7 @@ def test_values_have_every_kind(sup):
 
 def test_failure_injector():
     """Solves 3..5 report failure (fallback, finite bounded torque), then the solver recovers."""
-    s = Settings()
+    s = Settings(deadline=5.0, solve_budget=5.0)  # no wall-time failure on a loaded machine
     mpc = MpcController(s)
     inj = FailureInjector(count=3, after=2)
     inj.install(mpc)
