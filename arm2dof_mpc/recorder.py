@@ -19,7 +19,7 @@ from typing import Any, Mapping, Sequence
 from arm2dof_mpc.cli import Command
 from arm2dof_mpc.errors import BagError, ConfigError
 from arm2dof_mpc.ros_common import install_stop_handlers, stop_requested
-from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
+from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS, SIM_MARKERS
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
@@ -37,7 +37,7 @@ READY_LINE = 'recording'  # first word of the line printed once every subscripti
 MATCHED_LINE = 'matched'  # printed when a topic gains a publisher: 'matched TOPIC (N)'
 # sim_node offers these with history (ros_common.sample_qos): subscribed TRANSIENT_LOCAL, so
 # samples published before discovery matched the recorder are still delivered
-HISTORY_TOPICS = (JOINT_STATES, GROUND_TRUTH)
+HISTORY_TOPICS = (JOINT_STATES, GROUND_TRUTH, SIM_MARKERS)
 
 
 def _typestore() -> Any:

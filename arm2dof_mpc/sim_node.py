@@ -50,7 +50,8 @@ class SimNode(Node):
         self.meas_pub = self.create_publisher(JointState, JOINT_STATES, sample_qos())
         self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, sample_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
-        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', 10)
+        # with history like the samples: a recorder matched late still gets every pose
+        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', sample_qos())
         self.arm = s.arm()
         self.command_sub = self.create_subscription(
             Float64MultiArray, COMMANDS, self.command_callback, 10)

@@ -44,7 +44,9 @@ def test_bag_holds_the_markers(demo_bag):
     """Both marker topics are in the bag, in frame world, with the documented entries."""
     msgs = read_messages(demo_bag / 'bag', [SIM_MARKERS, MPC_MARKERS])
     s = Settings()
-    assert len(msgs[SIM_MARKERS]) >= 30 and len(msgs[MPC_MARKERS]) >= 30
+    n = len(read_run(demo_bag / 'bag')[0]['t'])
+    assert len(msgs[SIM_MARKERS]) >= n  # with history: from the first sample on
+    assert len(msgs[MPC_MARKERS]) >= n - 5
     for _, arr in msgs[SIM_MARKERS]:
         assert len(arr.markers) == 2 + len(s.obstacle_r)
         assert {m.header.frame_id for m in arr.markers} == {'world'}
