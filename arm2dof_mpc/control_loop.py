@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.estimator import StateEstimator
-from arm2dof_mpc.model import NU
+from arm2dof_mpc.model import NU, NX
 from arm2dof_mpc.mpc import MpcController, MpcStep
 import numpy as np
 

@@ -26,8 +26,8 @@ from arm2dof_mpc.topics import JOINT_NAMES
 import numpy as np
 
 __all__ = ['MeasurementSupervisor', 'Solved', 'Event', 'read_joint_state', 'FailureInjector',
-           'REJECT_KINDS', 'RESET_REASONS', 'COAST_ON_REJECT_PERIODS', 'MEASUREMENT_DIAG_NAME', 'WAITING', 'MEASURED',
-           'COASTING', 'STOPPED', 'OK', 'WARN', 'ERROR']
+           'REJECT_KINDS', 'RESET_REASONS', 'COAST_ON_REJECT_PERIODS', 'MEASUREMENT_DIAG_NAME',
+           'WAITING', 'MEASURED', 'COASTING', 'STOPPED', 'OK', 'WARN', 'ERROR']
 
 # the supervisor's own DiagnosticStatus on /diagnostics (next to the controller's)
 MEASUREMENT_DIAG_NAME = 'arm2dof_mpc: measurements'
