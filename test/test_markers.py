@@ -76,3 +76,30 @@ def test_problem_changes_map_onto_set_problem():
     assert np.allclose(kw['obstacles'], [[1.75, 1.5, 0.5], [1.75, -1.75, 0.5]])
     assert np.allclose(kw['x_target'], [math.pi, 0.1, 0, 0])
     assert live_params.problem_changes(s, s) == {}
+
+
+def test_run_time_change_reparameterises_without_rebuild():
+    """An accepted change costs well under a sample and the next solve obeys it."""
+    import time
+
+    from arm2dof_mpc.mpc import MpcController
+
+    s = Settings()
+    mpc = MpcController(s)
+    solver = mpc.solver
+    upright = np.array([math.pi, 0.0, 0.0, 0.0])
+    first = mpc.solve(upright)
+    moved = live_params.apply_changes(s, {'obstacle_x': [0.45, 1.75], 'obstacle_y': [2.0, -1.75],
+                                          'obstacle_r': [0.4, 0.5]}, 'mpc')
+    before = model.min_clearance(first.X[3:], s.arm(), moved.obstacles, s.link_points)
+    assert before < s.obstacle_margin - 0.03  # the old plan would pass too close
+    t0 = time.perf_counter()
+    mpc.set_problem(**live_params.problem_changes(s, moved))
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 0.01, f'set_problem took {elapsed * 1e3:.1f} ms'
+    assert mpc.solver is solver  # the same solver object: nothing rebuilt
+    for _ in range(5):
+        step = mpc.solve(upright)
+    assert step.success
+    clearance = model.min_clearance(step.X[3:], s.arm(), moved.obstacles, s.link_points)
+    assert clearance >= s.obstacle_margin - 0.02
