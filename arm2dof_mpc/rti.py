@@ -1,23 +1,31 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
 """
-Real-time iteration: one Gauss-Newton SQP step per sample with a structure-exploiting QP.
+Real-time iteration: one Gauss-Newton SQP step per sample on a structure-exploiting QP.
 
-The QP of one SQP step is posed in the stage-wise form HPIPM (and FATROP's QP interface)
-expect: stage k holds the state x'_k = [x_k, s_k] and the control u'_k = [u_k, v_k], where
-v_k is a copy of the next slack s_{k+1} (the extra gap row v_k - s_{k+1} = 0 keeps every
-path constraint of node k a function of stage k alone: C_k x'_k). The initial-state
-constraint x_0 = x_init becomes a simple bound on x_0. Everything else is the shared
-`MultipleShooting` transcription, linearised with CasADi at the current iterate:
+Each SQP step linearises the shared `MultipleShooting` NLP at the current iterate and solves
 
     min  1/2 dz' H dz + grad_f' dz
     s.t. lbg - g(z) <= J dz <= ubg - g(z),   lbz - z <= dz <= ubz - z
 
-with H the Hessian of the cost (Gauss-Newton: the cost is quadratic, so this is exact for
-the cost and drops only the constraint curvature) or of the Lagrangian (exact, regularised).
-A warm call (multipliers given) takes one full step from the shifted previous solution; a
-cold call (no multipliers, or a `warm=False` solver) iterates SQP with an L1-merit line
-search until the KKT residual is below `tol`.
+with HPIPM (Riccati-based interior point, linear in N). HPIPM wants stage k to hold a state
+x'_k and a control u'_k, the dynamics as x'_{k+1} = A x'_k + B u'_k + b and every other
+constraint of stage k as C x'_k + D u'_k, so the QP orders the NLP's variables as
+
+    x'_k = [x_k, u_{k-1} (only with a torque-rate weight, k >= 1), s_N (k = N)]
+    u'_k = [u_k, s_k, s_N copy (k = N - 1)]
+
+with copy rows u_k - u'_{k+1} = 0 and s_N copy - s_N = 0 next to the gap rows (the
+casadi HPIPM interface allows no control on stage N, and the rate term couples u_{k-1} and
+u_k across stages). The initial-state constraint x_0 = x_init becomes a bound on x_0.
+
+H is the Hessian of the cost (Gauss-Newton: the cost is quadratic, so this drops only the
+curvature of the constraints and is positive semi-definite) plus a small diagonal, or the
+Hessian of the Lagrangian ('exact', regularised the same way). A warm call (multipliers
+given) takes one full step from the shifted previous solution, as real-time iteration
+does; a cold call (no multipliers, or a `warm=False` solver) iterates SQP with a
+backtracking line search on the L1 merit function until the step and the constraint
+violation are below `tol`.
 """
 
 from __future__ import annotations
@@ -34,10 +42,225 @@ import numpy as np
 
 __all__ = ['RtiSolver', 'QP_SOLVERS', 'HESSIANS']
 
-QP_SOLVERS = ('hpipm', 'qrqp', 'osqp', 'daqp', 'fatrop')
+QP_SOLVERS = ('hpipm', 'qrqp')
 HESSIANS = ('gauss-newton', 'exact')
-QP_INF = 1e4         # replaces infinite bounds in HPIPM (1e8, the default, stalls it)
-HPIPM_STATUS = {0: 'success', 1: 'max_iter', 2: 'min_step', 3: 'nan', 4: 'inconsistent'}
+QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_INF (1e8 stalls)
+# chosen by measurement on 400 closed-loop RTI QPs (N = 20, far and near objects): 'speed' with
+# mu0 = 1e3 (the cost is scaled by Q = 1e3 and the slack weight 1e4) and tolerances 1e-6 took
+# 7 IPM iterations (median; max 17) against 8-10 for the other modes and mu0, never failed,
+# and its steps differ from a 1e-10 solve by < 3e-5
+HPIPM_OPTIONS = {'mode': 'speed', 'mu0': 1e3, 'iter_max': 50, 'res_g_max': 1e-6,
+                 'res_b_max': 1e-6, 'res_d_max': 1e-6, 'res_m_max': 1e-6}
+REGULARISATION = 1e-6   # added to the Hessian diagonal (slack directions have no curvature)
+# a QP solution is accepted when its primal, dual and complementarity residuals are below
+# these (absolute; converged HPIPM solutions have < 2e-6, unconverged ones > 1e-2)
+QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
+
+
+class _StageQp:
+    """The stage-wise QP of one SQP step: index maps, CasADi functions and the QP solver."""
+
+    def __init__(self, ocp: MultipleShooting, rate: bool, hessian: str, qp_solver: str,
+                 qp_options: dict, jit: bool) -> None:
+        self.ocp = ocp
+        self.rate = rate
+        self._layout()
+        self._functions(hessian, jit)
+        self._solver(qp_solver, qp_options)
+
+    # ---- variable and constraint order ----
+    def _layout(self) -> None:
+        """Index maps between the NLP vectors (w, g) and the stage-wise QP vectors (z, c)."""
+        ocp = self.ocp
+        N = ocp.dims.N
+        ns = ocp.ns
+        self.N = N
+        w_of_z = []            # NLP index of every z entry (-1: a copy)
+        copy_of = {}           # z index of a copy -> z index of the original
+        nx, nu = [], []
+        self.zu_prev = {}      # k -> z indices of u_{k-1} on stage k
+        self.zs_N = -1
+        zu = {}
+        pending = []           # copies whose original comes later in z
+
+        def add(indices) -> list[int]:
+            start = len(w_of_z)
+            w_of_z.extend(indices)
+            return list(range(start, len(w_of_z)))
+
+        for k in range(N + 1):
+            # ---- stage state ----
+            n0 = len(w_of_z)
+            add(range(ocp.x_index[k].start, ocp.x_index[k].stop))
+            if self.rate and k >= 1:
+                self.zu_prev[k] = add([-1] * NU)
+                for a, b in zip(self.zu_prev[k], zu[k - 1]):
+                    copy_of[a] = b
+            if ns and k == N:
+                self.zs_N = add([ocp.s_index[N].start])[0]
+            nx.append(len(w_of_z) - n0)
+            if k == N:
+                break
+            # ---- stage control ----
+            n0 = len(w_of_z)
+            zu[k] = add(range(ocp.u_index[k].start, ocp.u_index[k].stop))
+            if ns:
+                add([ocp.s_index[k].start])
+            if ns and k == N - 1:
+                pending.append(add([-1])[0])
+            nu.append(len(w_of_z) - n0)
+        for a in pending:
+            copy_of[a] = self.zs_N
+        self.nz = len(w_of_z)
+        w_of_z = np.array(w_of_z, int)
+        self.z_orig = np.flatnonzero(w_of_z >= 0)          # z entries that are NLP entries
+        self.w_of_z = w_of_z[self.z_orig]                    # ... and their NLP indices
+        self.z_of_w = np.empty(ocp.nw, int)
+        self.z_of_w[self.w_of_z] = self.z_orig
+        self.copy_dst = np.array(sorted(copy_of), int)
+        self.copy_src = np.array([copy_of[a] for a in self.copy_dst], int)
+        self.nx_stage, self.nu_stage = nx, nu
+
+        # ---- constraint rows: stage k = [gap_k, copy rows], [path_k, terminal_k] ----
+        rows = []              # NLP g row of every QP row (-1: a copy row)
+        ng = []
+        for k in range(N + 1):
+            blk = ocp.g_blocks[k]
+            if k < N:
+                rows.extend(range(blk['gap'].start, blk['gap'].stop))
+                rows.extend([-1] * (nx[k + 1] - NX))
+            n = 0
+            for key in ('path', 'terminal'):
+                if key in blk:
+                    rows.extend(range(blk[key].start, blk[key].stop))
+                    n += blk[key].stop - blk[key].start
+            ng.append(n)
+        self.ng_stage = ng
+        rows = np.array(rows, int)
+        self.nc = len(rows)
+        self.c_orig = np.flatnonzero(rows >= 0)
+        self.g_of_c = rows[self.c_orig]
+        init = ocp.g_blocks[0]['init']
+        self.init_rows = np.arange(init.start, init.stop)
+        self.zx0 = self.z_of_w[ocp.x_index[0]]
+        # ---- bounds: the NLP's (x_0 is fixed per call by the initial-state bound) ----
+        self.lbz = np.full(self.nz, -math.inf)
+        self.ubz = np.full(self.nz, math.inf)
+        self.lbz[self.z_orig] = ocp.lbw[self.w_of_z]
+        self.ubz[self.z_orig] = ocp.ubw[self.w_of_z]
+        self.lbc = np.zeros(self.nc)
+        self.ubc = np.zeros(self.nc)
+        self.lbc[self.c_orig] = ocp.lbg[self.g_of_c]
+        self.ubc[self.c_orig] = ocp.ubg[self.g_of_c]
+
+    # ---- CasADi functions ----
+    def _functions(self, hessian: str, jit: bool) -> None:
+        """QP data, the step through the QP solver, and cost and constraints for the merit."""
+        ocp = self.ocp
+        N = self.N
+        z = ca.SX.sym('z', self.nz)
+        p = ocp.p
+        n_p = p.numel()
+        r_rate = p[n_p - 2 * NU:n_p - NU]      # weight on torque changes (ocp.parameters order)
+        w = ca.SX.zeros(ocp.nw)
+        w[self.w_of_z.tolist()] = z[self.z_orig.tolist()]
+        # the torque-rate term couples u_{k-1} and u_k across stages: drop it here (this QP
+        # serves only r_rate = 0 then) or add it again on the stage-local copy of u_{k-1}
+        f = ca.substitute(ocp.f, r_rate, ca.DM.zeros(NU))
+        nlp = ca.Function('nlp', [ocp.w, p], [f, ocp.g])
+        f, g = nlp(w, p)
+        if self.rate:
+            u_prev = p[n_p - NU:]              # [N m] torque applied before u_0
+            for k in range(N):
+                u_k = w[ocp.u_index[k]]
+                before = u_prev if k == 0 else z[self.zu_prev[k]]
+                f += 0.5 * ca.dot(r_rate, (u_k - before) ** 2)
+        c = ca.SX.zeros(self.nc)
+        c[self.c_orig.tolist()] = g[self.g_of_c.tolist()]
+        copy_rows = np.flatnonzero(np.isin(np.arange(self.nc), self.c_orig, invert=True))
+        # copy rows in stage order: their z entries (original then copy, per stage block)
+        c[copy_rows.tolist()] = self._copy_residuals(z)
+        lam_c = ca.SX.sym('lam_c', self.nc)
+        J = ca.jacobian(c, z)
+        grad_f = ca.gradient(f, z)
+        if hessian == 'gauss-newton':
+            H = ca.hessian(f, z)[0]
+        else:
+            H = ca.hessian(f + ca.dot(lam_c, c), z)[0]
+        H = H + REGULARISATION * ca.DM.eye(self.nz)
+        opts = jit_options() if jit else {}
+        self.lin = ca.Function('rti_lin', [z, p, lam_c], [H, grad_f, J, c, f], opts)
+        self.fc = ca.Function('rti_fc', [z, p], [f, c], opts)
+        self.H_sp = H.sparsity()
+        self.J_sp = J.sparsity()
+
+    def _copy_residuals(self, z: ca.SX) -> ca.SX:
+        """Copy rows (copy - original), in the order they appear in the gap blocks."""
+        # each stage's copy rows follow its gap rows in the order of x'_{k+1}
+        res = []
+        for k in range(1, self.N + 1):
+            if k in self.zu_prev:
+                for a in self.zu_prev[k]:
+                    src = int(self.copy_src[np.searchsorted(self.copy_dst, a)])
+                    res.append(z[src] - z[a])
+            if k == self.N and self.zs_N >= 0:
+                dst = int(self.copy_dst[self.copy_src == self.zs_N][0])
+                res.append(z[dst] - z[self.zs_N])
+        return ca.vertcat(*res) if res else ca.SX(0, 1)
+
+    def _solver(self, name: str, qp_options: dict) -> None:
+        """Build the QP solver on the stage-wise sparsity and one MX function for a whole step."""
+        # error_on_fail stays off: inside an MX function a failing solver prints every input
+        # to stderr; the step checks the QP's KKT conditions itself instead (see below)
+        opts: dict = {'error_on_fail': False, 'print_time': False}
+        if name == 'hpipm':
+            hp = dict(HPIPM_OPTIONS)
+            hp.update(qp_options)
+            opts.update({'N': self.N, 'nx': self.nx_stage, 'nu': self.nu_stage + [0],
+                         'ng': self.ng_stage, 'inf': QP_INF, 'hpipm': hp})
+        else:
+            opts.update({'print_iter': False, 'print_header': False, 'print_info': False})
+            opts.update(qp_options)
+        try:
+            self.qp = ca.conic('rti_qp', name, {'h': self.H_sp, 'a': self.J_sp}, opts)
+        except RuntimeError as exc:
+            raise SolverError(f'cannot build the {name} QP solver: {_last_line(exc)}') from None
+        z = ca.MX.sym('z', self.nz)
+        p = ca.MX.sym('p', self.ocp.p.numel())
+        lam_c = ca.MX.sym('lam_c', self.nc)
+        lbz = ca.MX.sym('lbz', self.nz)
+        ubz = ca.MX.sym('ubz', self.nz)
+        H, grad_f, J, c, f = self.lin(z, p, lam_c)
+        lba, uba, lbx, ubx = self.lbc - c, self.ubc - c, lbz - z, ubz - z
+        sol = self.qp(h=H, g=grad_f, a=J, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        dz, lam_a, lam_x = sol['x'], sol['lam_a'], sol['lam_x']
+        # ---- KKT residuals of the QP solution (the solver's own flag is not reachable) ----
+        Jdz = ca.mtimes(J, dz)
+        prim = ca.mmax(ca.vertcat(ca.fmax(lba - Jdz, 0), ca.fmax(Jdz - uba, 0),
+                                  ca.fmax(lbx - dz, 0), ca.fmax(dz - ubx, 0)))
+        dual = ca.norm_inf(ca.mtimes(H, dz) + grad_f + ca.mtimes(J.T, lam_a) + lam_x)
+        far = QP_INF   # an active multiplier on an infinite bound counts as this far away
+        comp = ca.mmax(ca.vertcat(
+            ca.fmax(lam_a, 0) * ca.fmin(uba - Jdz, far)
+            + ca.fmax(-lam_a, 0) * ca.fmin(Jdz - lba, far),
+            ca.fmax(lam_x, 0) * ca.fmin(ubx - dz, far)
+            + ca.fmax(-lam_x, 0) * ca.fmin(dz - lbx, far)))
+        f1, c1 = self.fc(z + dz, p)
+        self.step = ca.Function('rti_step', [z, p, lam_c, lbz, ubz],
+                                [dz, lam_a, lam_x, f, c, ca.dot(grad_f, dz), f1, c1,
+                                 ca.vertcat(prim, dual, comp)])
+
+    # ---- conversions ----
+    def to_z(self, w: np.ndarray) -> np.ndarray:
+        """Stage-wise QP vector from the NLP decision vector (copies filled in)."""
+        z = np.empty(self.nz)
+        z[self.z_orig] = w[self.w_of_z]
+        z[self.copy_dst] = z[self.copy_src]
+        return z
+
+    def violation(self, c: np.ndarray) -> np.ndarray:
+        """Violation of every QP row (>= 0)."""
+        return np.maximum(self.lbc - c, 0) + np.maximum(c - self.ubc, 0)
 
 
 class RtiSolver:
@@ -46,7 +269,7 @@ class RtiSolver:
     def __init__(self, ocp: MultipleShooting, *, warm: bool = True, max_iter: int = 100,
                  max_wall_time: float | None = None, tol: float = 1e-6, jit: bool = False,
                  print_level: int = 0, qp_solver: str = 'hpipm',
-                 hessian: str = 'gauss-newton', regularisation: float = 1e-6) -> None:
+                 hessian: str = 'gauss-newton', qp_options: dict | None = None) -> None:
         if qp_solver not in QP_SOLVERS:
             raise ConfigError(f'rti qp_solver = {qp_solver!r}: allowed: {", ".join(QP_SOLVERS)}')
         if hessian not in HESSIANS:
@@ -56,271 +279,111 @@ class RtiSolver:
         self.max_iter = int(max_iter)
         self.max_wall_time = max_wall_time
         self.tol = float(tol)
-        self.qp_solver = qp_solver
-        self.hessian = hessian
-        self.print_level = print_level
-        self._layout()
-        self._build_functions(jit, regularisation)
-        self._build_qp(print_level)
+        self._build = {'hessian': hessian, 'qp_solver': qp_solver,
+                       'qp_options': qp_options or {}, 'jit': jit}
+        self._qps: dict[bool, _StageQp] = {}
+        self._qp(False)   # without the torque-rate weight (the paper's cost); the other lazily
+        n_p = ocp.p.numel()
+        self._rate_slice = slice(n_p - 2 * NU, n_p - NU)
 
-    # ------------------------------------------------------------------
-    def _layout(self) -> None:
-        """Index maps between the NLP vectors (w, g) and the stage-wise QP vectors (z, c)."""
-        ocp = self.ocp
-        N = ocp.dims.N
-        ns = ocp.ns
-        zi = 0
-
-        def take(n: int) -> np.ndarray:
-            nonlocal zi
-            idx = np.arange(zi, zi + n)
-            zi += n
-            return idx
-
-        self.zx, self.zs, self.zup, self.zu, self.zv = [], [], [], [], []
-        nx, nu = [], []
-        for k in range(N + 1):
-            # ---- stage state x'_k = [x_k, s_k, u_{k-1} (k >= 1)] ----
-            self.zx.append(take(NX))
-            self.zs.append(take(ns))
-            self.zup.append(take(NU) if k >= 1 else np.zeros(0, int))
-            nx.append(NX + ns + (NU if k >= 1 else 0))
-            # ---- stage control u'_k = [u_k, v_k = s_{k+1}] ----
-            if k < N:
-                self.zu.append(take(NU))
-                self.zv.append(take(ns))
-                nu.append(NU + ns)
-        self.nz = zi
-        w_of_z = np.full(ocp.nw, -1)        # z index of every NLP variable
-        for k in range(N + 1):
-            w_of_z[ocp.x_index[k]] = self.zx[k]
-            if ns:
-                w_of_z[ocp.s_index[k]] = self.zs[k]
-            if k < N:
-                w_of_z[ocp.u_index[k]] = self.zu[k]
-        assert np.all(w_of_z >= 0)
-        self.w_of_z = w_of_z
-        self.N, self.nx_stage, self.nu_stage = N, nx, nu
-
-        # ---- constraint rows: per stage [gap_k, copy rows], [path_k, terminal_k] ----
-        rows = []          # NLP g row of every QP row, -1 for the copy rows
-        ng = []
-        for k in range(N + 1):
-            blk = ocp.g_blocks[k]
-            if k < N:
-                rows.extend(range(blk['gap'].start, blk['gap'].stop))
-                rows.extend([-1] * (ns + NU))
-            n = 0
-            for key in ('path', 'terminal'):
-                if key in blk:
-                    rows.extend(range(blk[key].start, blk[key].stop))
-                    n += blk[key].stop - blk[key].start
-            ng.append(n)
-        self.ng_stage = ng
-        self.c_rows = np.array(rows, int)
-        self.nc = len(rows)
-        self.c_nlp = np.flatnonzero(self.c_rows >= 0)     # QP rows that are NLP rows
-        self.g_of_c = self.c_rows[self.c_nlp]              # ... and their NLP rows
-        init = ocp.g_blocks[0]['init']
-        self.init_rows = np.arange(init.start, init.stop)
-        # ---- z bounds: the NLP's; x_0 fixed by the initial-state constraint per call ----
-        self.lbz = np.full(self.nz, -math.inf)
-        self.ubz = np.full(self.nz, math.inf)
-        self.lbz[w_of_z] = ocp.lbw
-        self.ubz[w_of_z] = ocp.ubw
-        self.x0_z = self.zx[0]
-        lbc = np.zeros(self.nc)
-        ubc = np.zeros(self.nc)
-        lbc[self.c_nlp] = ocp.lbg[self.g_of_c]
-        ubc[self.c_nlp] = ocp.ubg[self.g_of_c]
-        self.lbc, self.ubc = lbc, ubc
-
-    def _build_functions(self, jit: bool, regularisation: float) -> None:
-        """Build the CasADi functions: QP data at z, cost and constraints for the merit."""
-        ocp = self.ocp
-        N = self.N
-        z = ca.SX.sym('z', self.nz)
-        p = ocp.p
-        n_p = p.numel()
-        r_rate = p[n_p - 2 * NU:n_p - NU]      # weight on torque changes (see ocp.parameters)
-        u_prev = p[n_p - NU:]                  # [N m] torque applied before u_0
-        # the cost without the torque-rate term, which couples neighbouring stages in w ...
-        f_stage = ca.substitute(ocp.f, r_rate, ca.DM.zeros(NU))
-        nlp = ca.Function('nlp', [ocp.w, p], [f_stage, ocp.g])
-        f, g = nlp(z[self.w_of_z.tolist()], p)
-        # ... and with it on the stage-local copy u_{k-1} of x'_k
-        for k in range(N):
-            before = u_prev if k == 0 else z[self.zup[k].tolist()]
-            du = z[self.zu[k].tolist()] - before
-            f += 0.5 * ca.dot(r_rate, du * du)
-        c_list = []
-        for k in range(N + 1):
-            blk = ocp.g_blocks[k]
-            if k < N:
-                c_list.append(g[blk['gap']])
-                # ---- copy rows: v_k = s_{k+1}, u_k = u_{k+1}^prev ----
-                if ocp.ns:
-                    c_list.append(z[self.zv[k].tolist()] - z[self.zs[k + 1].tolist()])
-                c_list.append(z[self.zu[k].tolist()] - z[self.zup[k + 1].tolist()])
-            for key in ('path', 'terminal'):
-                if key in blk:
-                    c_list.append(g[blk[key]])
-        c = ca.vertcat(*c_list)
-        assert c.numel() == self.nc
-        lam_c = ca.SX.sym('lam_c', self.nc)
-        J = ca.jacobian(c, z)
-        grad_f = ca.gradient(f, z)
-        if self.hessian == 'gauss-newton':
-            H = ca.hessian(f, z)[0]
-        else:
-            H = ca.hessian(f + ca.dot(lam_c, c), z)[0]
-        # a small diagonal keeps the slack and copy directions (no curvature) regular
-        H = H + regularisation * ca.DM.eye(self.nz)
-        opts = {}
-        if jit:
-            opts.update(jit_options())
-        self.lin = ca.Function('rti_lin', [z, p, lam_c], [H, grad_f, J, c, f],
-                               ['z', 'p', 'lam_c'], ['H', 'grad_f', 'J', 'c', 'f'], opts)
-        self.fc = ca.Function('rti_fc', [z, p], [f, c], opts)
-        self.H_sp = H.sparsity()
-        self.J_sp = J.sparsity()
-
-    def _build_qp(self, print_level: int) -> None:
-        """Build the QP solver on the stage-wise sparsity."""
-        qp = {'h': self.H_sp, 'a': self.J_sp}
-        opts: dict = {'error_on_fail': False, 'print_time': False}
-        name = self.qp_solver
-        if name == 'hpipm':
-            opts.update({'N': self.N, 'nx': self.nx_stage, 'nu': self.nu_stage + [0],
-                         'ng': self.ng_stage, 'inf': QP_INF,
-                         'hpipm': {'mode': 'robust', 'iter_max': 100}})
-        elif name == 'fatrop':
-            opts.update({'N': self.N, 'nx': self.nx_stage, 'nu': self.nu_stage + [0],
-                         'ng': self.ng_stage, 'structure_detection': 'manual',
-                         'fatrop': {'print_level': print_level}})
-        elif name == 'qrqp':
-            opts.update({'print_iter': False, 'print_header': False, 'print_info': False})
-        elif name == 'osqp':
-            opts.update({'osqp': {'verbose': False, 'eps_abs': 1e-7, 'eps_rel': 1e-7,
-                                  'max_iter': 20000, 'polish': True}})
-        try:
-            self.qp = ca.conic('rti_qp', name, qp, opts)
-        except RuntimeError as exc:
-            raise SolverError(f'cannot build the {name} QP solver: {exc}') from None
-
-    # ------------------------------------------------------------------
-    def to_z(self, w: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """Stage-wise QP vector from the NLP decision vector (copies filled in)."""
-        z = np.empty(self.nz)
-        z[self.w_of_z] = w
-        for k in range(self.N):
-            if self.ocp.ns:
-                z[self.zv[k]] = z[self.zs[k + 1]]
-            z[self.zup[k + 1]] = z[self.zu[k]]
-        return z
+    def _qp(self, rate: bool) -> _StageQp:
+        if rate not in self._qps:
+            self._qps[rate] = _StageQp(self.ocp, rate, **self._build)
+        return self._qps[rate]
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
               lam_g0: np.ndarray | None = None) -> SolveResult:
         """One SQP step when warm (multipliers given), SQP iterations to tol when cold."""
         t0 = time.perf_counter()
-        p = np.asarray(p, float)
-        z = self.to_z(np.asarray(w0, float), p[-NU:])
-        lam_c = np.zeros(self.nc)
+        p = np.asarray(p, float).ravel()
+        w0 = np.asarray(w0, float).ravel()
+        if not (np.all(np.isfinite(w0)) and np.all(np.isfinite(p))):
+            return self._failed('non-finite guess or parameters', t0)
+        qp = self._qp(bool(np.any(p[self._rate_slice] != 0)))
+        z = qp.to_z(w0)
+        lam_c = np.zeros(qp.nc)
         if lam_g0 is not None:
-            lam_c[self.c_nlp] = np.asarray(lam_g0, float)[self.g_of_c]
-        lbz = self.lbz.copy()
-        ubz = self.ubz.copy()
-        lbz[self.x0_z] = p[:NX]
-        ubz[self.x0_z] = p[:NX]
+            lam_c[qp.c_orig] = np.asarray(lam_g0, float).ravel()[qp.g_of_c]
+        lam_z = np.zeros(qp.nz)
+        lbz = qp.lbz.copy()
+        ubz = qp.ubz.copy()
+        lbz[qp.zx0] = ubz[qp.zx0] = p[:NX]
         one_step = self.warm and lam_g0 is not None
         iters = 0
-        status = 'unknown'
-        ok = False
-        lam_z = np.zeros(self.nz)
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(p))):
-            return self._result(z, lam_z, lam_c, math.nan, 'non-finite input', False, 0, t0,
-                                None)
         while True:
             try:
-                H, gf, J, c, f = self.lin(z, p, lam_c)
-                sol = self.qp(h=H, g=gf, a=J, lba=self.lbc - c, uba=self.ubc - c,
-                              lbx=lbz - z, ubx=ubz - z)
-                st = self.qp.stats()
+                dz, lam_a, lam_x, f0, c0, df, f1, c1, kkt = qp.step(z, p, lam_c, lbz, ubz)
             except RuntimeError as exc:
-                status = f'QP error: {str(exc).strip().splitlines()[-1]}'
-                ok = False
-                break
+                return self._failed(f'QP error: {_last_line(exc)}', t0, iters + 1)
             iters += 1
-            dz = np.asarray(sol['x']).ravel()
-            qp_ok = bool(st.get('success', False)) and np.all(np.isfinite(dz))
-            if not qp_ok:
-                status = f'QP failed: {self._qp_status(st)}'
-                ok = False
-                break
-            lam_c_qp = np.asarray(sol['lam_a']).ravel()
-            lam_z_qp = np.asarray(sol['lam_x']).ravel()
+            dz = dz.full().ravel()
+            kkt = kkt.full().ravel()
+            if not (np.all(np.isfinite(dz)) and np.all(kkt <= QP_KKT_TOL)):
+                return self._failed('QP failed: KKT residuals (primal, dual, complementarity) '
+                                    f'{kkt[0]:.1e}, {kkt[1]:.1e}, {kkt[2]:.1e}', t0, iters)
+            lam_a = lam_a.full().ravel()
+            lam_x = lam_x.full().ravel()
             if one_step:
                 z = np.clip(z + dz, lbz, ubz)
-                lam_c, lam_z = lam_c_qp, lam_z_qp
-                status, ok = 'rti_step', True
-                break
-            alpha = self._line_search(z, dz, p, float(f), np.asarray(c).ravel(), gf, lam_c_qp)
+                f, c = float(f1), c1.full().ravel()
+                return self._result(qp, z, lam_x, lam_a, f, c, 'rti_step', True, iters, t0)
+            c0 = c0.full().ravel()
+            alpha, f, c = self._line_search(qp, z, dz, p, float(f0), c0, float(df),
+                                            float(f1), c1.full().ravel(), lam_a)
             z = np.clip(z + alpha * dz, lbz, ubz)
-            lam_c = lam_c + alpha * (lam_c_qp - lam_c)
-            lam_z = lam_z + alpha * (lam_z_qp - lam_z)
-            step = float(np.max(np.abs(dz))) if dz.size else 0.0
-            if step * alpha < self.tol and self._infeasibility(z, p) < self.tol * 10:
-                status, ok = 'Solve_Succeeded', True
-                break
+            lam_c = lam_c + alpha * (lam_a - lam_c)
+            lam_z = lam_z + alpha * (lam_x - lam_z)
+            viol = qp.violation(c)
+            if alpha * float(np.max(np.abs(dz))) < self.tol and viol.max() < self.tol:
+                return self._result(qp, z, lam_z, lam_c, f, c, 'Solve_Succeeded', True,
+                                    iters, t0)
             if iters >= self.max_iter:
-                status, ok = 'Maximum_Iterations_Exceeded', False
-                break
-            if (self.max_wall_time is not None
-                    and time.perf_counter() - t0 > self.max_wall_time):
-                status, ok = 'Maximum_WallTime_Exceeded', False
-                break
-        f_val, _ = self.fc(z, p)
-        return self._result(z, lam_z, lam_c, float(f_val), status, ok, iters, t0, p)
+                return self._result(qp, z, lam_z, lam_c, f, c, 'Maximum_Iterations_Exceeded',
+                                    False, iters, t0)
+            if self.max_wall_time is not None and time.perf_counter() - t0 > self.max_wall_time:
+                return self._result(qp, z, lam_z, lam_c, f, c, 'Maximum_WallTime_Exceeded',
+                                    False, iters, t0)
 
-    def _line_search(self, z, dz, p, f0, c0, gf, lam_c_qp) -> float:
-        """Backtracking on the L1 merit f + sigma * violation (Armijo on the QP model)."""
-        sigma = max(1.0, 1.1 * float(np.max(np.abs(lam_c_qp)))) if lam_c_qp.size else 1.0
-        phi0 = f0 + sigma * self._viol(c0)
-        dphi = float(np.dot(np.asarray(gf).ravel(), dz)) - sigma * self._viol(c0)
+    def _line_search(self, qp: _StageQp, z, dz, p, f0, c0, df, f1, c1, lam_a):
+        """Backtracking (Armijo) on the L1 merit f + sigma * sum(violation)."""
+        sigma = 1.0 + 1.1 * float(np.max(np.abs(lam_a)))
+        v0 = float(qp.violation(c0).sum())
+        phi0 = f0 + sigma * v0
+        slope = min(df - sigma * v0, 0.0)     # directional derivative of the merit (model)
         alpha = 1.0
-        for _ in range(20):
-            f1, c1 = self.fc(z + alpha * dz, p)
-            phi1 = float(f1) + sigma * self._viol(np.asarray(c1).ravel())
-            if phi1 <= phi0 + 1e-4 * alpha * min(dphi, 0.0) or alpha < 1e-3:
-                return alpha
+        f, c = f1, c1
+        while True:
+            if f + sigma * float(qp.violation(c).sum()) <= phi0 + 1e-4 * alpha * slope:
+                return alpha, f, c
+            if alpha < 1e-3:
+                return alpha, f, c
             alpha *= 0.5
-        return alpha
+            fa, ca_ = qp.fc(z + alpha * dz, p)
+            f, c = float(fa), ca_.full().ravel()
 
-    def _viol(self, c: np.ndarray) -> float:
-        return float(np.sum(np.maximum(self.lbc - c, 0) + np.maximum(c - self.ubc, 0)))
-
-    def _infeasibility(self, z: np.ndarray, p: np.ndarray) -> float:
-        _, c = self.fc(z, p)
-        c = np.asarray(c).ravel()
-        v = np.maximum(self.lbc - c, 0) + np.maximum(c - self.ubc, 0)
-        return float(v.max()) if v.size else 0.0
-
-    def _qp_status(self, st: dict) -> str:
-        rs = st.get('return_status', 'unknown')
-        if self.qp_solver == 'hpipm' and isinstance(rs, (int, float)):
-            return HPIPM_STATUS.get(int(rs), str(rs))
-        return str(rs)
-
-    def _result(self, z, lam_z, lam_c, f, status, ok, iters, t0, p) -> SolveResult:
+    def _result(self, qp: _StageQp, z, lam_z, lam_c, f, c, status, ok, iters, t0
+                ) -> SolveResult:
         """Map the stage-wise vectors back to the NLP ordering."""
         ocp = self.ocp
-        w = z[self.w_of_z]
-        lam_x = lam_z[self.w_of_z].copy()
+        w = np.empty(ocp.nw)
+        w[qp.w_of_z] = z[qp.z_orig]
+        lam_x = np.zeros(ocp.nw)
+        lam_x[qp.w_of_z] = lam_z[qp.z_orig]
         lam_g = np.zeros(ocp.ng)
-        lam_g[self.g_of_c] = lam_c[self.c_nlp]
-        lam_g[self.init_rows] = lam_z[self.x0_z]
+        lam_g[qp.g_of_c] = lam_c[qp.c_orig]
+        lam_g[qp.init_rows] = lam_z[qp.zx0]     # the initial-state bound is the init row
         lam_x[ocp.x_index[0]] = 0.0
-        finite = bool(np.all(np.isfinite(w)))
-        viol = self._infeasibility(z, p) if p is not None and finite else math.nan
+        finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(c)) and math.isfinite(f))
+        viol = float(qp.violation(c).max()) if finite and c.size else math.nan
         return SolveResult(w, lam_x, lam_g, f, status, ok and finite, iters,
                            time.perf_counter() - t0, viol)
+
+    def _failed(self, why: str, t0: float, iters: int = 0) -> SolveResult:
+        n = self.ocp.nw
+        return SolveResult(np.full(n, np.nan), np.zeros(n), np.zeros(self.ocp.ng), math.nan,
+                           why, False, iters, time.perf_counter() - t0)
+
+
+def _last_line(exc: BaseException) -> str:
+    text = [t for t in str(exc).strip().splitlines() if t.strip()]
+    return text[-1] if text else type(exc).__name__
