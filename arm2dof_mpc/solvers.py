@@ -44,6 +44,7 @@ class NlpSolver:
         self.ocp = ocp
         self.backend = backend
         opts: dict = {'print_time': False, 'error_on_fail': False}
+        nlp = ocp.nlp
         if jit:
             opts.update(jit_options())
         if backend == 'ipopt':
@@ -63,15 +64,24 @@ class NlpSolver:
                 ip['max_wall_time'] = float(max_wall_time)
             opts['ipopt'] = ip
         else:
-            opts.update({'structure_detection': 'auto', 'equality': ocp.equality,
+            # FATROP reads stage k as [x_{k+1} - F(x_k, u_k)], then every other constraint of
+            # stage k: its automatic structure detection fails on the transcription's order
+            # ([init], [path], [F - x_{k+1}] per stage), so it gets that order and sign
+            order = FatropOrder(ocp)
+            nlp = order.nlp
+            # FATROP 1.1.8 knows neither max_wall_time nor warm_start_init_point (each makes
+            # every solve raise 'option not supported'); max_iter bounds the time instead
+            opts.update({'structure_detection': 'auto', 'equality': order.equality,
                          'expand': True, 'fatrop': {'print_level': print_level,
                                                     'max_iter': int(max_iter), 'tol': tol}})
-            if max_wall_time is not None:
-                opts['fatrop']['max_wall_time'] = float(max_wall_time)
+            if warm:
+                opts['fatrop'].update(FATROP_WARM)
         try:
-            self.solver = ca.nlpsol(f'{backend}_solver', backend, ocp.nlp, opts)
+            self.solver = ca.nlpsol(f'{backend}_solver', backend, nlp, opts)
         except RuntimeError as exc:
             raise SolverError(f'cannot build the {backend} solver: {_first_line(exc)}') from None
+        if backend == 'fatrop':
+            self.solver = _ReorderedNlpsol(self.solver, order)
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
               lam_g0: np.ndarray | None = None) -> SolveResult:
@@ -103,6 +113,72 @@ class NlpSolver:
         return SolveResult(w, sol['lam_x'].full().ravel(), sol['lam_g'].full().ravel(),
                            float(sol['f']), status, ok and finite, int(iters), wall,
                            float(viol.max()) if viol.size else 0.0)
+
+
+# FATROP options of the warm-started solver (chosen by measurement, see bench_solvers.py)
+FATROP_WARM: dict = {'mu_init': 1e-3, 'bound_push': 1e-3}
+FATROP_STATUS = {0: 'Solve_Succeeded', 1: 'Maximum_Iterations_Exceeded'}
+
+
+class FatropOrder:
+    """The transcription with each stage's constraints in FATROP's order and sign."""
+
+    def __init__(self, ocp: MultipleShooting) -> None:
+        perm = []
+        sign = np.ones(ocp.ng)
+        for blk in ocp.g_blocks:
+            for key in ('gap', 'init', 'path', 'terminal'):
+                if key in blk:
+                    perm.extend(range(blk[key].start, blk[key].stop))
+            if 'gap' in blk:
+                sign[blk['gap']] = -1.0    # x_{k+1} - F(x_k, u_k)
+        self.perm = np.array(perm, int)
+        self.sign = sign[self.perm]
+        self.equality = [ocp.equality[i] for i in self.perm]
+        g = ca.DM(self.sign) * ocp.g[self.perm.tolist()]
+        self.nlp = {'x': ocp.w, 'p': ocp.p, 'f': ocp.f, 'g': g}
+
+    def bounds(self, lbg: np.ndarray, ubg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Constraint bounds in FATROP's order and sign."""
+        lo, hi = np.asarray(lbg, float)[self.perm], np.asarray(ubg, float)[self.perm]
+        flip = self.sign < 0
+        return np.where(flip, -hi, lo), np.where(flip, -lo, hi)
+
+    def to_fatrop(self, v: np.ndarray) -> np.ndarray:
+        """A constraint vector (values or multipliers) in FATROP's order and sign."""
+        return self.sign * np.asarray(v, float).ravel()[self.perm]
+
+    def from_fatrop(self, v) -> np.ndarray:
+        """A constraint vector from FATROP's order and sign back to the transcription's."""
+        out = np.empty(self.perm.size)
+        out[self.perm] = self.sign * np.asarray(v, float).ravel()
+        return out
+
+
+class _ReorderedNlpsol:
+    """Call a FATROP nlpsol built on FatropOrder with the transcription's constraint order."""
+
+    def __init__(self, solver: ca.Function, order: FatropOrder) -> None:
+        self.solver = solver
+        self.order = order
+
+    def __call__(self, **args) -> dict:
+        o = self.order
+        args = dict(args)
+        args['lbg'], args['ubg'] = o.bounds(args['lbg'], args['ubg'])
+        if 'lam_g0' in args:
+            args['lam_g0'] = o.to_fatrop(args['lam_g0'])
+        sol = dict(self.solver(**args))
+        sol['g'] = ca.DM(o.from_fatrop(sol['g']))
+        sol['lam_g'] = ca.DM(o.from_fatrop(sol['lam_g']))
+        return sol
+
+    def stats(self) -> dict:
+        """Return the inner solver's statistics with a readable return_status."""
+        st = dict(self.solver.stats())
+        flag = st.get('return_status')
+        st['return_status'] = FATROP_STATUS.get(flag, f'fatrop_return_flag_{flag}')
+        return st
 
 
 def make_solver(ocp: MultipleShooting, backend: str, **kw) -> NlpSolver:
