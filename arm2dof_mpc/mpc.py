@@ -174,8 +174,10 @@ class MpcController:
         self.consecutive_failures += 1
         if self._plan_U is not None:
             self._plan_age += 1
-            k = min(self._plan_age, self.N - 1)
-            u = self._plan_U[k]
+            # a used-up plan gives no torque: holding its last one for ever (every solve
+            # failing) pumped energy into the arm until it spun at ~100 rad/s
+            k = self._plan_age
+            u = self._plan_U[k] if k < self.N else np.zeros(NU)
             X, U = self._plan_X, self._plan_U
             if self._warm is not None:  # keep the warm start moving with time
                 w, lx, lg = self._warm

@@ -205,3 +205,17 @@ def test_failure_injector():
     assert all(st.status == FailureInjector.STATUS for st in steps[2:5])
     assert all(np.all(np.isfinite(st.u)) and np.all(np.abs(st.u) <= s.tau_max) for st in steps)
     assert inj.injected == 3 and mpc.fallbacks == 3 and mpc.consecutive_failures == 0
+
+
+def test_used_up_plan_gives_zero_torque():
+    """Failing for longer than the horizon: the plan's torques, then zero (not its last one)."""
+    s = Settings(deadline=5.0, solve_budget=5.0, fallback_cold_start=1000)
+    mpc = MpcController(s)
+    FailureInjector(count=s.horizon + 3, after=1).install(mpc)
+    first = mpc.solve(np.zeros(4))
+    steps = [mpc.solve(np.zeros(4)) for _ in range(s.horizon + 3)]
+    assert all(st.fallback for st in steps)
+    np.testing.assert_allclose(steps[0].u, first.U[1])
+    np.testing.assert_allclose(steps[s.horizon - 2].u, first.U[s.horizon - 1])
+    for st in steps[s.horizon - 1:]:
+        np.testing.assert_array_equal(st.u, [0.0, 0.0])
