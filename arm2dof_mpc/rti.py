@@ -33,10 +33,11 @@ from __future__ import annotations
 import math
 import time
 
+from arm2dof_mpc import jit_cache
 from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.model import NU, NX
 from arm2dof_mpc.ocp import MultipleShooting
-from arm2dof_mpc.solvers import jit_options, SolveResult
+from arm2dof_mpc.solvers import SolveResult
 import casadi as ca
 import numpy as np
 
@@ -49,7 +50,7 @@ QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_I
 # mu0 = 1e3 (the cost is scaled by Q = 1e3 and the slack weight 1e4) and tolerances 1e-6 took
 # 7 IPM iterations (median; max 17) against 8-10 for the other modes and mu0, never failed,
 # and its steps differ from a 1e-10 solve by < 3e-5
-HPIPM_OPTIONS = {'mode': 'speed', 'mu0': 1e3, 'iter_max': 50, 'res_g_max': 1e-6,
+HPIPM_OPTIONS = {'mode': 'speed', 'mu0': 1e3, 'iter_max': 100, 'res_g_max': 1e-6,
                  'res_b_max': 1e-6, 'res_d_max': 1e-6, 'res_m_max': 1e-6}
 REGULARISATION = 1e-6   # added to the Hessian diagonal (slack directions have no curvature)
 # a QP solution is accepted when its primal, dual and complementarity residuals are below
@@ -121,7 +122,8 @@ class _StageQp:
         self.copy_src = np.array([copy_of[a] for a in self.copy_dst], int)
         self.nx_stage, self.nu_stage = nx, nu
 
-        # ---- constraint rows: stage k = [gap_k, copy rows], [path_k, terminal_k] ----
+        # ---- constraint rows: stage k = [gap_k, copy rows], [path_k] ----
+        # (x_0 = x_init and the terminal x_k = x_target become bounds, set per call)
         rows = []              # NLP g row of every QP row (-1: a copy row)
         ng = []
         for k in range(N + 1):
@@ -130,18 +132,28 @@ class _StageQp:
                 rows.extend(range(blk['gap'].start, blk['gap'].stop))
                 rows.extend([-1] * (nx[k + 1] - NX))
             n = 0
-            for key in ('path', 'terminal'):
-                if key in blk:
-                    rows.extend(range(blk[key].start, blk[key].stop))
-                    n += blk[key].stop - blk[key].start
+            if 'path' in blk:
+                rows.extend(range(blk['path'].start, blk['path'].stop))
+                n += blk['path'].stop - blk['path'].start
             ng.append(n)
         self.ng_stage = ng
         rows = np.array(rows, int)
         self.nc = len(rows)
         self.c_orig = np.flatnonzero(rows >= 0)
         self.g_of_c = rows[self.c_orig]
-        init = ocp.g_blocks[0]['init']
-        self.init_rows = np.arange(init.start, init.stop)
+        # ---- states fixed by bounds: x_0 (init rows), terminal nodes (terminal rows) ----
+        fixed_rows, fixed_z, self.terminal_z = [], [], []
+        for k, blk in enumerate(ocp.g_blocks):
+            for key in ('init', 'terminal'):
+                if key in blk:
+                    fixed_rows.extend(range(blk[key].start, blk[key].stop))
+                    zk = self.z_of_w[ocp.x_index[k]]
+                    fixed_z.extend(zk)
+                    if key == 'terminal':
+                        self.terminal_z.extend(zk)
+        self.fixed_rows = np.array(fixed_rows, int)
+        self.fixed_z = np.array(fixed_z, int)
+        self.terminal_z = np.array(self.terminal_z, int)
         self.zx0 = self.z_of_w[ocp.x_index[0]]
         # ---- bounds: the NLP's (x_0 is fixed per call by the initial-state bound) ----
         self.lbz = np.full(self.nz, -math.inf)
@@ -188,9 +200,11 @@ class _StageQp:
         else:
             H = ca.hessian(f + ca.dot(lam_c, c), z)[0]
         H = H + REGULARISATION * ca.DM.eye(self.nz)
-        opts = jit_options() if jit else {}
-        self.lin = ca.Function('rti_lin', [z, p, lam_c], [H, grad_f, J, c, f], opts)
-        self.fc = ca.Function('rti_fc', [z, p], [f, c], opts)
+        self.lin = ca.Function('rti_lin', [z, p, lam_c], [H, grad_f, J, c, f])
+        self.fc = ca.Function('rti_fc', [z, p], [f, c])
+        if jit:  # compiled once per problem and cached on disk
+            self.lin = jit_cache.function(self.lin)
+            self.fc = jit_cache.function(self.fc)
         self.H_sp = H.sparsity()
         self.J_sp = J.sparsity()
 
@@ -307,7 +321,10 @@ class RtiSolver:
         lam_z = np.zeros(qp.nz)
         lbz = qp.lbz.copy()
         ubz = qp.ubz.copy()
-        lbz[qp.zx0] = ubz[qp.zx0] = p[:NX]
+        lbz[qp.zx0] = ubz[qp.zx0] = p[:NX]                 # x_init
+        if qp.terminal_z.size:                                # x_target (open loop)
+            lbz[qp.terminal_z] = ubz[qp.terminal_z] = np.tile(p[NX:2 * NX],
+                                                              qp.terminal_z.size // NX)
         one_step = self.warm and lam_g0 is not None
         iters = 0
         while True:
@@ -371,8 +388,9 @@ class RtiSolver:
         lam_x[qp.w_of_z] = lam_z[qp.z_orig]
         lam_g = np.zeros(ocp.ng)
         lam_g[qp.g_of_c] = lam_c[qp.c_orig]
-        lam_g[qp.init_rows] = lam_z[qp.zx0]     # the initial-state bound is the init row
-        lam_x[ocp.x_index[0]] = 0.0
+        # the bounds on x_0 and the terminal states are the init and terminal rows
+        lam_g[qp.fixed_rows] = lam_z[qp.fixed_z]
+        lam_x[qp.w_of_z[np.searchsorted(qp.z_orig, qp.fixed_z)]] = 0.0
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(c)) and math.isfinite(f))
         viol = float(qp.violation(c).max()) if finite and c.size else math.nan
         return SolveResult(w, lam_x, lam_g, f, status, ok and finite, iters,

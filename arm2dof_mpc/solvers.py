@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import math
 import time
 
+from arm2dof_mpc import jit_cache
 from arm2dof_mpc.config import SOLVERS
 from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.ocp import MultipleShooting
@@ -45,8 +46,6 @@ class NlpSolver:
         self.backend = backend
         opts: dict = {'print_time': False, 'error_on_fail': False}
         nlp = ocp.nlp
-        if jit:
-            opts.update(jit_options())
         if backend == 'ipopt':
             ip = {
                 'print_level': print_level, 'sb': 'yes', 'max_iter': int(max_iter),
@@ -77,7 +76,9 @@ class NlpSolver:
             if warm:
                 opts['fatrop'].update(FATROP_WARM)
         try:
-            self.solver = ca.nlpsol(f'{backend}_solver', backend, nlp, opts)
+            # jit: the derivative functions compiled once and cached on disk (jit_cache)
+            build = jit_cache.nlpsol if jit else ca.nlpsol
+            self.solver = build(f'{backend}_solver', backend, nlp, opts)
         except RuntimeError as exc:
             raise SolverError(f'cannot build the {backend} solver: {_first_line(exc)}') from None
         if backend == 'fatrop':
@@ -145,11 +146,11 @@ class FatropOrder:
         return np.where(flip, -hi, lo), np.where(flip, -lo, hi)
 
     def to_fatrop(self, v: np.ndarray) -> np.ndarray:
-        """A constraint vector (values or multipliers) in FATROP's order and sign."""
+        """Put a constraint vector (values or multipliers) in FATROP's order and sign."""
         return self.sign * np.asarray(v, float).ravel()[self.perm]
 
     def from_fatrop(self, v) -> np.ndarray:
-        """A constraint vector from FATROP's order and sign back to the transcription's."""
+        """Put a constraint vector from FATROP's order and sign back into the transcription's."""
         out = np.empty(self.perm.size)
         out[self.perm] = self.sign * np.asarray(v, float).ravel()
         return out
