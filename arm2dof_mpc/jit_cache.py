@@ -92,6 +92,6 @@ def nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
 def function(fn: ca.Function) -> ca.Function:
     """Return a compiled copy of an SX function, through the cache."""
     def build(jit: dict) -> ca.Function:
-        return ca.Function(fn.name(), fn.sx_in(), fn(*fn.sx_in()), fn.name_in(),
+        return ca.Function(fn.name(), fn.sx_in(), fn.call(fn.sx_in()), fn.name_in(),
                            fn.name_out(), jit)
     return cached(fn.name(), fn.serialize(), build)

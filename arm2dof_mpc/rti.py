@@ -46,11 +46,12 @@ __all__ = ['RtiSolver', 'QP_SOLVERS', 'HESSIANS']
 QP_SOLVERS = ('hpipm', 'qrqp')
 HESSIANS = ('gauss-newton', 'exact')
 QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_INF (1e8 stalls)
-# chosen by measurement on 400 closed-loop RTI QPs (N = 20, far and near objects): 'speed' with
-# mu0 = 1e3 (the cost is scaled by Q = 1e3 and the slack weight 1e4) and tolerances 1e-6 took
-# 7 IPM iterations (median; max 17) against 8-10 for the other modes and mu0, never failed,
-# and its steps differ from a 1e-10 solve by < 3e-5
-HPIPM_OPTIONS = {'mode': 'speed', 'mu0': 1e3, 'iter_max': 100, 'res_g_max': 1e-6,
+# chosen by measurement on closed-loop RTI QPs (400 at N = 20, far and near objects; 42 at
+# N = 100, dt = 0.02 s, with noise): mu0 = 1e3 (the cost is scaled by Q = 1e3 and the slack
+# weight 1e4) and tolerances 1e-6 took 7 (N = 20) and 6 (N = 100) IPM iterations (median; max
+# 18) in every mode against 8-10 with the default mu0; 'speed' stalled at the iteration limit
+# on 2 of the N = 100 QPs that 'robust' solved in 10-11, at the same time per iteration
+HPIPM_OPTIONS = {'mode': 'robust', 'mu0': 1e3, 'iter_max': 100, 'res_g_max': 1e-6,
                  'res_b_max': 1e-6, 'res_d_max': 1e-6, 'res_m_max': 1e-6}
 REGULARISATION = 1e-6   # added to the Hessian diagonal (slack directions have no curvature)
 # a QP solution is accepted when its primal, dual and complementarity residuals are below

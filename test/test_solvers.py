@@ -1,0 +1,184 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Solver back-ends: each controls the arm, RTI agrees with IPOPT and fails honestly."""
+
+import math
+from pathlib import Path
+
+from arm2dof_mpc import jit_cache
+from arm2dof_mpc.closed_loop import simulate
+from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.mpc import MpcController
+from arm2dof_mpc.ocp import MultipleShooting, OcpDims
+from arm2dof_mpc.rti import RtiSolver
+from arm2dof_mpc.solvers import FatropOrder, make_solver, NlpSolver
+import numpy as np
+import pytest
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+NEAR = CONFIG / 'near_obstacles.yaml'
+FAR = CONFIG / 'default.yaml'
+NOISE_FREE = {'noise_std': [0.0] * 4}
+
+
+@pytest.fixture(scope='module')
+def near_ocp():
+    """The MPC transcription of the near-object case and its settings."""
+    s = load_settings(NEAR)
+    dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
+                   link_points=s.link_points)
+    return s, MultipleShooting(s.arm(), dims, s.tau_max)
+
+
+def _parameters(s, ocp, x, r_rate=(0.0, 0.0)):
+    return ocp.parameters(x, s.xf, s.obstacles, s.q_diag, s.r_diag, s.obstacle_margin,
+                          s.omega_max, s.slack_weight, r_rate=r_rate)
+
+
+@pytest.fixture(scope='module')
+def far_ocp():
+    """The MPC transcription of the far-object case and its settings."""
+    s = load_settings(FAR)
+    dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
+                   link_points=s.link_points)
+    return s, MultipleShooting(s.arm(), dims, s.tau_max)
+
+
+@pytest.mark.parametrize('solver', ['ipopt', 'fatrop', 'rti'])
+def test_backend_swings_up_without_noise(solver):
+    """Each back-end takes the noise-free arm to the target, clear of the near objects."""
+    s = load_settings(NEAR, solver=solver, **NOISE_FREE)
+    res = simulate(s, 0, 4.0)
+    m = res.summary
+    assert m['success'], m
+    assert m['reach_time_s'] < 3.5
+    assert m['rms_error_after_reach_rad'] < 0.05
+    assert m['min_clearance_m'] > 0.0
+    assert m['max_abs_tau'] <= s.tau_max + 1e-9
+    assert m['solver_failures'] == 0
+    assert set(res.columns['solver_status'][:-1]) <= {'Solve_Succeeded', 'rti_step'}
+
+
+def test_unknown_backend_is_a_config_error_naming_solver(default_config, near_ocp):
+    """An unknown back-end stops at start-up with a message naming `solver`."""
+    with pytest.raises(ConfigError, match='solver'):
+        load_settings(default_config, solver='snopt')
+    with pytest.raises(ConfigError, match=r"solver = 'snopt'.*ipopt, fatrop, rti"):
+        make_solver(near_ocp[1], 'snopt')
+
+
+def test_rti_cold_sqp_matches_ipopt(far_ocp, near_ocp):
+    """From the hanging arm, RTI's cold SQP converges to IPOPT's solution (far objects).
+
+    Near the objects the two can end in different local minima; RTI's must then be no worse.
+    """
+    s, ocp = near_ocp
+    p = _parameters(s, ocp, s.x0)
+    X = np.tile(s.x0, (ocp.dims.N + 1, 1))
+    w0 = ocp.pack(X, np.zeros((ocp.dims.N, 2)), np.zeros(ocp.dims.N + 1))
+    ref = NlpSolver(ocp, 'ipopt', warm=False, max_iter=500).solve(w0, p)
+    res = RtiSolver(ocp, warm=False, max_iter=200).solve(w0, p)
+    assert ref.success and res.success
+    assert res.cost <= ref.cost * (1 + 1e-6)
+    assert res.max_infeasibility < 1e-6
+    s, ocp = far_ocp
+    p = _parameters(s, ocp, s.x0)
+    X = np.tile(s.x0, (ocp.dims.N + 1, 1))
+    w0 = ocp.pack(X, np.zeros((ocp.dims.N, 2)), np.zeros(ocp.dims.N + 1))
+    ref = NlpSolver(ocp, 'ipopt', warm=False, max_iter=500).solve(w0, p)
+    res = RtiSolver(ocp, warm=False, max_iter=200).solve(w0, p)
+    assert ref.success and res.success
+    assert res.status == 'Solve_Succeeded'
+    assert res.cost == pytest.approx(ref.cost, rel=1e-6)
+    assert np.max(np.abs(res.w - ref.w)) < 1e-4
+    assert res.max_infeasibility < 1e-6
+
+
+def test_rti_rate_weight_matches_ipopt(near_ocp):
+    """With a torque-rate weight (the stage-coupling term) RTI still finds IPOPT's optimum."""
+    s, ocp = near_ocp
+    p = _parameters(s, ocp, np.array([0.3, -0.2, 0.5, 0.1]), r_rate=(1.0, 0.5))
+    w0 = ocp.guess_from_rollout(p[:4], np.zeros((ocp.dims.N, 2)))
+    ref = NlpSolver(ocp, 'ipopt', warm=False, max_iter=500).solve(w0, p)
+    res = RtiSolver(ocp, warm=False, max_iter=200).solve(w0, p)
+    assert ref.success and res.success
+    assert res.cost == pytest.approx(ref.cost, rel=1e-6)
+
+
+def test_rti_warm_step_is_one_iteration(near_ocp):
+    """Given multipliers, a warm RtiSolver takes exactly one SQP step."""
+    s, ocp = near_ocp
+    p = _parameters(s, ocp, s.x0)
+    cold = RtiSolver(ocp, warm=False).solve(ocp.guess_from_rollout(s.x0, np.zeros((20, 2))), p)
+    w, lx, lg = ocp.shift(cold.w, cold.lam_x, cold.lam_g)
+    x1 = w[ocp.x_index[0]] + 0.01
+    w[ocp.x_index[0]] = x1
+    res = RtiSolver(ocp).solve(w, _parameters(s, ocp, x1), lx, lg)
+    assert res.success and res.iterations == 1 and res.status == 'rti_step'
+    assert np.all(np.isfinite(res.w)) and math.isfinite(res.cost)
+    U = ocp.unpack(res.w)[1]
+    assert np.max(np.abs(U)) <= s.tau_max + 1e-9
+
+
+def test_rti_qp_failure_is_reported_and_controller_falls_back():
+    """A QP stopped after one interior-point iteration: success False, MpcController falls back."""
+    s = load_settings(NEAR, solver='rti')
+    mpc = MpcController(s)
+    broken = RtiSolver(mpc.ocp, qp_options={'iter_max': 1})
+    w, lx, lg = mpc._initial_warm
+    res = broken.solve(w, mpc.parameters(s.x0), lx, lg)
+    assert not res.success
+    assert res.status.startswith('QP failed')
+    mpc.solve(s.x0)                 # one good step: a plan to fall back on
+    mpc.solver = mpc.cold_solver = broken
+    step = mpc.solve(s.x0)
+    assert step.fallback and not step.success
+    assert step.status.startswith('QP failed')
+    assert np.all(np.isfinite(step.u)) and np.all(np.abs(step.u) <= s.tau_max)
+
+
+def test_rti_non_finite_input_fails_cleanly(near_ocp):
+    """A NaN in the guess gives success False and no exception."""
+    s, ocp = near_ocp
+    w = np.full(ocp.nw, np.nan)
+    res = RtiSolver(ocp).solve(w, _parameters(s, ocp, s.x0))
+    assert not res.success
+
+
+def test_fatrop_order_round_trip(near_ocp):
+    """FATROP's constraint order and sign map back to the transcription's exactly."""
+    _, ocp = near_ocp
+    order = FatropOrder(ocp)
+    v = np.arange(ocp.ng, dtype=float) + 1.0
+    assert np.array_equal(order.from_fatrop(order.to_fatrop(v)), v)
+    lo, hi = order.bounds(ocp.lbg, ocp.ubg)
+    assert np.all(lo <= hi)
+    assert sorted(order.perm.tolist()) == list(range(ocp.ng))
+
+
+def test_jit_without_compiler_is_a_clear_error(monkeypatch, near_ocp):
+    """jit = true without a C compiler stops with a message naming jit and the compiler."""
+    monkeypatch.setattr(jit_cache.shutil, 'which', lambda name: None)
+    with pytest.raises(ConfigError, match='jit = true needs a C compiler'):
+        NlpSolver(near_ocp[1], 'ipopt', jit=True)
+    with pytest.raises(ConfigError, match='C compiler'):
+        RtiSolver(near_ocp[1], jit=True)
+
+
+def test_jit_cache_compiles_once(tmp_path, monkeypatch):
+    """A compiled function is stored once and loaded afterwards (same values)."""
+    import casadi as ca
+    try:
+        jit_cache.compiler()
+    except ConfigError:
+        pytest.skip('no C compiler')
+    monkeypatch.setenv('ARM2DOF_MPC_CACHE', str(tmp_path))
+    x = ca.SX.sym('x', 2)
+    f = ca.Function('square_sum', [x], [ca.sumsqr(x)])
+    a = jit_cache.function(f)
+    files = list(tmp_path.glob('square_sum-*.casadi'))
+    assert len(files) == 1
+    b = jit_cache.function(f)
+    assert float(a([1.0, 2.0])) == float(b([1.0, 2.0])) == 5.0
+    assert list(tmp_path.glob('square_sum-*.casadi')) == files
