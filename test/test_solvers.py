@@ -24,7 +24,7 @@ NOISE_FREE = {'noise_std': [0.0] * 4}
 
 @pytest.fixture(scope='module')
 def near_ocp():
-    """The MPC transcription of the near-object case and its settings."""
+    """Build the MPC transcription of the near-object case (with its settings)."""
     s = load_settings(NEAR)
     dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
                    link_points=s.link_points)
@@ -38,7 +38,7 @@ def _parameters(s, ocp, x, r_rate=(0.0, 0.0)):
 
 @pytest.fixture(scope='module')
 def far_ocp():
-    """The MPC transcription of the far-object case and its settings."""
+    """Build the MPC transcription of the far-object case (with its settings)."""
     s = load_settings(FAR)
     dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
                    link_points=s.link_points)
@@ -69,7 +69,8 @@ def test_unknown_backend_is_a_config_error_naming_solver(default_config, near_oc
 
 
 def test_rti_cold_sqp_matches_ipopt(far_ocp, near_ocp):
-    """From the hanging arm, RTI's cold SQP converges to IPOPT's solution (far objects).
+    """
+    Converge from the hanging arm to IPOPT's solution with RTI's cold SQP (far objects).
 
     Near the objects the two can end in different local minima; RTI's must then be no worse.
     """
@@ -147,7 +148,7 @@ def test_rti_non_finite_input_fails_cleanly(near_ocp):
 
 
 def test_fatrop_order_round_trip(near_ocp):
-    """FATROP's constraint order and sign map back to the transcription's exactly."""
+    """Map FATROP's constraint order and sign back to the transcription's exactly."""
     _, ocp = near_ocp
     order = FatropOrder(ocp)
     v = np.arange(ocp.ng, dtype=float) + 1.0
@@ -158,7 +159,7 @@ def test_fatrop_order_round_trip(near_ocp):
 
 
 def test_jit_without_compiler_is_a_clear_error(monkeypatch, near_ocp):
-    """jit = true without a C compiler stops with a message naming jit and the compiler."""
+    """Stop with a message naming jit and the compiler when no C compiler is found."""
     monkeypatch.setattr(jit_cache.shutil, 'which', lambda name: None)
     with pytest.raises(ConfigError, match='jit = true needs a C compiler'):
         NlpSolver(near_ocp[1], 'ipopt', jit=True)
