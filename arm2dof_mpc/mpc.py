@@ -87,6 +87,9 @@ class MpcController:
         self._plan_U: np.ndarray | None = None
         self._plan_X: np.ndarray | None = None
         self._plan_age = 0                   # samples since the plan was computed
+        # the last iterate of a failed solve, shifted: the next cold start begins there, so
+        # solves cut short by the budget still make progress from sample to sample
+        self._resume: np.ndarray | None = None
         self.consecutive_failures = 0
         self.u_prev = np.zeros(NU)
         self.fallbacks = 0
@@ -131,7 +134,9 @@ class MpcController:
                 or self.consecutive_failures >= self.settings.fallback_cold_start
                 or self._jumped(x))
         if cold:
-            w0 = self.cold_guess(x)
+            resume, self._resume = self._resume, None
+            w0 = (resume if resume is not None and not self._far(x, resume)
+                  else self.cold_guess(x))
             lam_x0 = lam_g0 = None
             solver = self.cold_solver
         else:
@@ -147,7 +152,10 @@ class MpcController:
         usable = (res.success and np.all(np.isfinite(res.w)) and np.all(np.isfinite(U))
                   and np.all(np.abs(U) <= self.tau_max * (1 + 1e-6)))
         if not usable:
+            if np.all(np.isfinite(res.w)):
+                self._resume = self.ocp.shift(res.w)[0]
             return self._fallback(res.status, t0, res.wall_s, res.iterations, cold)
+        self._resume = None
         self.consecutive_failures = 0
         self._plan_U, self._plan_X, self._plan_age = U, X, 0
         self._warm = self.ocp.shift(res.w, res.lam_x, res.lam_g)
@@ -158,7 +166,11 @@ class MpcController:
 
     def _jumped(self, x: np.ndarray) -> bool:
         """Whether x is so far from where the warm start begins that a cold start is better."""
-        x_w = self._warm[0][self.ocp.x_index[0]]
+        return self._far(x, self._warm[0])
+
+    def _far(self, x: np.ndarray, w: np.ndarray) -> bool:
+        """Tell whether x is beyond JUMP_ANGLE / JUMP_SPEED from the first state of guess w."""
+        x_w = w[self.ocp.x_index[0]]
         d_angle = np.abs((x[:2] - x_w[:2] + np.pi) % (2 * np.pi) - np.pi).max()
         return bool(d_angle > JUMP_ANGLE or np.abs(x[2:] - x_w[2:]).max() > JUMP_SPEED)
 

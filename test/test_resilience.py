@@ -219,3 +219,14 @@ def test_used_up_plan_gives_zero_torque():
     np.testing.assert_allclose(steps[s.horizon - 2].u, first.U[s.horizon - 1])
     for st in steps[s.horizon - 1:]:
         np.testing.assert_array_equal(st.u, [0.0, 0.0])
+
+
+def test_cold_start_resumes_from_the_failed_iterate():
+    """Solves cut short (15 iterations) on a spinning arm still converge over a few samples."""
+    from arm2dof_mpc.closed_loop import simulate
+
+    s = Settings(initial_state=[-2.0, 1.0, -9.0, 5.0], max_iter=15, deadline=5.0,
+                 solve_budget=5.0)
+    summary = simulate(s, 0, 8.0).summary
+    # starting every cold solve afresh from the held state failed 72 of 80 solves
+    assert summary['solver_failures'] < 30, summary
