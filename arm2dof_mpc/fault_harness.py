@@ -50,7 +50,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 __all__ = ['FaultSystem', 'Witness', 'RELAY_TOPIC', 'MEASUREMENT_FAULTS', 'COMMAND_FAULTS',
            'SIM_DIAG_NAME', 'UPRIGHT_TOL', 'is_upright', 'bad_command', 'bag_losses',
-           'CaseResult', 'bag_state', 'rss_kib']
+           'CaseResult', 'bag_state', 'rss_kib', 'quiet_case']
 
 RELAY_TOPIC = '/fault/joint_states'   # what mpc_node listens to in the fault runs
 SIM_DIAG_NAME = 'arm2dof_sim: plant'
@@ -316,6 +316,13 @@ class Witness:
         truth = self.messages(GROUND_TRUTH, t0, t1)
         return all(is_upright(m) for _, m in truth) if truth else None
 
+    def max_error(self, t0: float, t1: float) -> float | None:
+        """Return the largest angle error from upright in [t0, t1) [rad] (None: no samples)."""
+        errs = [float(np.max(np.abs(model.wrap_angle(np.asarray(m.position[:2], float)
+                                                     - np.array([math.pi, 0.0])))))
+                for _, m in self.messages(GROUND_TRUTH, t0, t1)]
+        return max(errs) if errs else None
+
     def close(self) -> None:
         """Stop the thread, destroy the node and restore the environment."""
         self._stop.set()
@@ -353,7 +360,7 @@ class FaultSystem:
     mpc_args: Sequence[str] = ()
     relay: bool = True
     instances: dict[str, list[Instance]] = field(default_factory=dict)
-    matched: list[tuple[float, str]] = field(default_factory=list)
+    matched: list[tuple[float, str, int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -422,7 +429,7 @@ class FaultSystem:
 
     def _poll_recorder(self) -> None:
         """Note when the recorder prints a matched line (a publisher reached it)."""
-        pattern = re.compile(rf'^{MATCHED_LINE} (\S+) \(\d+\)$')
+        pattern = re.compile(rf'^{MATCHED_LINE} (\S+) \((\d+)\)$')
         while not self._poll_stop.wait(0.05):
             runs = self.instances.get('record')
             if not runs:
@@ -432,7 +439,7 @@ class FaultSystem:
             for line in lines[self._rec_seen:]:
                 m = pattern.match(line.strip())
                 if m:
-                    self.matched.append((now, m.group(1)))
+                    self.matched.append((now, m.group(1), int(m.group(2))))
             self._rec_seen = len(lines)
 
     def close(self) -> dict[str, int]:
@@ -494,10 +501,10 @@ class FaultSystem:
                     n += 1
         return n
 
-    def last_match(self, topic: str, after: float) -> float | None:
-        """Return when the recorder first printed a matched line for topic after `after`."""
-        for t, tp in self.matched:
-            if tp == topic and t >= after:
+    def last_match(self, topic: str, after: float, count: int = 1) -> float | None:
+        """Return when the recorder first printed 'matched topic (>= count)' after `after`."""
+        for t, tp, n in self.matched:
+            if tp == topic and t >= after and n >= count:
                 return t
         return None
 
@@ -550,7 +557,9 @@ def bag_losses(system: FaultSystem, since: float = -math.inf, until: float = mat
             starts = [i.started for i in system.instances.get(publisher, [])
                       if i.started <= arrival]
             begin = max([rec_start, *starts[-1:]])
-            matched = system.last_match(topic, begin)
+            # /diagnostics has two publishers; both were there when the recorder started
+            count = 2 if topic == DIAGNOSTICS and begin == rec_start else 1
+            matched = system.last_match(topic, begin, count)
             if matched is None or arrival < matched + MATCH_MARGIN:
                 continue
             key = _message_key(topic, msg)
@@ -584,12 +593,15 @@ class CaseResult:
     ok: bool = True                     # the node did what it must (counts, states)
     window: tuple[float, float] = (0.0, 0.0)
     lost: int | None = None             # messages missing from the bag (bag_losses)
+    max_error: float | None = None      # largest angle error in the judged second [rad]
     counts: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     def line(self) -> str:
         """One line for the fault matrix."""
         up = {True: 'yes', False: 'NO', None: '-'}[self.upright_after]
+        if self.max_error is not None:
+            up += f' (max error {self.max_error:.2f} rad)'
         rec = ('' if self.recovered_s is None
                else f' (upright again after {self.recovered_s:.1f} s)')
         lost = '-' if self.lost is None else str(self.lost)
@@ -623,6 +635,7 @@ def _judge(system: FaultSystem, res: CaseResult, end: float, recover: bool = Fal
     if left > 0:
         time.sleep(left)
     res.upright_after = system.witness.upright_over(end + JUDGE_AFTER, end + JUDGE_AFTER + 1.0)
+    res.max_error = system.witness.max_error(end + JUDGE_AFTER, end + JUDGE_AFTER + 1.0)
     res.window = (res.window[0], end + JUDGE_AFTER + 1.0)
 
 
@@ -656,6 +669,20 @@ def measurement_case(system: FaultSystem, fault: MeasurementFault) -> CaseResult
     res.bad_commands = system.bad_commands(t0, res.window[1])
     if rejected != (n if fault.kind else 0):
         res.notes.append(f'counted {rejected} of {n}')
+    return res
+
+
+def quiet_case(system: FaultSystem) -> CaseResult:
+    """Inject nothing, judge the same way: the baseline the fault cases compare with."""
+    before = system.mpc_values()
+    t0 = time.monotonic()
+    res = CaseResult('baseline: nothing injected', '-', 0, window=(t0, t0))
+    _judge(system, res, t0)
+    d = _delta(before, system.mpc_values())
+    res.counts = d
+    res.did = (f'rejected +{d.get("rejected_total", 0)}, coast solves '
+               f'+{d.get("coast_solves", 0)}')
+    res.bad_commands = system.bad_commands(t0, res.window[1])
     return res
 
 
@@ -743,6 +770,8 @@ def command_case(system: FaultSystem) -> CaseResult:
 def reset_case(system: FaultSystem) -> CaseResult:
     """Call the sim's ~/reset: the arm is back at x0; the controller must notice the jump."""
     before = system.mpc_values()
+    truth = system.witness.messages(GROUND_TRUTH)
+    moved = bool(truth) and max(abs(v) for v in truth[-1][1].position[:2]) > 1.0
     t0 = time.monotonic()
     reply = system.witness.call_reset()
     end = time.monotonic()
@@ -752,7 +781,9 @@ def reset_case(system: FaultSystem) -> CaseResult:
     res.counts = d
     res.did = (f'rejected outlier +{d.get("rejected_outlier", 0)}, then re-initialised '
                f'(jump +{d.get("resets_jump", 0)}), swung up again')
-    res.ok = bool(reply and reply.success) and d.get('resets_jump', 0) == 1
+    res.ok = bool(reply and reply.success) and (d.get('resets_jump', 0) == 1 or not moved)
+    if not moved:
+        res.notes.append('the arm was near x0 already: no jump to detect')
     _judge(system, res, end, recover=True)
     res.bad_commands = system.bad_commands(t0, res.window[1])
     return res

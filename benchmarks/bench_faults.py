@@ -82,8 +82,9 @@ def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], lis
                 _say('faults: (the arm is not upright at the start of the next case)')
             res = fn(system, *args)
             results.append(res)
-            _say('  ' + res.line())
+            _say(f'  ... {res.name}: {res.did}')
 
+        run(fh.quiet_case)
         for fault in fh.MEASUREMENT_FAULTS:
             run(fh.measurement_case, fault)
         run(fh.flood_case)
@@ -93,8 +94,11 @@ def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], lis
         run(fh.reset_case)
         run(fh.mpc_restart_case, settings.command_timeout)
         run(fh.sim_restart_case)
+        run(fh.quiet_case)
     finally:
         _finish(system, results, crashes)
+        for res in results:
+            _say('  ' + res.line())
     return results, crashes
 
 
@@ -121,9 +125,9 @@ def solver_systems(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
             case.append(res)
         finally:
             _finish(system, case, crashes)
-        for res in case:
-            results.append(res)
-            _say('  ' + res.line())
+            for res in case:
+                results.append(res)
+                _say('  ' + res.line())
     for deadline in (0.02, 0.1):
         results.append(load_case(out / f'load_{deadline:g}', settings, deadline, crashes))
         _say('  ' + results[-1].line())
