@@ -54,6 +54,7 @@ QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_I
 HPIPM_OPTIONS = {'mode': 'robust', 'mu0': 1e3, 'iter_max': 100, 'res_g_max': 1e-6,
                  'res_b_max': 1e-6, 'res_d_max': 1e-6, 'res_m_max': 1e-6}
 REGULARISATION = 1e-6   # added to the Hessian diagonal (slack directions have no curvature)
+ACCEPT_VIOL, ACCEPT_DECREASE, ACCEPT_ITER = 1e-4, 1e-6, 5   # cold SQP: acceptable level
 # a QP solution is accepted when its primal, dual and complementarity residuals are below
 # these (absolute; converged HPIPM solutions have < 2e-6, unconverged ones > 1e-2)
 QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
@@ -328,6 +329,7 @@ class RtiSolver:
                                                               qp.terminal_z.size // NX)
         one_step = self.warm and lam_g0 is not None
         iters = 0
+        near = 0             # consecutive iterations that met the acceptable level
         while True:
             try:
                 dz, lam_a, lam_x, f0, c0, df, f1, c1, kkt = qp.step(z, p, lam_c, lbz, ubz)
@@ -351,10 +353,19 @@ class RtiSolver:
             z = np.clip(z + alpha * dz, lbz, ubz)
             lam_c = lam_c + alpha * (lam_a - lam_c)
             lam_z = lam_z + alpha * (lam_x - lam_z)
-            viol = qp.violation(c)
-            if alpha * float(np.max(np.abs(dz))) < self.tol and viol.max() < self.tol:
+            viol = float(qp.violation(c).max()) if c.size else 0.0
+            if float(np.max(np.abs(dz))) < self.tol and viol < self.tol:
                 return self._result(qp, z, lam_z, lam_c, f, c, 'Solve_Succeeded', True,
                                     iters, t0)
+            # acceptable (as IPOPT's acceptable level): the constraints met to ACCEPT_VIOL
+            # and the QP model promising less than ACCEPT_DECREASE (relative) of the cost,
+            # ACCEPT_ITER times in a row; Gauss-Newton converges only linearly on long
+            # horizons (the costates' curvature is left out), so this ends the cold solve
+            near = near + 1 if viol < ACCEPT_VIOL and -float(df) < ACCEPT_DECREASE * max(
+                1.0, abs(f)) else 0
+            if near >= ACCEPT_ITER:
+                return self._result(qp, z, lam_z, lam_c, f, c, 'Solved_To_Acceptable_Level',
+                                    True, iters, t0)
             if iters >= self.max_iter:
                 return self._result(qp, z, lam_z, lam_c, f, c, 'Maximum_Iterations_Exceeded',
                                     False, iters, t0)
