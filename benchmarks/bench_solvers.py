@@ -36,7 +36,7 @@ from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.mpc import MpcController
 from arm2dof_mpc.ocp import MultipleShooting, OcpDims
-from arm2dof_mpc.solvers import make_solver
+from arm2dof_mpc.solvers import make_solver, NlpSolver
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -198,12 +198,13 @@ def scaling_rows(backends: list[str], horizons: list[int], duration: float) -> l
             s = variant_settings(b, CONFIGS['far'], horizon=N, noise_std=[0.0] * 4)
             mpc = MpcController(s)
             build = time.perf_counter() - t0
+            warm_up = 'own' if mpc._initial_warm is not None else warm_up_with_ipopt(mpc)
             res = simulate(s, 0, duration, controller=mpc)
             c = res.columns
             opt = np.asarray(c['optimizer_ms'][:-1], float)
             solve = np.asarray(c['solve_ms'][:-1], float)
             it = np.asarray(c['iterations'][:-1], float)
-            rows.append({'backend': b, 'N': N, 'build_s': build,
+            rows.append({'backend': b, 'N': N, 'build_s': build, 'warm_up': warm_up,
                          'opt_med_ms': _pct(opt, 50), 'opt_p95_ms': _pct(opt, 95),
                          'opt_max_ms': float(np.nanmax(opt)),
                          'solve_med_ms': _pct(solve, 50),
@@ -219,6 +220,24 @@ def scaling_rows(backends: list[str], horizons: list[int], duration: float) -> l
             for r in sel:
                 r['exponent'] = float(slope)
     return rows
+
+
+def warm_up_with_ipopt(mpc: MpcController) -> str:
+    """
+    Give a controller whose own cold solve failed IPOPT's plan from the start state.
+
+    The scaling table measures the per-solve time of warm-started solves; a back-end whose
+    cold start fails on a long horizon would otherwise show only fallbacks. (Uses the
+    controller's private warm start: a benchmark-only shortcut, said so in the table.)
+    """
+    s = mpc.settings
+    ref = NlpSolver(mpc.ocp, 'ipopt', warm=False, max_iter=3000)
+    res = ref.solve(mpc.cold_guess(s.x0), mpc.parameters(s.x0))
+    if not res.success:
+        return 'failed'
+    mpc._initial_warm = (res.w, res.lam_x, res.lam_g)
+    mpc.reset()
+    return 'ipopt'
 
 
 # ---------------------------------------------------------------------------
@@ -273,6 +292,7 @@ SC_COLS = [('backend', 'back-end', ''), ('N', 'N', 'd'), ('opt_med_ms', 'optimis
            ('opt_p95_ms', 'p95', '.2f'), ('opt_max_ms', 'max', '.1f'),
            ('solve_med_ms', 'solve median [ms]', '.2f'), ('iter_med', 'iterations', '.0f'),
            ('exponent', 'fit t ~ N^k: k', '.2f'), ('build_s', 'build [s]', '.1f'),
+           ('warm_up', 'warm-up', ''),
            ('success', 'reached', ''), ('fallbacks', 'fallbacks', 'd')]
 
 
@@ -343,6 +363,10 @@ def main(argv: list[str] | None = None) -> int:
         md_table(ol, OL_COLS),
         '',
         '## Scaling in N (dt = 0.1 s kept, so the horizon is N x 0.1 s; noise-free, far)',
+        '',
+        'warm-up "own": the controller\'s own cold solve at construction gave the first warm '
+        'start; "ipopt": it failed and IPOPT\'s solution was used instead (the time of the '
+        'warm solves is what this table measures).',
         '',
         md_table(sc, SC_COLS),
         '',
