@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.estimator import StateEstimator
@@ -55,9 +56,39 @@ class ControlLoop:
         """Start over: estimator back to its prior, no warm start, no torque history."""
         self.estimator.reset(*self.estimator.default_prior)
         self.controller.reset()
-        self.u_applied = np.zeros(NU)     # torque acting on the arm now (as far as we know)
+        self.u_applied = np.zeros(NU)     # torque acting at t_est (as far as we know)
         self.t_est: float | None = None   # time [s] the estimate refers to
         self.delays: deque[float] = deque(maxlen=DELAY_WINDOW)
+        # torques published but not yet integrated into the estimate: (acting from [s], u).
+        # A solve that overruns the sample period publishes after the next measurement was
+        # taken; that measurement must be fused at its own time, before the switch.
+        self.pending: list[tuple[float, np.ndarray]] = []
+
+    def _segments(self, t: float, u_at_t=None) -> tuple[list[tuple[float, np.ndarray]], Any]:
+        """Return [(duration, torque)] from t_est to t, and the torque acting at t."""
+        segs: list[tuple[float, np.ndarray]] = []
+        t0, u = self.t_est, self.u_applied
+        for ts, un in self.pending:
+            if ts > t:
+                break
+            if ts > t0:
+                segs.append((ts - t0, u))
+                t0 = ts
+            u = un
+        if u_at_t is not None:  # what the arm reports acting at t rules the last stretch
+            u = u_at_t
+        if t > t0:
+            segs.append((t - t0, u))
+        return segs, u
+
+    def _advance(self, t: float, u_at_t=None) -> None:
+        """Predict the estimate to t under the torques in force (pending switches applied)."""
+        segs, u = self._segments(t, u_at_t)
+        for h, uk in segs:
+            self.estimator.predict(uk, h)
+        self.pending = [p for p in self.pending if p[0] > t]
+        self.u_applied = np.asarray(u, float).copy()
+        self.t_est = max(self.t_est, t)
 
     @property
     def expected_delay(self) -> float:
@@ -73,13 +104,16 @@ class ControlLoop:
         `u_applied`: the torque the arm reports acting at t (e.g. JointState.effort); default:
         the last torque this loop published.
         """
-        if u_applied is not None:
-            self.u_applied = np.asarray(u_applied, float).reshape(NU)
+        u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
         est = self.estimator
         if self.t_est is not None and est.initialised:
-            est.predict(self.u_applied, max(t - self.t_est, 0.0))
+            self._advance(t, u_t)
+        else:
+            self.t_est = t
+            self.pending.clear()
+            if u_t is not None:
+                self.u_applied = u_t
         x_hat = est.correct(z).copy()
-        self.t_est = t
         d = self.expected_delay
         x_solve = x_hat
         if d > 0:
@@ -88,15 +122,12 @@ class ControlLoop:
         return LoopSample(x_hat, x_solve, d, step)
 
     def published(self, sample: LoopSample, t_published: float) -> None:
-        """Note that the torque of `sample` acts from t_published [s]; advance the estimate."""
+        """Note that the torque of `sample` acts from t_published [s] (integrated later)."""
         if self.t_est is None:
             return
-        d = max(t_published - self.t_est, 0.0)
-        self.delays.append(d)
-        if d > 0 and self.estimator.initialised:
-            self.estimator.predict(self.u_applied, d)
-            self.t_est += d
-        self.u_applied = np.asarray(sample.step.u, float).copy()
+        self.delays.append(max(t_published - self.t_est, 0.0))
+        self.pending.append((max(t_published, self.t_est),
+                             np.asarray(sample.step.u, float).copy()))
 
     def innovation_nis(self, z, t: float, u_applied=None, components=None) -> float | None:
         """
@@ -110,10 +141,9 @@ class ControlLoop:
         est = self.estimator
         if self.t_est is None or not est.initialised or est.mode != 'ekf':
             return None
-        u = self.u_applied if u_applied is None else np.asarray(u_applied, float).reshape(NU)
-        h = max(t - self.t_est, 0.0)
+        u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
         x, P = est.x, est.P
-        if h > 0:
+        for h, u in self._segments(t, u_t)[0]:
             x, A = est.propagate(x, u, h)
             P = A @ P @ A.T + est.Qw * (h / est.dt)
         idx = list(range(NX)) if components is None else list(components)
@@ -130,9 +160,7 @@ class ControlLoop:
         est = self.estimator
         if self.t_est is None or not est.initialised:
             return None
-        if t > self.t_est:
-            est.predict(self.u_applied, t - self.t_est)
-            self.t_est = t
+        self._advance(t)
         x_hat = est.x.copy()
         d = self.expected_delay
         x_solve = est.propagate(x_hat, self.u_applied, d)[0] if d > 0 else x_hat
@@ -143,5 +171,7 @@ class ControlLoop:
         """Estimate at time t without a measurement (prediction under the applied torque)."""
         if self.t_est is None or not self.estimator.initialised:
             return None
-        x, _ = self.estimator.propagate(self.estimator.x, self.u_applied, max(t - self.t_est, 0))
+        x = self.estimator.x
+        for h, u in self._segments(t)[0]:
+            x, _ = self.estimator.propagate(x, u, h)
         return x
