@@ -77,11 +77,16 @@ def test_record_sim_topics(tmp_path, sig):
     assert (bag / 'metadata.yaml').is_file() and list(bag.glob('*.mcap'))
     assert printed[JOINT_STATES] >= 20 and printed[GROUND_TRUTH] >= 20, printed
     assert abs(printed[JOINT_STATES] - printed[GROUND_TRUTH]) <= 1
-    # receive time (bag timestamp) follows the sample stamp by a little
+    # receive time (bag timestamp) follows the sample stamp; samples from the sim's
+    # TRANSIENT_LOCAL history (the recorder matched late) arrive in one burst, the live ones
+    # a little after their stamp
+    lags = []
     for t_ns, m in msgs[GROUND_TRUTH]:
         stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-        assert 0 <= t_ns - stamp < 1_000_000_000
+        assert t_ns >= stamp
+        lags.append(t_ns - stamp)
         assert list(m.name) == ['joint1', 'joint2'] and np.all(np.isfinite(m.position))
+    assert max(lags[-10:]) < 1_000_000_000, lags[-10:]
     truth = {(m.header.stamp.sec, m.header.stamp.nanosec) for _, m in msgs[GROUND_TRUTH]}
     meas = [(m.header.stamp.sec, m.header.stamp.nanosec) for _, m in msgs[JOINT_STATES]]
     assert sum(s in truth for s in meas) >= len(meas) - 1
