@@ -22,6 +22,9 @@ MPC_TOL = 1e-4  # optimality tolerance of each MPC solve
 # a state this far from the start of the warm start (e.g. the arm was reset) is solved cold
 JUMP_ANGLE = 0.5   # [rad]
 JUMP_SPEED = 3.0   # [rad/s]
+# without a usable plan: a torque against joint speeds beyond omega_max (tau . omega <= 0, so
+# the arm's energy can only fall); zero within the limit
+BRAKE_GAIN = 5.0   # [N m s/rad]
 
 
 @dataclass
@@ -90,6 +93,7 @@ class MpcController:
         # the last iterate of a failed solve, shifted: the next cold start begins there, so
         # solves cut short by the budget still make progress from sample to sample
         self._resume: np.ndarray | None = None
+        self._x_last: np.ndarray | None = None  # state of the last solve (for brake())
         self.consecutive_failures = 0
         self.u_prev = np.zeros(NU)
         self.fallbacks = 0
@@ -130,6 +134,7 @@ class MpcController:
         self.solves += 1
         if not np.all(np.isfinite(x)):
             return self._fallback('non-finite state', t0, 0.0, 0)
+        self._x_last = x
         cold = (self._warm is None
                 or self.consecutive_failures >= self.settings.fallback_cold_start
                 or self._jumped(x))
@@ -180,7 +185,7 @@ class MpcController:
 
     def _fallback(self, why: str, t0: float, opt_s: float, iters: int,
                   cold: bool = False) -> MpcStep:
-        """Use the next control of the last good plan (shifted); zero torque without one."""
+        """Use the next control of the last good plan (shifted); brake() without one."""
         self.fallbacks += 1
         self.failures += 1
         self.consecutive_failures += 1
@@ -189,13 +194,13 @@ class MpcController:
             # a used-up plan gives no torque: holding its last one for ever (every solve
             # failing) pumped energy into the arm until it spun at ~100 rad/s
             k = self._plan_age
-            u = self._plan_U[k] if k < self.N else np.zeros(NU)
+            u = self._plan_U[k] if k < self.N else self.brake(self._x_last)
             X, U = self._plan_X, self._plan_U
             if self._warm is not None:  # keep the warm start moving with time
                 w, lx, lg = self._warm
                 self._warm = self.ocp.shift(w, lx, lg)
         else:
-            u = np.zeros(NU)
+            u = self.brake(self._x_last)
             X = np.full((self.N + 1, NX), math.nan)
             U = np.zeros((self.N, NU))
         u = np.where(np.isfinite(u), u, 0.0)
@@ -203,6 +208,19 @@ class MpcController:
         self.u_prev = u
         return MpcStep(u, why, False, True, iters, time.perf_counter() - t0, opt_s, math.nan,
                        cold, X, U)
+
+    def brake(self, x: np.ndarray | None) -> np.ndarray:
+        """
+        Return the torque without a plan: zero within omega_max, against the excess beyond.
+
+        A restarted controller on an arm that fell and spins freely (no friction) may fail
+        every solve from there; braking the excess speed calms the arm until a solve works.
+        """
+        if x is None:
+            return np.zeros(NU)
+        w = np.asarray(x, float)[2:]
+        excess = np.sign(w) * np.maximum(np.abs(w) - self.settings.omega_max, 0.0)
+        return np.clip(-BRAKE_GAIN * excess, -self.tau_max, self.tau_max)
 
     def cold_guess(self, x: np.ndarray) -> np.ndarray:
         """

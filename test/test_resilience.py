@@ -248,3 +248,27 @@ def test_overrun_solve_torque_switch_after_the_next_sample(loop):
     loop.sample(est.propagate(x_k, u_old, 0.1)[0], 10.1, u_old)
     assert loop.t_est == 10.1 and [p[0] for p in loop.pending] == [10.15]
     np.testing.assert_allclose(loop.u_applied, u_old)
+
+
+def test_without_a_plan_the_fallback_brakes_excess_speed():
+    """Every solve failing on a spinning arm: torques against the excess speed, energy falls."""
+    from arm2dof_mpc import model
+    from arm2dof_mpc.plant import Plant
+
+    s = Settings(deadline=5.0, solve_budget=5.0, initial_state=[-2.0, 1.0, -9.0, 5.0],
+                 noise_std=[0.0] * 4)
+    mpc = MpcController(s)
+    np.testing.assert_array_equal(mpc.brake(np.array([0.0, 0.0, 2.0, -2.4])), [0.0, 0.0])
+    np.testing.assert_allclose(mpc.brake(np.array([0.0, 0.0, 3.5, -4.5])), [-5.0, 10.0])
+    FailureInjector(count=1000).install(mpc)
+    mpc._initial_warm = None
+    mpc.reset()
+    plant = Plant.from_settings(s)
+    e0 = model.energy(plant.x, s.arm())
+    for _ in range(30):
+        step = mpc.solve(plant.x)
+        assert step.fallback and np.all(np.abs(step.u) <= s.tau_max)
+        assert float(step.u @ plant.x[2:]) <= 0.0  # never pushes along the motion
+        plant.set_torque(step.u)
+        plant.advance(0.1)
+    assert model.energy(plant.x, s.arm()) < e0 - 10.0  # [J]
