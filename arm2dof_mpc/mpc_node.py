@@ -54,6 +54,7 @@ class MpcNode(Node):
         # bad, missing and jumping measurements (resilience.py); coasting runs on the timer
         self.supervisor = MeasurementSupervisor.from_settings(self.loop, s)
         self.status_ns: int | None = None  # last measurement status published
+        self.stop_reported = False  # the ERROR status went out since commanding stopped
         self.injector = FailureInjector(s.inject_solver_failures, s.inject_failures_after)
         if self.injector.active:
             self.injector.install(self.controller)
@@ -111,11 +112,12 @@ class MpcNode(Node):
         if solved is not None:
             self._publish(solved, t_start, now_ns)
         elif not self.supervisor.commanding and (
-                self.status_ns is None
+                not self.stop_reported or self.status_ns is None
                 or now_ns - self.status_ns >= STOPPED_STATUS_PERIOD * 1e9):
             msg = DiagnosticArray(status=[self._measurement_status(now_ns)])
             msg.header.stamp = ns_to_stamp(now_ns)
             self.diag_pub.publish(msg)
+            self.stop_reported = True
 
     def _log_events(self, now_ns: int) -> None:
         """Log what the supervisor noticed (rejects and coasting throttled per kind)."""
@@ -136,6 +138,7 @@ class MpcNode(Node):
         """Publish the torque of a solve, then the estimate, plan, markers and diagnostics."""
         sample, stamp_ns = solved.sample, solved.stamp_ns
         step = sample.step
+        self.stop_reported = False
         self.command_pub.publish(torque_to_command(step.u))
         solve_ms = (time.perf_counter() - t_start) * 1e3
         self.supervisor.published(solved, self.get_clock().now().nanoseconds)

@@ -88,7 +88,7 @@ def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], lis
         for fault in fh.MEASUREMENT_FAULTS:
             run(fh.measurement_case, fault)
         run(fh.flood_case)
-        run(fh.gap_case, 0.4, settings.max_measurement_gap)
+        run(fh.gap_case, 0.3, settings.max_measurement_gap)
         run(fh.gap_case, 1.5, settings.max_measurement_gap)
         run(fh.command_case)
         run(fh.reset_case)

@@ -1,0 +1,299 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Fault suite on real processes: bad input, gaps, restarts, solver trouble, load, recording."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+import signal
+import time
+
+from arm2dof_mpc import fault_harness as fh
+from arm2dof_mpc.bag import read_messages, topic_counts
+from arm2dof_mpc.cli import write_run_parameters
+from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.recorder import BagSink, parse_counts
+from arm2dof_mpc.resilience import MEASUREMENT_DIAG_NAME, REJECT_KINDS
+from arm2dof_mpc.topics import COMMANDS, DIAG_NAME, ESTIMATED_STATE, JOINT_STATES
+import numpy as np
+import pytest
+from ros_probe import CONFIG
+
+# the suite asserts the fault handling, not the real-time margin: on a shared 2-core machine a
+# solve budget of the whole deadline keeps the controller's own failures out of the picture
+SETTINGS = load_settings(CONFIG)
+SETTINGS = SETTINGS.replace(solve_budget=SETTINGS.deadline)
+UPRIGHT_WAIT = 60.0   # [s] swing-up (or a new one after a fall) on a loaded machine
+WARN, ERROR = bytes([1]), bytes([2])
+
+
+def _system(out: Path, settings=SETTINGS, **kw) -> fh.FaultSystem:
+    out.mkdir(parents=True, exist_ok=True)
+    return fh.FaultSystem(out, write_run_parameters(out, settings), **kw)
+
+
+def _commands_ok(system: fh.FaultSystem, since: float = -math.inf) -> None:
+    """Every command from mpc_node (seen in its estimate's effort too) is finite and bounded."""
+    assert system.bad_commands(since, tau_max=SETTINGS.tau_max) == 0
+    for _, msg in system.witness.messages(ESTIMATED_STATE, since):
+        assert all(math.isfinite(v) and abs(v) <= SETTINGS.tau_max for v in msg.effort)
+
+
+@pytest.fixture(scope='module')
+def system(tmp_path_factory):
+    """Start mpc_node (behind the relay) and sim_node, swing up, then start the recorder."""
+    sys_ = _system(tmp_path_factory.mktemp('faults'))
+    try:
+        sys_.start('mpc_node')
+        sys_.start('sim_node')
+        assert sys_.witness.wait_matched(), 'mpc_node or sim_node not matched'
+        assert sys_.wait_upright(UPRIGHT_WAIT) is not None, 'no swing-up'
+        sys_.start_recorder()  # after the nodes: must still lose nothing
+        yield sys_
+    finally:
+        codes = sys_.close()
+    assert all(c == 0 for c in codes.values()), codes
+
+
+@pytest.fixture
+def upright(system):
+    """Wait until the arm is up (a previous fault may have dropped it), then hand over."""
+    assert system.wait_upright(UPRIGHT_WAIT) is not None, 'the arm did not get upright'
+    return system
+
+
+def test_bad_measurements_rejected_per_kind(upright):
+    """Each bad /joint_states kind is rejected and counted exactly; reordered ones are used."""
+    system = upright
+    before = system.mpc_values()
+    t0 = time.monotonic()
+    want: dict[str, int] = {}
+    for fault in fh.MEASUREMENT_FAULTS:
+        n = system.witness.replace_next(fault.make, fault.burst)
+        assert n == fault.burst
+        if fault.kind:
+            want[fault.kind] = want.get(fault.kind, 0) + n
+        time.sleep(1.0)
+    end = time.monotonic()
+    time.sleep(1.0)
+    after = system.mpc_values(end + 0.5)
+    got = {k: int(after[f'rejected_{k}']) - int(before[f'rejected_{k}']) for k in REJECT_KINDS}
+    dropped = int(after['measurements_dropped']) - int(before['measurements_dropped'])
+    # real measurements of an arm the faults disturbed may be outliers too
+    assert got['outlier'] >= want['outlier'], (got, want)
+    got['outlier'] = want['outlier']
+    # a bad message replaced in the depth-1 queue by a newer one (the node was busy) never
+    # reaches the check: it shows as a dropped sample instead
+    assert all(1 <= got[k] <= want[k] for k in want), (got, want)
+    assert sum(want.values()) - sum(got.values()) <= dropped, (got, want, dropped)
+    assert all(got[k] == 0 for k in REJECT_KINDS if k not in want), got
+    assert len(want) == 10
+    coasts = int(after['coast_solves']) - int(before['coast_solves'])
+    assert coasts >= len(want), 'rejected samples were not replaced by solves on the prediction'
+    levels = {st.level for _, st in system.witness.statuses(MEASUREMENT_DIAG_NAME, t0, end)}
+    assert WARN in levels and ERROR not in levels
+    assert 'rejected /joint_states (duplicate_names)' in system.node('mpc_node').output()
+    assert system.node('mpc_node').alive()
+    _commands_ok(system, t0)
+    assert system.wait_upright(UPRIGHT_WAIT, since=end) is not None
+
+
+def test_flood_of_bad_measurements(upright):
+    """200 NaN measurements at 1 kHz on top of the real ones: rejected, no pile-up of solves."""
+    res = fh.flood_case(upright)
+    assert res.ok, res.line()
+    assert res.counts.get('coast_solves', 0) <= 10, res.line()  # not one solve per bad message
+    _commands_ok(upright, res.window[0])
+
+
+def test_short_gap_coasts_on_the_prediction(upright):
+    """0.3 s without measurements (+ a period < max_measurement_gap): coast, no stop."""
+    res = fh.gap_case(upright, 0.3, SETTINGS.max_measurement_gap)
+    assert res.ok, res.line()
+    assert res.bad_commands == 0
+
+
+def test_long_gap_stops_reports_error_and_resumes(upright):
+    """1.5 s without measurements: coast, then no commands and ERROR; resume re-initialised."""
+    res = fh.gap_case(upright, 1.5, SETTINGS.max_measurement_gap)
+    assert res.ok, res.line()
+    assert res.bad_commands == 0
+    assert 'commands stopped' in upright.node('mpc_node').output()
+    assert res.recovered_s is not None, res.line()
+
+
+def test_bad_commands_to_sim(upright):
+    """Wrong length and NaN/Inf torques are rejected, 1e9 N m saturated; the plant stays finite."""
+    res = fh.command_case(upright)
+    assert res.ok, res.line()
+    assert res.bad_commands == 0
+    assert upright.wait_upright(UPRIGHT_WAIT, since=res.window[1]) is not None
+
+
+def test_sim_reset_detected_as_a_jump(upright):
+    """~/reset puts the arm at x0: two outliers, then a re-initialisation and a new swing-up."""
+    res = fh.reset_case(upright)
+    assert res.ok, res.line()
+    assert res.counts.get('resets_jump') == 1 and res.counts.get('rejected_outlier') == 2
+    assert res.recovered_s is not None, res.line()
+    _commands_ok(upright, res.window[0])
+
+
+def test_mpc_killed_and_restarted(upright):
+    """SIGKILL mpc_node: zero torque after the timeout; the new one cold-starts and swings up."""
+    res = fh.mpc_restart_case(upright, SETTINGS.command_timeout)
+    assert res.ok, res.line()
+    assert res.recovered_s is not None, res.line()
+    _commands_ok(upright, res.window[0])
+
+
+def test_sim_killed_and_restarted(upright):
+    """SIGKILL sim_node: mpc_node stops and reports ERROR, then resumes on the new sim."""
+    res = fh.sim_restart_case(upright)
+    assert res.ok, res.line()
+    assert res.counts.get('outages') == 1, res.counts
+    assert res.recovered_s is not None, res.line()
+    _commands_ok(upright, res.window[0])
+
+
+def test_recording_lost_nothing(system):
+    """The recorder, started late and with nodes restarted under it, lost no message."""
+    start = system.instances['record'][-1].started
+    assert system.stop_recorder(signal.SIGTERM) == 0
+    readable, found, counts = fh.bag_state(system.bag)
+    assert readable and counts, found
+    assert parse_counts(system.node('record').output()) == counts
+    assert fh.bag_losses(system, since=start) == dict.fromkeys(
+        [fh.GROUND_TRUTH, COMMANDS, ESTIMATED_STATE, fh.PREDICTED_TRAJECTORY, fh.DIAGNOSTICS],
+        0)
+    # both sim_node runs and both mpc_node runs are in it
+    assert len(system.instances['sim_node']) == 2 and len(system.instances['mpc_node']) == 2
+    truth = read_messages(system.bag, [fh.GROUND_TRUTH])[fh.GROUND_TRUTH]
+    assert all(np.all(np.isfinite(m.position)) for _, m in truth)
+
+
+# ---------------------------------------------------------------------------
+# solver trouble and load: one mpc_node each, started with the fault
+# ---------------------------------------------------------------------------
+
+def _run(system: fh.FaultSystem, seconds: float) -> tuple[float, float]:
+    system.start('mpc_node')
+    system.start('sim_node')
+    assert system.witness.wait_matched()
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    return t0, time.monotonic()
+
+
+@pytest.mark.parametrize('args, status', [
+    (['-p', 'max_iter:=1'], 'Maximum_Iterations_Exceeded'),
+    (['-p', 'solve_budget:=0.0001'], 'Maximum_WallTime_Exceeded'),
+], ids=['max_iter_1', 'budget_0.1ms'])
+def test_solver_failures_fall_back_never_crash(tmp_path, args, status):
+    """A solver that fails (almost) every time: fallbacks and WARN, finite bounded torques."""
+    system = _system(tmp_path, mpc_args=args)
+    try:
+        t0, end = _run(system, 6.0)
+        st = system.witness.statuses(DIAG_NAME, t0, end)
+        assert len(st) >= 30
+        values = [{kv.key: kv.value for kv in s.values} for _, s in st]
+        fallbacks = [s for _, s in st if 'fallback' in s.message or 'cannot control' in s.message]
+        assert len(fallbacks) >= len(st) // 2
+        assert any(v['solver_status'] == status for v in values)
+        assert all(s.level in (WARN, ERROR) for s in fallbacks)
+        assert system.node('mpc_node').alive()
+        _commands_ok(system)
+        assert len(system.witness.messages(COMMANDS, t0, end)) >= 30  # still commanding
+    finally:
+        codes = system.close()
+    assert codes == {'sim_node': 0, 'mpc_node': 0}, codes
+
+
+def test_injected_solver_failures_then_recovery(tmp_path):
+    """The test hook fails solves 41..50: ten fallbacks with WARN, then OK solves again."""
+    system = _system(tmp_path, mpc_args=['-p', 'inject_solver_failures:=10',
+                                         '-p', 'inject_failures_after:=40'])
+    try:
+        t0, end = _run(system, 9.0)
+        st = system.witness.statuses(DIAG_NAME, t0, end)
+        injected = [(t, s) for t, s in st if 'Injected_Failure' in s.message]
+        assert len(injected) == 10, [s.message for _, s in st]
+        assert all(s.level == WARN for _, s in injected)
+        last = injected[-1][0]
+        after = [s for t, s in st if t > last]
+        assert sum(s.level == bytes([0]) for s in after) >= 5, [s.message for s in after]
+        assert 'TEST HOOK' in system.node('mpc_node').output()
+        _commands_ok(system)
+        assert system.wait_upright(UPRIGHT_WAIT, since=last) is not None
+    finally:
+        system.close()
+
+
+def test_load_solves_on_the_newest_measurement_only(tmp_path):
+    """50 Hz with N = 100: slower than the sample rate; drops counted, no queue builds up."""
+    s = SETTINGS.replace(rate_hz=50.0, horizon=100, dt=0.02, deadline=0.02, solve_budget=0.02)
+    system = _system(tmp_path, settings=s)
+    try:
+        t0, end = _run(system, 8.0)
+        samples = len(system.witness.messages(JOINT_STATES, t0, end))
+        st = [{kv.key: kv.value for kv in x.values}
+              for _, x in system.witness.statuses(DIAG_NAME, t0, end)]
+        measured = [v for v in st if v['coasted'] == 'false']
+        assert samples >= 200 and len(measured) < samples
+        values = system.mpc_values()
+        assert int(values['measurements_dropped']) > 0, values
+        assert int(st[-1]['deadline_misses']) > 0
+        age = np.array([float(v['measurement_age_ms']) for v in measured])
+        half = len(age) // 2
+        # a queue would make the age grow; depth 1 keeps it at about one solve
+        assert np.median(age[half:]) < 150.0 and np.median(age[half:]) < 2 * np.median(
+            age[:half]) + 40.0, age
+        _commands_ok(system)
+    finally:
+        codes = system.close()
+    assert codes == {'sim_node': 0, 'mpc_node': 0}, codes
+
+
+# ---------------------------------------------------------------------------
+# recording
+# ---------------------------------------------------------------------------
+
+def test_recorder_signal_at_any_moment(tmp_path):
+    """SIGINT or SIGTERM at any moment of a recorder's life: a bag that opens, or none."""
+    system = _system(tmp_path, relay=False)
+    try:
+        system.start('sim_node')
+        recorded = 0
+        for delay in (0.0, 0.3, 1.0, 2.5, 5.0):
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                res = fh.recorder_signal_case(system, delay, sig)
+                assert res.ok, res.line()
+                if system.bag.exists():
+                    recorded = max(recorded, topic_counts(system.bag).get(JOINT_STATES, 0))
+        assert recorded > 0  # the later ones got far enough to record samples
+    finally:
+        system.close()
+
+
+def test_recorder_refuses_bad_paths(tmp_path):
+    """An existing bag or folder, a path below a file, an impossible name: one line, no harm."""
+    system = _system(tmp_path / 'sys', relay=False)
+    try:
+        bag = tmp_path / 'bag'
+        sink = BagSink(bag)
+        sink.add_topic(JOINT_STATES, 'sensor_msgs/msg/JointState')
+        sink.close()
+        cases = [
+            ('an existing bag', bag, None),
+            ('an existing empty folder', tmp_path / 'empty', lambda p: p.mkdir()),
+            ('a path below a file', tmp_path / 'file' / 'bag', lambda p: p.parent.write_text('')),
+            ('a 300-character name', tmp_path / ('b' * 300), None),
+            ('a folder it cannot create', Path('/proc/arm2dof_bag'), None),
+        ]
+        for label, path, prepare in cases:
+            res = fh.recorder_path_case(system, label, path, prepare)
+            assert res.ok, res.line()
+        assert topic_counts(bag) == {JOINT_STATES: 0}  # the existing bag is untouched
+    finally:
+        system.close()
