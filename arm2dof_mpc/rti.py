@@ -25,7 +25,13 @@ Hessian of the Lagrangian ('exact', regularised the same way). A warm call (mult
 given) takes one full step from the shifted previous solution, as real-time iteration
 does; a cold call (no multipliers, or a `warm=False` solver) iterates SQP with a
 backtracking line search on the L1 merit function until the step and the constraint
-violation are below `tol`.
+violation are below `tol`, or to an acceptable level (see ACCEPT_*).
+
+Measured alternatives (400 closed-loop QPs, N = 20, this 2-core machine): Gauss-Newton beat
+the exact Hessian (20-30 % slower steps, an occasional indefinite QP, the same closed loop);
+of the QP solvers in the casadi wheel only HPIPM is fast enough (median 0.3-0.5 ms; qpOASES
+31-75 ms, OSQP 32 ms with 42 % unconverged, proxQP 98 ms, DAQP 4 ms with 2 % failures, qrqp
+7 ms and 'success' on points 0.2 off the constraints, FATROP's QP interface an assertion).
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ import numpy as np
 
 __all__ = ['RtiSolver', 'QP_SOLVERS', 'HESSIANS']
 
-QP_SOLVERS = ('hpipm', 'qrqp')
+QP_SOLVERS = ('hpipm',)
 HESSIANS = ('gauss-newton', 'exact')
 QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_INF (1e8 stalls)
 # chosen by measurement on closed-loop RTI QPs (400 at N = 20, far and near objects; 42 at
@@ -229,14 +235,10 @@ class _StageQp:
         # error_on_fail stays off: inside an MX function a failing solver prints every input
         # to stderr; the step checks the QP's KKT conditions itself instead (see below)
         opts: dict = {'error_on_fail': False, 'print_time': False}
-        if name == 'hpipm':
-            hp = dict(HPIPM_OPTIONS)
-            hp.update(qp_options)
-            opts.update({'N': self.N, 'nx': self.nx_stage, 'nu': self.nu_stage + [0],
-                         'ng': self.ng_stage, 'inf': QP_INF, 'hpipm': hp})
-        else:
-            opts.update({'print_iter': False, 'print_header': False, 'print_info': False})
-            opts.update(qp_options)
+        hp = dict(HPIPM_OPTIONS)
+        hp.update(qp_options)
+        opts.update({'N': self.N, 'nx': self.nx_stage, 'nu': self.nu_stage + [0],
+                     'ng': self.ng_stage, 'inf': QP_INF, 'hpipm': hp})
         try:
             self.qp = ca.conic('rti_qp', name, {'h': self.H_sp, 'a': self.J_sp}, opts)
         except RuntimeError as exc:
