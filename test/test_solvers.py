@@ -158,8 +158,9 @@ def test_fatrop_order_round_trip(near_ocp):
     assert sorted(order.perm.tolist()) == list(range(ocp.ng))
 
 
-def test_jit_without_compiler_is_a_clear_error(monkeypatch, near_ocp):
+def test_jit_without_compiler_is_a_clear_error(monkeypatch, tmp_path, near_ocp):
     """Stop with a message naming jit and the compiler when no C compiler is found."""
+    monkeypatch.setenv('ARM2DOF_MPC_CACHE', str(tmp_path))   # nothing compiled yet
     monkeypatch.setattr(jit_cache.shutil, 'which', lambda name: None)
     with pytest.raises(ConfigError, match='jit = true needs a C compiler'):
         NlpSolver(near_ocp[1], 'ipopt', jit=True)
