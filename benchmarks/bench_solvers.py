@@ -297,7 +297,7 @@ SC_COLS = [('backend', 'back-end', ''), ('N', 'N', 'd'), ('opt_med_ms', 'optimis
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run every table and write them."""
+    """Run the tables and write them."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument('--out', default=None, help='output folder (default runs/bench-<time>)')
     ap.add_argument('--quick', action='store_true',
@@ -305,7 +305,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--backends', default='ipopt,fatrop,rti')
     ap.add_argument('--no-jit', action='store_true', help='skip the ipopt+jit, rti+jit rows')
     ap.add_argument('--duration', type=float, default=10.0, help='closed-loop seconds')
+    ap.add_argument('--sections', default='closed,fast,open,scaling',
+                    help='comma list of closed, fast, open, scaling')
+    ap.add_argument('--fast-backend', default=None,
+                    help='back-end of the 50 Hz run (default: the fastest closed-loop one)')
     args = ap.parse_args(argv)
+    sections = set(args.sections.split(','))
     out = Path(args.out or ROOT / 'runs' / time.strftime('bench-%Y%m%d-%H%M%S'))
     out.mkdir(parents=True, exist_ok=True)
     backends = args.backends.split(',')
@@ -317,31 +322,14 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(3 if args.quick else 10))
     horizons = [10, 20, 40, 80] if args.quick else [10, 20, 40, 80, 160]
     t_start = time.perf_counter()
-
-    runs, pooled = closed_loop(backends, seeds, args.duration, {}, 'closed loop')
-    cl = summarise(runs, pooled, backends)
-    ol = open_loop_rows([b for b in backends if '+' not in b], 1 if args.quick else 3)
-    sc = scaling_rows([b for b in backends if '+' not in b], horizons,
-                      4.0 if args.quick else 6.0)
-    # ---- the fastest back-end (median of the MpcController call over all scenarios) ----
-    overall = [r for r in cl if r['case'] == 'all']
-    fastest = min(overall, key=lambda r: r['solve_med_ms'])['backend']
-    fruns, fpooled = closed_loop([fastest], seeds[:2] if args.quick else seeds, 8.0, FAST,
-                                 f'50 Hz ({fastest})')
-    fast = summarise(fruns, fpooled, [fastest])
-
-    write_csv(out / 'closed_loop_runs.csv', runs + fruns)
-    write_csv(out / 'closed_loop.csv', cl)
-    write_csv(out / 'open_loop.csv', ol)
-    write_csv(out / 'scaling.csv', sc)
-    write_csv(out / 'fast_loop.csv', fast)
+    load0 = _load()
     import platform
     md = [
         '# Solver back-ends (benchmarks/bench_solvers.py)',
         '',
         f'Machine: {platform.node()}, {platform.processor() or platform.machine()}, '
         f'{_cpus()} CPUs (shared), Python {platform.python_version()}; '
-        f'{time.strftime("%Y-%m-%d %H:%M")}; total {time.perf_counter() - t_start:.0f} s.',
+        f'{time.strftime("%Y-%m-%d %H:%M")}.',
         f'Command: python benchmarks/bench_solvers.py {" ".join(argv or sys.argv[1:])}',
         '',
         '"solve" is the whole MpcController call (what `solve_ms` and the diagnostics '
@@ -350,32 +338,58 @@ def main(argv: list[str] | None = None) -> int:
         '"+jit": jit = true (compiled once, cached on disk). Targets: '
         + '; '.join(f'{k}: {v}' for k, v in TARGETS.items()) + '.',
         '',
-        '## Closed loop (rate 10 Hz, dt 0.1 s, N = 20, EKF)',
-        '',
-        md_table(cl, CL_COLS),
-        '',
-        f'## {fastest} at 50 Hz, dt 0.02 s, N = 100 (2 s horizon), deadline 20 ms',
-        '',
-        md_table(fast, CL_COLS),
-        '',
-        '## Open loop (paper III-A: N = 100, hard limits, terminal hold, cold solve)',
-        '',
-        md_table(ol, OL_COLS),
-        '',
-        '## Scaling in N (dt = 0.1 s kept, so the horizon is N x 0.1 s; noise-free, far)',
-        '',
-        'warm-up "own": the controller\'s own cold solve at construction gave the first warm '
-        'start; "ipopt": it failed and IPOPT\'s solution was used instead (the time of the '
-        'warm solves is what this table measures).',
-        '',
-        md_table(sc, SC_COLS),
-        '',
     ]
+    runs: list[dict] = []
+    fastest = args.fast_backend
+    if 'closed' in sections:
+        runs, pooled = closed_loop(backends, seeds, args.duration, {}, 'closed loop')
+        cl = summarise(runs, pooled, backends)
+        write_csv(out / 'closed_loop.csv', cl)
+        md += ['## Closed loop (rate 10 Hz, dt 0.1 s, N = 20, EKF)', '', md_table(cl, CL_COLS),
+               '']
+        overall = [r for r in cl if r['case'] == 'all']
+        fastest = fastest or min(overall, key=lambda r: r['solve_med_ms'])['backend']
+    if 'fast' in sections:
+        fastest = fastest or ('rti+jit' if jit else 'rti')
+        fruns, fpooled = closed_loop([fastest], seeds[:2] if args.quick else seeds, 8.0, FAST,
+                                     f'50 Hz ({fastest})')
+        runs += fruns
+        fast = summarise(fruns, fpooled, [fastest])
+        write_csv(out / 'fast_loop.csv', fast)
+        md += [f'## {fastest} at 50 Hz, dt 0.02 s, N = 100 (2 s horizon), deadline 20 ms', '',
+               md_table(fast, CL_COLS), '']
+    if runs:
+        write_csv(out / 'closed_loop_runs.csv', runs)
+    if 'open' in sections:
+        ol = open_loop_rows([b for b in backends if '+' not in b], 1 if args.quick else 3)
+        write_csv(out / 'open_loop.csv', ol)
+        md += ['## Open loop (paper III-A: N = 100, hard limits, terminal hold, cold solve)', '',
+               md_table(ol, OL_COLS), '']
+    if 'scaling' in sections:
+        sc = scaling_rows([b for b in backends if '+' not in b], horizons,
+                          4.0 if args.quick else 6.0)
+        write_csv(out / 'scaling.csv', sc)
+        md += ['## Scaling in N (dt = 0.1 s kept, so the horizon is N x 0.1 s; noise-free, far)',
+               '',
+               'warm-up "own": the controller\'s own cold solve at construction gave the first '
+               'warm start; "ipopt": it failed and IPOPT\'s solution was used instead (the time '
+               'of the warm solves is what this table measures).',
+               '', md_table(sc, SC_COLS), '']
+    md += [f'Total {time.perf_counter() - t_start:.0f} s; load average (1 min) {load0} at the '
+           f'start, {_load()} at the end (other work on the machine inflates every time).', '']
     text = '\n'.join(md)
     (out / 'solvers.md').write_text(text)
     print(text)
     print(f'wrote {out}')
     return 0
+
+
+def _load() -> str:
+    import os
+    try:
+        return f'{os.getloadavg()[0]:.2f}'
+    except OSError:
+        return '?'
 
 
 def _cpus() -> int:
