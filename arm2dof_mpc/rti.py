@@ -287,7 +287,8 @@ class RtiSolver:
     def __init__(self, ocp: MultipleShooting, *, warm: bool = True, max_iter: int = 100,
                  max_wall_time: float | None = None, tol: float = 1e-6, jit: bool = False,
                  print_level: int = 0, qp_solver: str = 'hpipm',
-                 hessian: str = 'gauss-newton', qp_options: dict | None = None) -> None:
+                 hessian: str = 'gauss-newton', qp_options: dict | None = None,
+                 steps: int = 1) -> None:
         if qp_solver not in QP_SOLVERS:
             raise ConfigError(f'rti qp_solver = {qp_solver!r}: allowed: {", ".join(QP_SOLVERS)}')
         if hessian not in HESSIANS:
@@ -297,6 +298,7 @@ class RtiSolver:
         self.max_iter = int(max_iter)
         self.max_wall_time = max_wall_time
         self.tol = float(tol)
+        self.steps = max(1, int(steps))     # full SQP steps per warm call (RTI: 1)
         self._build = {'hessian': hessian, 'qp_solver': qp_solver,
                        'qp_options': qp_options or {}, 'jit': jit}
         self._qps: dict[bool, _StageQp] = {}
@@ -347,8 +349,11 @@ class RtiSolver:
             lam_x = lam_x.full().ravel()
             if one_step:
                 z = np.clip(z + dz, lbz, ubz)
+                lam_c, lam_z = lam_a, lam_x
+                if iters < self.steps:
+                    continue
                 f, c = float(f1), c1.full().ravel()
-                return self._result(qp, z, lam_x, lam_a, f, c, 'rti_step', True, iters, t0)
+                return self._result(qp, z, lam_z, lam_c, f, c, 'rti_step', True, iters, t0)
             c0 = c0.full().ravel()
             alpha, f, c = self._line_search(qp, z, dz, p, float(f0), c0, float(df),
                                             float(f1), c1.full().ravel(), lam_a)
