@@ -116,7 +116,9 @@ class NlpSolver:
                            float(viol.max()) if viol.size else 0.0)
 
 
-# FATROP options of the warm-started solver (chosen by measurement, see bench_solvers.py)
+# FATROP options of the warm-started solver, by measurement (4 closed loops each, far/near,
+# paper noise): defaults 8 iterations (median) and 2 fallbacks; mu_init 1e-3 alone 6
+# fallbacks; mu_init = bound_push = 1e-3 7 iterations, none; 1e-4 (with bound_frac) 11
 FATROP_WARM: dict = {'mu_init': 1e-3, 'bound_push': 1e-3}
 FATROP_STATUS = {0: 'Solve_Succeeded', 1: 'Maximum_Iterations_Exceeded'}
 
