@@ -343,8 +343,11 @@ class RtiSolver:
             dz = dz.full().ravel()
             kkt = kkt.full().ravel()
             if not (np.all(np.isfinite(dz)) and np.all(kkt <= QP_KKT_TOL)):
-                return self._failed('QP failed: KKT residuals (primal, dual, complementarity) '
-                                    f'{kkt[0]:.1e}, {kkt[1]:.1e}, {kkt[2]:.1e}', t0, iters)
+                # the iterate before the failed step (finite: a cold start may resume there)
+                why = ('QP failed: KKT residuals (primal, dual, complementarity) '
+                       f'{kkt[0]:.1e}, {kkt[1]:.1e}, {kkt[2]:.1e}')
+                return self._result(qp, z, lam_z, lam_c, float(f0), c0.full().ravel(), why,
+                                    False, iters, t0)
             lam_a = lam_a.full().ravel()
             lam_x = lam_x.full().ravel()
             if one_step:
