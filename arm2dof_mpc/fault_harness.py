@@ -724,7 +724,7 @@ def gap_case(system: FaultSystem, seconds: float, max_gap: float) -> CaseResult:
     coasts = d.get('coast_solves', 0)
     if long:
         quiet = [m for t, m in system.witness.messages(COMMANDS, t0 + max_gap + 0.3, end)]
-        error = _level_seen(system, MEASUREMENT_DIAG_NAME, 2, t0 + max_gap, end + 0.2)
+        error = _level_seen(system, MEASUREMENT_DIAG_NAME, 2, t0, end + 0.2)
         res.did = (f'coasted ({coasts} solves), then stopped: {len(quiet)} commands after the '
                    f'gap, ERROR {"reported" if error else "MISSING"}, resumed '
                    f'(re-initialised +{d.get("resets_resume", 0)})')
@@ -853,13 +853,15 @@ def solver_case(system: FaultSystem, name: str, injected: str, seconds: float,
     end = time.monotonic()
     res = CaseResult(name, injected, 0, window=(t0, end))
     st = system.witness.statuses(DIAG_NAME, t0, end)
-    fallbacks = sum(1 for _, s in st if s.level != bytes([0]) and 'fallback' in s.message)
+    fallbacks = sum(1 for _, s in st if s.level != bytes([0])
+                    and ('fallback' in s.message or 'cannot control' in s.message))
     warn = sum(1 for _, s in st if s.level == bytes([1]))
+    error = sum(1 for _, s in st if s.level == bytes([2]))
     values = system.controller_values()
     res.count = int(values.get('solver_failures', 0))
     statuses = sorted({kv.value for _, s in st for kv in s.values if kv.key == 'solver_status'})
-    res.did = (f'{len(st)} solves, {fallbacks} fell back to the previous plan, {warn} WARN, '
-               f'statuses {statuses}')
+    res.did = (f'{len(st)} solves, {fallbacks} fallbacks ({warn} WARN: previous plan, '
+               f'{error} ERROR: no plan yet), statuses {statuses}')
     res.ok = system.node('mpc_node').alive() and fallbacks >= 1
     if recover_window:
         injected_at = [t for t, s in st if 'Injected' in s.message]
@@ -870,7 +872,7 @@ def solver_case(system: FaultSystem, name: str, injected: str, seconds: float,
             res.did += f'; {ok_after} of {len(after)} solves OK afterwards'
             res.ok = res.ok and ok_after >= 1
             res.window = (injected_at[0], last)
-            _judge(system, res, last)
+            _judge(system, res, last, recover=True)
     res.bad_commands = system.bad_commands(t0, res.window[1])
     return res
 

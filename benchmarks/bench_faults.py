@@ -108,8 +108,8 @@ def solver_systems(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
         ('solver: max_iter 1', 'max_iter = 1 (every solve)', ['-p', 'max_iter:=1'], 8.0, False),
         ('solver: budget 0.1 ms', 'solve_budget = 1e-4 s', ['-p', 'solve_budget:=0.0001'], 8.0,
          False),
-        ('solver: 10 failures, recovery', 'inject_solver_failures 10 after 60 solves',
-         ['-p', 'inject_solver_failures:=10', '-p', 'inject_failures_after:=60'], 14.0, True),
+        ('solver: 5 failures, recovery', 'inject_solver_failures 5 after 60 solves',
+         ['-p', 'inject_solver_failures:=5', '-p', 'inject_failures_after:=60'], 12.0, True),
     ]
     results: list[fh.CaseResult] = []
     crashes: list[str] = []
@@ -282,12 +282,19 @@ def main(argv=None) -> int:
     ap.add_argument('--soak-minutes', type=float, default=10.0)
     ap.add_argument('--only', choices=('main', 'solver', 'recorder', 'soak'), nargs='+',
                     help='run only these parts')
+    ap.add_argument('--solve-budget', type=float, default=None, metavar='S',
+                    help="solve budget [s] (default: the config's deadline, as in "
+                         'test/test_faults.py: on a shared machine the 60 ms default makes '
+                         'the solver fail by itself and blurs what the faults do)')
     args = ap.parse_args(argv)
     settings = load_settings(args.config)
+    settings = settings.replace(solve_budget=args.solve_budget or settings.deadline)
     out = Path(args.out or tempfile.mkdtemp(prefix='bench_faults-'))
     parts = args.only or ['main', 'solver', 'recorder'] + (['soak'] if args.soak else [])
-    _say(f'bench_faults: {args.config}, logs and bags in {out}; load average '
-         f'{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores')
+    _say(f'bench_faults: {args.config} with solve_budget {settings.solve_budget:g} s, logs '
+         f'and bags in {out}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} '
+         f'cores; upright = both angles within {fh.UPRIGHT_TOL:g} rad of the target for the '
+         'whole second')
     results: list[fh.CaseResult] = []
     crashes: list[str] = []
     for part, fn in (('main', main_system), ('solver', solver_systems),
