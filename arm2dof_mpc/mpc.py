@@ -118,13 +118,17 @@ class MpcController:
             r = weight_matrix(values['R'], NU, 'R')
             if np.linalg.eigvalsh(r).min() <= 0:
                 raise ConfigError('R must be positive definite')
-        # validated by building the parameter vector once
-        self.ocp.parameters(np.zeros(NX), **values)
+        # validated by building the parameter vector once; kept as the template that
+        # parameters() fills with the state and the previous torque (the rest is constant)
+        self._p_template = self.ocp.parameters(np.zeros(NX), **values)
         self._values = values
 
     def parameters(self, x: np.ndarray) -> np.ndarray:
         """Return the NLP parameter vector for the initial state x."""
-        return self.ocp.parameters(x, u_prev=self.u_prev, **self._values)
+        p = self._p_template.copy()
+        p[:NX] = x          # x_init comes first,
+        p[-NU:] = self.u_prev  # u_prev last (MultipleShooting.parameters)
+        return p
 
     # ------------------------------------------------------------------
     def solve(self, x) -> MpcStep:
@@ -236,7 +240,9 @@ class MpcController:
     def _warm_up(self, x0: np.ndarray) -> tuple | None:
         """Solve once from x0 without the time budget so that the first real solve is warm."""
         s = self.settings
-        setup = make_solver(self.ocp, s.solver, warm=False, max_iter=max(s.max_iter, 500),
+        # IPOPT whatever the back-end: it is unbudgeted here, and RTI's and FATROP's own cold
+        # starts fail on long horizons (measured at N >= 80)
+        setup = make_solver(self.ocp, 'ipopt', warm=False, max_iter=max(s.max_iter, 500),
                             max_wall_time=None, jit=s.jit)
         res = setup.solve(self.cold_guess(x0), self.parameters(x0))
         if not res.success:

@@ -235,27 +235,34 @@ class MultipleShooting:
 
     def shift(self, w: np.ndarray, lam_x: np.ndarray | None = None,
               lam_g: np.ndarray | None = None):
-        """Warm start for the next sample: everything moved one stage earlier, last repeated."""
-        N = self.dims.N
-        X, U, S = self.unpack(w)
-        Xs = np.vstack([X[1:], self.F(X[-1], U[-1]).full().T])
-        Us = np.vstack([U[1:], U[-1:]])
-        Ss = np.concatenate([S[1:], S[-1:]])
-        ws = self.pack(Xs, Us, Ss)
-        lxs = lgs = None
-        if lam_x is not None:
-            lxs = np.array(lam_x, float)
-            for index in (self.x_index, self.u_index, self.s_index if self.ns else []):
-                for k in range(len(index) - 1):
-                    lxs[index[k]] = lam_x[index[k + 1]]
-        if lam_g is not None:
-            lgs = np.array(lam_g, float)
-            for k in range(N):
-                nxt = self.g_blocks[k + 1]
-                for key, sl in self.g_blocks[k].items():
-                    if key in nxt and key != 'init':
-                        lgs[sl] = lam_g[nxt[key]]
+        """
+        Warm start for the next sample: everything moved one stage earlier, last repeated.
+
+        The new last state is the model's step from the old last state under the last torque.
+        """
+        if not hasattr(self, '_perm_w'):
+            self._build_shift()
+        w = np.asarray(w, float)
+        ws = w[self._perm_w]
+        last_x, last_u = self.x_index[-1], self.u_index[-1]
+        ws[last_x] = self.F(w[last_x], w[last_u]).full().ravel()
+        lxs = None if lam_x is None else np.asarray(lam_x, float)[self._perm_w]
+        lgs = None if lam_g is None else np.asarray(lam_g, float)[self._perm_g]
         return ws, lxs, lgs
+
+    def _build_shift(self) -> None:
+        """Index maps of `shift`: entry i of the shifted vector is entry perm[i] of the old."""
+        perm_w = np.arange(self.nw)
+        for index in (self.x_index, self.u_index, self.s_index if self.ns else []):
+            for k in range(len(index) - 1):
+                perm_w[index[k]] = np.arange(self.nw)[index[k + 1]]
+        perm_g = np.arange(self.ng)
+        for k in range(self.dims.N):
+            nxt = self.g_blocks[k + 1]
+            for key, sl in self.g_blocks[k].items():
+                if key in nxt and key != 'init':
+                    perm_g[sl] = np.arange(self.ng)[nxt[key]]
+        self._perm_w, self._perm_g = perm_w, perm_g
 
     def guess_from_rollout(self, x_init: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Decision vector from simulating the model from x_init under controls U (N, 2)."""
