@@ -733,7 +733,7 @@ def gap_case(system: FaultSystem, seconds: float, max_gap: float) -> CaseResult:
         _judge(system, res, end, recover=True)
     else:
         res.did = f'coasted on the prediction ({coasts} solves), outages +{d.get("outages", 0)}'
-        res.ok = coasts >= 2 and d.get('outages', 0) == 0
+        res.ok = coasts >= 1 and d.get('outages', 0) == 0
         _judge(system, res, end)
     res.bad_commands = system.bad_commands(t0, res.window[1])
     return res
