@@ -241,11 +241,14 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
         upright = np.all(err < fh.UPRIGHT_TOL, axis=1)
         alive = all(system.node(n).alive() for n in ('sim_node', 'mpc_node'))
         held = bool(truth) and bool(upright.all())
+        fallen = np.any(err > 1.0, axis=1)  # [rad] a fall, not a wobble
+        falls = int(np.sum(fallen[1:] & ~fallen[:-1]) + (fallen[0] if len(fallen) else 0))
         lines.append(f'soak: {minutes:g} min at {settings.rate_hz:g} Hz, reached after '
                      f'{(reach - t0) if reach else math.nan:.1f} s; after that '
                      f'{len(truth)} samples, {upright.mean() * 100 if truth else 0:.2f} % upright '
                      f'(max angle error {err.max(axis=0).round(3).tolist() if truth else "-"} '
-                     f'rad, held throughout: {"yes" if held else "NO"}), nodes alive: '
+                     f'rad, held throughout: {"yes" if held else "NO"}, falls beyond 1 rad: '
+                     f'{falls}), nodes alive: '
                      f'{"yes" if alive else "NO"}, bad commands {system.bad_commands()}')
         mem_ok = True
         for name, series in rss.items():
@@ -308,12 +311,13 @@ def main(argv=None) -> int:
     meas = {f.kind for f in fh.MEASUREMENT_FAULTS if f.kind}
     sim = {key for _, _, key in fh.COMMAND_FAULTS}
     unreadable = sum(1 for r in results if any('UNREADABLE' in n for n in r.notes))
-    _say(f'== summary: {len(results)} cases; bad-input kinds: {len(meas)} mpc_node '
-         f'({", ".join(sorted(meas))}) + {len(sim)} sim_node ({", ".join(sorted(sim))}) = '
-         f'{len(meas) + len(sim)}; crashes {len(crashes)}; bad commands '
-         f'{sum(r.bad_commands for r in results)}; lost messages '
-         f'{sum(r.lost or 0 for r in results)}; unreadable bags {unreadable}; '
-         f'cases failing a must: {len(failed)}')
+    if results:
+        _say(f'== summary: {len(results)} cases; bad-input kinds: {len(meas)} mpc_node '
+             f'({", ".join(sorted(meas))}) + {len(sim)} sim_node ({", ".join(sorted(sim))}) '
+             f'= {len(meas) + len(sim)}; crashes {len(crashes)}; bad commands '
+             f'{sum(r.bad_commands for r in results)}; lost messages '
+             f'{sum(r.lost or 0 for r in results)}; unreadable bags {unreadable}; '
+             f'cases failing a must: {len(failed)}')
     for line in crashes:
         _say(f'   - crash: {line}')
     for r in failed:
