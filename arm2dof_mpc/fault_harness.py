@@ -557,8 +557,9 @@ def bag_losses(system: FaultSystem, since: float = -math.inf, until: float = mat
             starts = [i.started for i in system.instances.get(publisher, [])
                       if i.started <= arrival]
             begin = max([rec_start, *starts[-1:]])
-            # /diagnostics has two publishers; both were there when the recorder started
-            count = 2 if topic == DIAGNOSTICS and begin == rec_start else 1
+            # /diagnostics (sim and mpc) and the commands (mpc and the witness's injector)
+            # have two publishers: when the recorder started after them, wait for both
+            count = 2 if topic in (DIAGNOSTICS, COMMANDS) and begin == rec_start else 1
             matched = system.last_match(topic, begin, count)
             if matched is None or arrival < matched + MATCH_MARGIN:
                 continue
