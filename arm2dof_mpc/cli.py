@@ -106,6 +106,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `arm2dof` console script; returns the exit status."""
     os.environ.setdefault('MPLBACKEND', 'Agg')
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ['record']:
+        # before the heavy imports: from here on SIGINT/SIGTERM only set the flag that the
+        # recorder checks, so a signal at any moment still ends with a closed bag
+        from arm2dof_mpc.stop_flag import install_stop_handlers
+        install_stop_handlers()
     try:
         commands, unavailable = _load(REGISTRY)
         parser = build_parser(commands, unavailable)

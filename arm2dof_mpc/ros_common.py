@@ -14,9 +14,9 @@ import random
 import re
 import signal
 import sys
-import threading
 from typing import Any, Callable, Mapping, Sequence
 
+from arm2dof_mpc import stop_flag
 from arm2dof_mpc.config import param_specs, Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.topics import JOINT_NAMES
@@ -121,11 +121,8 @@ def _plain(value: Any) -> Any:
 # main() idiom
 # ---------------------------------------------------------------------------
 
-_STOP = threading.Event()
-
-
-def _request_stop(signum: int, frame: Any) -> None:
-    _STOP.set()
+_STOP = stop_flag.STOP  # shared with stop_flag, which `arm2dof record` sets up before imports
+_request_stop = stop_flag.request_stop
 
 
 def install_stop_handlers() -> None:

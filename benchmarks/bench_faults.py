@@ -182,7 +182,7 @@ def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
     try:
         system.start('mpc_node')
         system.start('sim_node')
-        moments = (0.0, 0.15, 0.4, 0.8, 1.5, 3.0, 6.0)
+        moments = (0.0, 0.05, 0.1, 0.15, 0.25, 0.4, 0.8, 1.5, 3.0, 6.0)
         for i, delay in enumerate(moments):
             for sig in (signal.SIGINT, signal.SIGTERM):
                 results.append(fh.recorder_signal_case(system, delay, sig))

@@ -265,7 +265,7 @@ def test_recorder_signal_at_any_moment(tmp_path):
     try:
         system.start('sim_node')
         recorded = 0
-        for delay in (0.0, 0.3, 1.0, 2.5, 5.0):
+        for delay in (0.0, 0.1, 0.15, 0.3, 1.0, 2.5, 5.0):
             for sig in (signal.SIGINT, signal.SIGTERM):
                 res = fh.recorder_signal_case(system, delay, sig)
                 assert res.ok, res.line()

@@ -1,0 +1,35 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""The SIGINT/SIGTERM flag of the package's processes (no imports beyond the standard library)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from typing import Any
+
+__all__ = ['STOP', 'request_stop', 'install_stop_handlers', 'stop_requested']
+
+STOP = threading.Event()
+
+
+def request_stop(signum: int, frame: Any) -> None:
+    """Set the flag (the signal handler)."""
+    STOP.set()
+
+
+def install_stop_handlers() -> None:
+    """
+    Make SIGINT and SIGTERM only set the flag (see ros_common.install_stop_handlers).
+
+    Light enough to run before the heavy imports: `arm2dof record` installs it first thing,
+    because a SIGINT's KeyboardInterrupt raised inside a third-party import can be swallowed
+    by a bare `except` there (seen: the recorder then ran on, ignoring the signal).
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, request_stop)
+
+
+def stop_requested() -> bool:
+    """Tell whether SIGINT or SIGTERM arrived since install_stop_handlers."""
+    return STOP.is_set()
