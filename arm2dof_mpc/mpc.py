@@ -25,6 +25,10 @@ JUMP_SPEED = 3.0   # [rad/s]
 # without a usable plan: a torque against joint speeds beyond omega_max (tau . omega <= 0, so
 # the arm's energy can only fall); zero within the limit
 BRAKE_GAIN = 5.0   # [N m s/rad]
+# whole turns are taken off an angle that gets this far from its target (an arm that fell and
+# spun freely can have link 2 wound up by ten turns: unwinding them at the speed limit took
+# 25 s, although the arm is upright at any multiple of 2 pi); hysteresis against flip-flop
+TURN_HYSTERESIS = 1.5 * math.pi  # [rad]
 
 
 @dataclass
@@ -94,6 +98,7 @@ class MpcController:
         # solves cut short by the budget still make progress from sample to sample
         self._resume: np.ndarray | None = None
         self._x_last: np.ndarray | None = None  # state of the last solve (for brake())
+        self._turns = np.zeros(2)  # [rad] whole turns taken off the angles (see _centre)
         self.consecutive_failures = 0
         self.u_prev = np.zeros(NU)
         self.fallbacks = 0
@@ -133,8 +138,27 @@ class MpcController:
     # ------------------------------------------------------------------
     def solve(self, x) -> MpcStep:
         """One MPC step from the (estimated) state x: a finite, bounded torque, always."""
-        t0 = time.perf_counter()
         x = np.asarray(x, float).reshape(NX)
+        if np.all(np.isfinite(x)):
+            x = self._centre(x)
+        step = self._solve(x)
+        if np.any(self._turns):  # the plan in the caller's angles
+            step.X = step.X.copy()
+            step.X[:, :2] += self._turns
+        return step
+
+    def _centre(self, x: np.ndarray) -> np.ndarray:
+        """Return x with whole turns taken off angles far from the target (hysteresis)."""
+        target = np.asarray(self._values['x_target'], float)[:2]
+        if np.any(np.abs(x[:2] - self._turns - target) > TURN_HYSTERESIS):
+            self._turns = 2 * math.pi * np.round((x[:2] - target) / (2 * math.pi))
+            self._warm = self._resume = None  # the guesses are in the old angles
+        x = x.copy()
+        x[:2] -= self._turns
+        return x
+
+    def _solve(self, x: np.ndarray) -> MpcStep:
+        t0 = time.perf_counter()
         self.solves += 1
         if not np.all(np.isfinite(x)):
             return self._fallback('non-finite state', t0, 0.0, 0)

@@ -272,3 +272,19 @@ def test_without_a_plan_the_fallback_brakes_excess_speed():
         plant.set_torque(step.u)
         plant.advance(0.1)
     assert model.energy(plant.x, s.arm()) < e0 - 10.0  # [J]
+
+
+def test_wound_up_angles_are_not_unwound():
+    """Link 2 wound up by ten turns (a free fall): the MPC holds it up, it does not unwind."""
+    from arm2dof_mpc.closed_loop import simulate
+
+    turns = -20 * math.pi
+    s = Settings(initial_state=[math.pi, turns, 0.0, 0.0], noise_std=[0.0] * 4, deadline=5.0,
+                 solve_budget=5.0)
+    mpc = MpcController(s)
+    step = mpc.solve(np.array([math.pi, turns + 0.05, 0.0, 0.0]))
+    assert step.success and abs(step.X[0][1] - (turns + 0.05)) < 1e-9  # the caller's angles
+    res = simulate(s, 0, 3.0, controller=mpc)
+    theta2 = np.asarray(res.columns['theta2'], float)
+    assert np.all(np.abs(theta2 - turns) < 0.5), theta2  # stays at its turn, upright
+    assert res.summary['reach_time_s'] == 0.0
