@@ -519,6 +519,15 @@ def _key_floats(data: Sequence[float]) -> tuple:
 
 _PUBLISHER = {GROUND_TRUTH: 'sim_node', COMMANDS: 'mpc_node', ESTIMATED_STATE: 'mpc_node',
               PREDICTED_TRAJECTORY: 'mpc_node'}
+# every publisher of each topic: the witness's injector publishes commands too
+_PUBLISHERS = {DIAGNOSTICS: ('sim_node', 'mpc_node'), COMMANDS: ('mpc_node', 'witness')}
+
+
+def _alive(system: FaultSystem, name: str, t: float) -> bool:
+    if name == 'witness':
+        return True
+    return any(i.started <= t and (i.stopped is None or i.stopped > t)
+               for i in system.instances.get(name, []))
 
 
 def _message_key(topic: str, msg: Any) -> Any:
@@ -557,9 +566,9 @@ def bag_losses(system: FaultSystem, since: float = -math.inf, until: float = mat
             starts = [i.started for i in system.instances.get(publisher, [])
                       if i.started <= arrival]
             begin = max([rec_start, *starts[-1:]])
-            # /diagnostics (sim and mpc) and the commands (mpc and the witness's injector)
-            # have two publishers: when the recorder started after them, wait for both
-            count = 2 if topic in (DIAGNOSTICS, COMMANDS) and begin == rec_start else 1
+            # a topic with several publishers: the matched line that counts all those alive
+            # (which one a line is about cannot be told)
+            count = sum(_alive(system, n, arrival) for n in _PUBLISHERS.get(topic, ())) or 1
             matched = system.last_match(topic, begin, count)
             if matched is None or arrival < matched + MATCH_MARGIN:
                 continue

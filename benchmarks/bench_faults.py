@@ -54,7 +54,10 @@ def _finish(system: fh.FaultSystem, results: list[fh.CaseResult], crashes: list[
         readable, found, _ = fh.bag_state(system.bag)
         for res in results:
             if res.window[1] > res.window[0]:
-                res.lost = sum(fh.bag_losses(system, *res.window).values())
+                losses = fh.bag_losses(system, *res.window)
+                res.lost = sum(losses.values())
+                if res.lost:
+                    res.notes.append(f'lost per topic: { {k: v for k, v in losses.items() if v} }')
             if not readable:
                 res.lost, res.ok = None, False
                 res.notes.append(found)
