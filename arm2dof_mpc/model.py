@@ -179,17 +179,19 @@ def energy(x: Any, p: ArmParams = ArmParams(), lib: Any = np) -> Any:
 
 
 def clearances(theta1: Any, theta2: Any, p: ArmParams, obstacles: Any, n_points: int = 5,
-               lib: Any = np, eps: float = 0.0) -> list:
+               lib: Any = np, eps: float = 0.0, points: Any = None) -> list:
     """
     Distance to the surface of each object of each link-2 point (negative = inside).
 
     `obstacles` rows are [x, y, r]; entries are ordered object-major, point-minor.
-    `eps` smooths the square root for symbolic use.
+    `eps` smooths the square root for symbolic use. `points`: per object, the indices of
+    the points to measure (default all P+1).
     """
     pts = link2_points(theta1, theta2, p, n_points, lib)
     out = []
-    for cx, cy, r in obstacles:
-        for px, py in pts:
+    for j, (cx, cy, r) in enumerate(obstacles):
+        for i in (range(n_points + 1) if points is None else points[j]):
+            px, py = pts[i]
             out.append(lib.sqrt((px - cx) ** 2 + (py - cy) ** 2 + eps) - r)
     return out
 

@@ -11,7 +11,7 @@ import time
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import NU, NX
-from arm2dof_mpc.ocp import MultipleShooting, OcpDims, weight_matrix
+from arm2dof_mpc.ocp import MultipleShooting, OcpDims, reachable_points, weight_matrix
 from arm2dof_mpc.solvers import make_solver, SolveResult
 import numpy as np
 
@@ -63,15 +63,16 @@ class MpcController:
         s = settings
         self.N = s.horizon
         self.tau_max = s.tau_max
-        dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
-                       link_points=s.link_points, soft=True, first_constrained_node=1)
-        self.ocp = MultipleShooting(s.arm(), dims, s.tau_max)
-        # tol 1e-4: measured 2 instead of 3 median iterations, same closed-loop result
-        kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
-              'tol': MPC_TOL}
-        self.solver = make_solver(self.ocp, s.solver, warm=True, **kw)
-        self.cold_solver = (make_solver(self.ocp, s.solver, warm=False, **kw)
-                            if s.solver != 'rti' else self.solver)
+        # The clearance of a link-2 point that can never come near an object is left out of
+        # the NLP (ocp.reachable_points; far objects: 2 of 12 rows per node remain). The
+        # problem with every point is built too, when different, so that a run-time move of
+        # an object within reach of a left-out point only switches problems (set_problem).
+        self._variants: dict = {}  # checked points -> (ocp, warm solver, cold solver)
+        self._all_points = tuple(tuple(range(s.link_points + 1)) for _ in s.obstacle_r)
+        self._pruned = reachable_points(s.arm(), s.obstacles, s.obstacle_margin,
+                                        s.link_points)
+        self._use(self._pruned)
+        self._variant(self._all_points)
         self._values = {
             'x_target': s.xf, 'obstacles': s.obstacles, 'Q': np.asarray(s.q_diag, float),
             'R': np.asarray(s.r_diag, float), 'obstacle_margin': s.obstacle_margin,
@@ -84,6 +85,35 @@ class MpcController:
         self.reset()
         self._initial_warm = self._warm_up(s.x0)
         self.reset()
+
+    # ------------------------------------------------------------------
+    def _variant(self, points: tuple) -> tuple:
+        """(ocp, warm solver, cold solver) constraining the given link-2 points, built once."""
+        if points not in self._variants:
+            s = self.settings
+            dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
+                           link_points=s.link_points, soft=True, first_constrained_node=1,
+                           checked_points=points)
+            ocp = MultipleShooting(s.arm(), dims, s.tau_max)
+            # tol 1e-4: measured 2 instead of 3 median iterations, same closed-loop result
+            kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
+                  'tol': MPC_TOL}
+            warm = make_solver(ocp, s.solver, warm=True, **kw)
+            cold = make_solver(ocp, s.solver, warm=False, **kw) if s.solver != 'rti' else warm
+            self._variants[points] = (ocp, warm, cold)
+        return self._variants[points]
+
+    def _use(self, points: tuple) -> None:
+        """Switch to the problem constraining `points` (warm starts carried over)."""
+        old = getattr(self, 'ocp', None)
+        self.ocp, self.solver, self.cold_solver = self._variant(points)
+        if old is None or old is self.ocp:
+            return
+        for name in ('_warm', '_initial_warm'):
+            guess = getattr(self, name, None)
+            if guess is not None:
+                w, lam_x, lam_g = guess
+                setattr(self, name, (w, lam_x, self.ocp.map_lam_g(lam_g, old)))
 
     # ------------------------------------------------------------------
     def reset(self) -> None:
@@ -127,6 +157,10 @@ class MpcController:
         # parameters() fills with the state and the previous torque (the rest is constant)
         self._p_template = self.ocp.parameters(np.zeros(NX), **values)
         self._values = values
+        need = reachable_points(self.settings.arm(), values['obstacles'],
+                                values['obstacle_margin'], self.settings.link_points)
+        covered = all(set(n) <= set(k) for n, k in zip(need, self._pruned))
+        self._use(self._pruned if covered else self._all_points)
 
     def parameters(self, x: np.ndarray) -> np.ndarray:
         """Return the NLP parameter vector for the initial state x."""

@@ -26,7 +26,7 @@ from arm2dof_mpc.model import ArmParams, NU, NX
 import casadi as ca
 import numpy as np
 
-__all__ = ['OcpDims', 'MultipleShooting', 'weight_matrix']
+__all__ = ['OcpDims', 'MultipleShooting', 'reachable_points', 'weight_matrix']
 
 
 def weight_matrix(w, n: int, name: str) -> np.ndarray:
@@ -59,6 +59,9 @@ class OcpDims:
     first_constrained_node: int = 1  # state constraints on nodes first..N
     terminal_nodes: int = 0         # x_k = xf for k = N - terminal_nodes .. N (0: none)
     rk4_steps: int = 1              # RK4 sub-steps per interval (1: the paper's)
+    # per object, the link-2 points (0 = elbow .. P = tip) whose clearance is constrained;
+    # None: all of them. `reachable_points` leaves out those that can never come near.
+    checked_points: tuple[tuple[int, ...], ...] | None = None
 
     def __post_init__(self) -> None:
         if self.N < 1:
@@ -67,6 +70,45 @@ class OcpDims:
             raise ConfigError(f'dt = {self.dt} must be > 0')
         if self.terminal_nodes > self.N:
             raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= N = {self.N}')
+        if self.checked_points is not None and len(self.checked_points) != self.n_obstacles:
+            raise ConfigError(f'checked_points: {len(self.checked_points)} entries for '
+                              f'{self.n_obstacles} objects')
+
+    @property
+    def points(self) -> tuple[tuple[int, ...], ...]:
+        """Per object, the indices of the constrained link-2 points."""
+        if self.checked_points is None:
+            return tuple(tuple(range(self.link_points + 1)) for _ in range(self.n_obstacles))
+        return tuple(tuple(sorted(set(c))) for c in self.checked_points)
+
+
+# a point is left out only when it stays this much further from an object than required
+REACH_TOL = 0.05  # [m]
+
+
+def reachable_points(arm: ArmParams, obstacles, margin: float, n_points: int,
+                     tol: float = REACH_TOL) -> tuple[tuple[int, ...], ...]:
+    """
+    Per object, the link-2 points that can come within `margin` (+ tol) of it in any pose.
+
+    Point i lies at s = i / P along link 2, so at a distance from the shoulder between
+    |l1 - s l2| and l1 + s l2, whatever the angles. When the object's circle stays outside
+    that annulus by more than margin + tol, the point's clearance constraint can never be
+    active: the NLP without it has the same solutions and is smaller (fewer rows for the
+    linear solver in every iteration).
+    """
+    out = []
+    for cx, cy, r in np.asarray(obstacles, float).reshape(-1, 3):
+        d = math.hypot(cx, cy)
+        keep = []
+        for i in range(n_points + 1):
+            s = i / n_points
+            lo, hi = abs(arm.l1 - s * arm.l2), arm.l1 + s * arm.l2
+            gap = d - hi if d > hi else (lo - d if d < lo else 0.0)
+            if gap - r <= margin + tol:
+                keep.append(i)
+        out.append(tuple(keep))
+    return tuple(out)
 
 
 class MultipleShooting:
@@ -79,7 +121,8 @@ class MultipleShooting:
         N = dims.N
         ns = 1 if dims.soft else 0
         self.ns = ns
-        self.n_path = 4 + dims.n_obstacles * (dims.link_points + 1)
+        points = dims.points
+        self.n_path = 4 + sum(len(c) for c in points)
 
         # ---- parameters ----
         n_obs = dims.n_obstacles
@@ -116,7 +159,7 @@ class MultipleShooting:
             g = [p_wmax - x[2] + slack, p_wmax + x[2] + slack,
                  p_wmax - x[3] + slack, p_wmax + x[3] + slack]
             for c in model.clearances(x[0], x[1], arm, obstacles, dims.link_points, ca,
-                                      eps=1e-12):
+                                      eps=1e-12, points=points):
                 g.append(c - p_margin + slack)
             return g
 
@@ -211,6 +254,25 @@ class MultipleShooting:
             [obstacle_margin, wlim, slack_weight],
             np.broadcast_to(np.asarray(r_rate, float), (NU,)),
             np.asarray(u_prev, float).reshape(NU)])
+
+    def g_labels(self) -> list[tuple]:
+        """One label per constraint row: (node, block, row), path rows named by what they bound."""
+        path_rows = [('speed', i) for i in range(4)] + [
+            ('clearance', j, i) for j, keep in enumerate(self.dims.points) for i in keep]
+        labels = []
+        for k, block in enumerate(self.g_blocks):
+            for key, sl in sorted(block.items(), key=lambda kv: kv[1].start):
+                rows = path_rows if key == 'path' else range(sl.stop - sl.start)
+                labels.extend((k, key, r) for r in rows)
+        return labels
+
+    def map_lam_g(self, lam_g: np.ndarray | None, other: MultipleShooting) -> np.ndarray | None:
+        """Constraint multipliers of `other`'s problem for this one (same rows, new ones 0)."""
+        if lam_g is None:
+            return None
+        old = {lab: i for i, lab in enumerate(other.g_labels())}
+        lam_g = np.asarray(lam_g, float)
+        return np.array([lam_g[old[lab]] if lab in old else 0.0 for lab in self.g_labels()])
 
     def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
         """Decision vector from states (N+1, 4), controls (N, 2) and slacks (N+1,)."""

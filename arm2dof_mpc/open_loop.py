@@ -40,7 +40,7 @@ from arm2dof_mpc import model, results
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import ArmParams, NU, NX
-from arm2dof_mpc.ocp import MultipleShooting, OcpDims
+from arm2dof_mpc.ocp import MultipleShooting, OcpDims, reachable_points
 from arm2dof_mpc.solvers import NlpSolver, SolveResult
 import numpy as np
 
@@ -86,14 +86,20 @@ class OpenLoopProblem:
                                    slack_weight=0.0)
 
 
+def open_loop_dims(settings: Settings) -> OcpDims:
+    """Return the open-loop transcription: hard constraints on nodes 0..N, terminal nodes."""
+    s = settings
+    return OcpDims(N=s.open_loop_steps, dt=s.dt, n_obstacles=len(s.obstacle_r),
+                   link_points=s.link_points, soft=False, first_constrained_node=0,
+                   terminal_nodes=s.terminal_nodes,
+                   checked_points=reachable_points(s.arm(), s.obstacles, 0.0, s.link_points))
+
+
 def build_problem(settings: Settings, max_iter: int = DEFAULT_MAX_ITER) -> OpenLoopProblem:
     """Transcribe the open-loop OCP of `settings` and build its IPOPT solver."""
     t0 = time.perf_counter()
     arm = settings.arm()
-    dims = OcpDims(N=settings.open_loop_steps, dt=settings.dt,
-                   n_obstacles=len(settings.obstacle_r), link_points=settings.link_points,
-                   soft=False, first_constrained_node=0, terminal_nodes=settings.terminal_nodes)
-    ocp = MultipleShooting(arm, dims, settings.tau_max)
+    ocp = MultipleShooting(arm, open_loop_dims(settings), settings.tau_max)
     solver = NlpSolver(ocp, 'ipopt', max_iter=max_iter, warm=False)
     return OpenLoopProblem(settings, arm, ocp, solver, time.perf_counter() - t0)
 

@@ -35,7 +35,7 @@ from arm2dof_mpc import open_loop
 from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.mpc import MpcController
-from arm2dof_mpc.ocp import MultipleShooting, OcpDims
+from arm2dof_mpc.ocp import MultipleShooting
 from arm2dof_mpc.solvers import make_solver, NlpSolver
 import numpy as np
 
@@ -159,10 +159,7 @@ def open_loop_rows(backends: list[str], repeats: int) -> list[dict]:
         for b in backends:
             solver_name = b.partition('+')[0]
             t0 = time.perf_counter()
-            dims = OcpDims(N=s.open_loop_steps, dt=s.dt, n_obstacles=len(s.obstacle_r),
-                           link_points=s.link_points, soft=False, first_constrained_node=0,
-                           terminal_nodes=s.terminal_nodes)
-            ocp = MultipleShooting(s.arm(), dims, s.tau_max)
+            ocp = MultipleShooting(s.arm(), open_loop.open_loop_dims(s), s.tau_max)
             try:
                 solver = make_solver(ocp, solver_name, max_iter=open_loop.DEFAULT_MAX_ITER,
                                      warm=False, jit='+jit' in b)

@@ -87,6 +87,7 @@ def test_run_time_change_reparameterises_without_rebuild():
     s = Settings()
     mpc = MpcController(s)
     solver = mpc.solver
+    built = dict(mpc._variants)
     upright = np.array([math.pi, 0.0, 0.0, 0.0])
     first = mpc.solve(upright)
     moved = live_params.apply_changes(s, {'obstacle_x': [0.45, 1.75], 'obstacle_y': [2.0, -1.75],
@@ -97,9 +98,16 @@ def test_run_time_change_reparameterises_without_rebuild():
     mpc.set_problem(**live_params.problem_changes(s, moved))
     elapsed = time.perf_counter() - t0
     assert elapsed < 0.01, f'set_problem took {elapsed * 1e3:.1f} ms'
-    assert mpc.solver is solver  # the same solver object: nothing rebuilt
+    # the moved object comes within reach of link-2 points the far objects could not reach:
+    # the controller switched to its prebuilt problem with every point; nothing was built
+    assert mpc.solver is not solver
+    assert mpc._variants == built
+    assert mpc.ocp.dims.checked_points == mpc._all_points
     for _ in range(5):
         step = mpc.solve(upright)
     assert step.success
     clearance = model.min_clearance(step.X[3:], s.arm(), moved.obstacles, s.link_points)
     assert clearance >= s.obstacle_margin - 0.02
+    mpc.set_problem(**live_params.problem_changes(moved, s))  # back: the smaller problem
+    assert mpc.solver is solver
+    assert mpc.solve(upright).success

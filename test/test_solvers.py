@@ -184,3 +184,44 @@ def test_jit_cache_compiles_once(tmp_path, monkeypatch):
     b = jit_cache.function(f)
     assert float(a([1.0, 2.0])) == float(b([1.0, 2.0])) == 5.0
     assert list(tmp_path.glob('square_sum-*.casadi')) == files
+
+
+def test_left_out_points_never_come_near_an_object():
+    """reachable_points keeps every point that any pose brings within the margin."""
+    from arm2dof_mpc import model
+    from arm2dof_mpc.ocp import reachable_points
+
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(-math.pi, math.pi, (20000, 2))
+    for cfg, expect_kept in ((FAR, ((5,), (5,))), (NEAR, ((3, 4, 5), (3, 4, 5)))):
+        s = load_settings(cfg)
+        kept = reachable_points(s.arm(), s.obstacles, s.obstacle_margin, s.link_points)
+        assert kept == expect_kept
+        c = np.array(model.clearances(angles[:, 0], angles[:, 1], s.arm(), s.obstacles,
+                                      s.link_points))  # rows object-major, point-minor
+        for j in range(len(s.obstacle_r)):
+            for i in range(s.link_points + 1):
+                if i not in kept[j]:
+                    assert c[j * (s.link_points + 1) + i].min() > s.obstacle_margin
+    # an object right at the shoulder is within reach of every point
+    s = load_settings(FAR)
+    assert reachable_points(s.arm(), [[0.0, 1.0, 0.3], [1.75, -1.75, 0.5]], 0.1, 5)[0] == (
+        0, 1, 2, 3, 4, 5)
+
+
+@pytest.mark.parametrize('cfg', [FAR, NEAR])
+def test_problem_without_unreachable_points_has_the_same_solution(cfg):
+    """The MPC's smaller NLP (left-out points) gives the full NLP's plan, with fewer rows."""
+    s = load_settings(cfg)
+    mpc = MpcController(s)
+    full = mpc._variants[mpc._all_points][0]
+    assert mpc.ocp.ng < full.ng
+    x = np.array([1.2, -0.6, 2.0, -1.0])
+    w0 = mpc.cold_guess(x)
+    p = mpc.parameters(x)
+    plans = []
+    for ocp in (mpc.ocp, full):
+        res = make_solver(ocp, 'ipopt', warm=False, tol=1e-9, max_iter=500).solve(w0, p)
+        assert res.success, res.status
+        plans.append(ocp.unpack(res.w)[1])
+    assert np.allclose(plans[0], plans[1], atol=1e-4)
