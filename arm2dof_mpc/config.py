@@ -19,9 +19,10 @@ from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
-           'SOLVERS', 'ESTIMATORS']
+           'SOLVERS', 'ESTIMATORS', 'HESSIANS']
 
 SOLVERS = ('ipopt', 'fatrop', 'rti')
+HESSIANS = ('gauss-newton', 'exact')
 ESTIMATORS = ('ekf', 'none')
 
 
@@ -113,6 +114,10 @@ class Settings:
                       "weight on torque changes (u_k - u_k-1); 0 = the paper's cost", length=2,
                       low=0.0, used_by='mpc')
     solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
+    hessian: str = _p('gauss-newton', 'str', '-',
+                      'IPOPT Hessian of the MPC solves: gauss-newton (the cost Hessian, constant '
+                      'per solve: cheaper iterations, same converged solution) or exact',
+                      choices=HESSIANS, used_by='mpc')
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')
     deadline: float = _p(0.1, 'float', 's', 'control deadline, measurement arrival to command',

@@ -40,6 +40,7 @@ import math
 import time
 
 from arm2dof_mpc import jit_cache
+from arm2dof_mpc.config import HESSIANS
 from arm2dof_mpc.errors import ConfigError, SolverError
 from arm2dof_mpc.model import NU, NX
 from arm2dof_mpc.ocp import MultipleShooting
@@ -50,7 +51,6 @@ import numpy as np
 __all__ = ['RtiSolver', 'QP_SOLVERS', 'HESSIANS']
 
 QP_SOLVERS = ('hpipm',)
-HESSIANS = ('gauss-newton', 'exact')
 QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_INF (1e8 stalls)
 # chosen by measurement on closed-loop RTI QPs (400 at N = 20, far and near objects; 42 at
 # N = 100, dt = 0.02 s, with noise): mu0 = 1e3 (the cost is scaled by Q = 1e3 and the slack

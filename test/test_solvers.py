@@ -225,3 +225,21 @@ def test_problem_without_unreachable_points_has_the_same_solution(cfg):
         assert res.success, res.status
         plans.append(ocp.unpack(res.w)[1])
     assert np.allclose(plans[0], plans[1], atol=1e-4)
+
+
+def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
+    """IPOPT with the cost Hessian only reaches the same plan as with the exact Hessian."""
+    s, ocp = near_ocp
+    x = np.array([2.6, -0.9, 1.5, 2.0])  # mid-swing, near objects active
+    mpc_guess = MpcController(s).cold_guess(x)
+    p = _parameters(s, ocp, x)
+    plans = {}
+    for hessian in ('exact', 'gauss-newton'):
+        res = NlpSolver(ocp, 'ipopt', warm=False, tol=1e-8, max_iter=500,
+                        hessian=hessian).solve(mpc_guess, p)
+        assert res.success, (hessian, res.status)
+        plans[hessian] = (ocp.unpack(res.w)[1], res.cost)
+    assert np.allclose(plans['exact'][0], plans['gauss-newton'][0], atol=1e-4)
+    assert plans['exact'][1] == pytest.approx(plans['gauss-newton'][1], rel=1e-6)
+    with pytest.raises(ConfigError, match='hessian'):
+        NlpSolver(ocp, 'ipopt', hessian='bfgs')
