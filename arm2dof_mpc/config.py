@@ -115,8 +115,9 @@ class Settings:
                       low=0.0, used_by='mpc')
     solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
     hessian: str = _p('gauss-newton', 'str', '-',
-                      'IPOPT Hessian of the MPC solves: gauss-newton (the cost Hessian, constant '
-                      'per solve: cheaper iterations, same converged solution) or exact',
+                      'IPOPT Hessian of the warm-started MPC solves: gauss-newton (the cost '
+                      'Hessian, constant per solve: cheaper iterations, same converged '
+                      'solution) or exact (cold starts always use exact)',
                       choices=HESSIANS, used_by='mpc')
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')

@@ -97,8 +97,11 @@ class MpcController:
             ocp = MultipleShooting(s.arm(), dims, s.tau_max)
             # tol 1e-4: measured 2 instead of 3 median iterations, same closed-loop result
             kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
-                  'tol': MPC_TOL, 'hessian': s.hessian}
-            warm = make_solver(ocp, s.solver, warm=True, **kw)
+                  'tol': MPC_TOL}
+            warm = make_solver(ocp, s.solver, warm=True, **kw,
+                               **({'hessian': s.hessian} if s.solver == 'ipopt' else {}))
+            # cold starts keep IPOPT's exact Hessian: from a state inside an object the
+            # Gauss-Newton one ran into the iteration limit (1000) where exact converges
             cold = make_solver(ocp, s.solver, warm=False, **kw) if s.solver != 'rti' else warm
             self._variants[points] = (ocp, warm, cold)
         return self._variants[points]
