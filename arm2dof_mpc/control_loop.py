@@ -63,6 +63,7 @@ class ControlLoop:
         # A solve that overruns the sample period publishes after the next measurement was
         # taken; that measurement must be fused at its own time, before the switch.
         self.pending: list[tuple[float, np.ndarray]] = []
+        self._prediction: tuple | None = None  # (key, x, P) of the last _predicted
 
     def _segments(self, t: float, u_at_t=None) -> tuple[list[tuple[float, np.ndarray]], Any]:
         """Return [(duration, torque)] from t_est to t, and the torque acting at t."""
@@ -81,11 +82,35 @@ class ControlLoop:
             segs.append((t - t0, u))
         return segs, u
 
+    def _predicted(self, t: float, u_at_t=None) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Return the EKF estimate and covariance predicted to t under the torques in force.
+
+        Cached: the measurement check (innovation_nis) and the update that follows it
+        (_advance) need the same prediction; computing it once saves two model calls.
+        """
+        est = self.estimator
+        key = (t, None if u_at_t is None else tuple(np.asarray(u_at_t, float).ravel()),
+               self.t_est, tuple((ts, tuple(u)) for ts, u in self.pending),
+               tuple(self.u_applied), est.x.tobytes(), est.P.tobytes())
+        if self._prediction is not None and self._prediction[0] == key:
+            return self._prediction[1], self._prediction[2]
+        x, P = est.x, est.P
+        for h, u in self._segments(t, u_at_t)[0]:
+            x, A = est.propagate(x, u, h)
+            P = A @ P @ A.T + est.Qw * (h / est.dt)
+        self._prediction = (key, x, P)
+        return x, P
+
     def _advance(self, t: float, u_at_t=None) -> None:
         """Predict the estimate to t under the torques in force (pending switches applied)."""
         segs, u = self._segments(t, u_at_t)
-        for h, uk in segs:
-            self.estimator.predict(uk, h)
+        est = self.estimator
+        if est.mode == 'ekf':
+            est.x, est.P = self._predicted(t, u_at_t)
+        else:
+            for h, uk in segs:
+                est.predict(uk, h)
         self.pending = [p for p in self.pending if p[0] > t]
         self.u_applied = np.asarray(u, float).copy()
         self.t_est = max(self.t_est, t)
@@ -142,10 +167,7 @@ class ControlLoop:
         if self.t_est is None or not est.initialised or est.mode != 'ekf':
             return None
         u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
-        x, P = est.x, est.P
-        for h, u in self._segments(t, u_t)[0]:
-            x, A = est.propagate(x, u, h)
-            P = A @ P @ A.T + est.Qw * (h / est.dt)
+        x, P = self._predicted(t, u_t)
         idx = list(range(NX)) if components is None else list(components)
         d = (np.asarray(z, float).reshape(-1) - x)[idx]
         return float(d @ np.linalg.solve((P + est.R)[np.ix_(idx, idx)], d))

@@ -41,6 +41,7 @@ class SimNode(Node):
         s = self.settings
         self.plant = Plant.from_settings(s)
         self.timeout_ns = int(s.command_timeout * 1e9)
+        self.period_ns = int(round(1e9 / s.rate_hz))
         self.counts = dict.fromkeys(SIM_DIAG_KEYS[:7], 0)
         # latency: stamp of the latest published sample to the arrival of a valid command [ms]
         self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -57,6 +58,7 @@ class SimNode(Node):
             Float64MultiArray, COMMANDS, self.command_callback, 10)
         self.reset_srv = self.create_service(Trigger, '~/reset', self.reset_callback)
         self.sim_ns = self._now_ns()     # the plant state is the true state at this instant
+        self._ahead: tuple | None = None  # (x, t, sim_ns) before an integration ahead
         self.command_ns: int | None = None  # arrival of the last valid command
         self.timer = self.create_timer(1.0 / s.rate_hz, self.tick_callback)
         # the objects can move at run time (markers; the bag's clearance reads them back)
@@ -86,6 +88,11 @@ class SimNode(Node):
         self._integrate(t_ns)
 
     def _integrate(self, t_ns: int) -> None:
+        if t_ns < self.sim_ns and self._ahead is not None:
+            # integrated ahead (see _integrate_ahead) past a new event: back to the snapshot
+            x, t, self.sim_ns = self._ahead
+            self.plant.x, self.plant.t = x.copy(), t
+        self._ahead = None
         if t_ns <= self.sim_ns:
             return
         try:
@@ -136,6 +143,26 @@ class SimNode(Node):
         self.counts['commands'] += 1
         if self.sample_ns is not None:
             self.latencies.append((now - self.sample_ns) * 1e-6)
+        self._integrate_ahead()
+
+    def _integrate_ahead(self) -> None:
+        """
+        Integrate now, while idle, up to the next sample under the torque just applied.
+
+        The sample then only integrates the timer's lateness before it is published (the
+        whole period took ~1 ms between the sample's stamp and its publication). A command
+        or reset before that instant rolls the plant back to the snapshot (_integrate).
+        """
+        wait_ns = self.timer.time_until_next_call()
+        # None or huge when the timer is cancelled (shutting down): nothing to integrate
+        if wait_ns is None or self.command_ns is None or not 0 < wait_ns <= self.period_ns:
+            return
+        t_next = self.sim_ns + int(wait_ns)
+        if self.command_ns + self.timeout_ns <= t_next:  # the timeout comes first
+            return
+        snapshot = (self.plant.x.copy(), self.plant.t, self.sim_ns)
+        self._integrate(t_next)
+        self._ahead = snapshot
 
     def reset_callback(self, request: Trigger.Request, response: Trigger.Response
                        ) -> Trigger.Response:
