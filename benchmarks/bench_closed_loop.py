@@ -5,8 +5,8 @@ Closed-loop benchmark (issue 3): seeds x {far, near} with the paper's noise, EKF
 
 Prints one row per run and one summary row per variant: success, reach time, holding error,
 TRUE clearance, speeds, torques, solve times (median/p95/max), deadline misses, failures,
-fallbacks. Usage: python benchmarks/bench_closed_loop.py [--seeds 10] [--duration 10]
-[--variants ekf,none,noise-free] [--solver ipopt] [--delay 0.0]
+fallbacks. Usage: python benchmarks/bench_closed_loop.py [--seeds 10] [--first-seed 0]
+[--duration 10] [--variants ekf,none,noise-free] [--solver ipopt] [--delay 0.0]
 """
 
 from __future__ import annotations
@@ -37,15 +37,18 @@ def _f(v, fmt='.2f'):
 def main() -> int:
     """Run the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--seeds', type=int, default=10)
+    ap.add_argument('--seeds', type=int, default=10, help='number of seeds')
+    ap.add_argument('--first-seed', type=int, default=0,
+                    help='seeds first-seed .. first-seed + seeds - 1 (default 0)')
     ap.add_argument('--duration', type=float, default=10.0)
     ap.add_argument('--variants', default='ekf,none,noise-free')
     ap.add_argument('--solver', default='ipopt')
     ap.add_argument('--delay', type=float, default=0.0,
                     help='emulated computation delay [s] (the torque acts that much later)')
     args = ap.parse_args()
-    print(f'# closed loop, solver {args.solver}, {args.seeds} seeds x far/near, '
-          f'{args.duration:g} s each, emulated delay {args.delay * 1e3:g} ms')
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    print(f'# closed loop, solver {args.solver}, seeds {seeds.start}..{seeds.stop - 1} x '
+          f'far/near, {args.duration:g} s each, emulated delay {args.delay * 1e3:g} ms')
     header = ('variant  case seed  ok  reach_s  rms_rad  clear_m  |w|max  |tau|max  '
               'med_ms  p95_ms  max_ms  miss  fail  fallb')
     totals = []
@@ -56,7 +59,7 @@ def main() -> int:
         for case, cfg in CONFIGS.items():
             s = load_settings(cfg, solver=args.solver, **VARIANTS[variant])
             mpc = MpcController(s)
-            for seed in range(args.seeds):
+            for seed in seeds:
                 res = simulate(s, seed, args.duration, controller=mpc,
                                compute_delay=args.delay)
                 m = res.summary
