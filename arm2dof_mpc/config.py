@@ -19,10 +19,14 @@ from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
-           'SOLVERS', 'ESTIMATORS', 'HESSIANS']
+           'SOLVERS', 'ESTIMATORS', 'HESSIANS', 'GAUSS_NEWTON_MAX_HORIZON']
 
 SOLVERS = ('ipopt', 'fatrop', 'rti')
 HESSIANS = ('gauss-newton', 'exact')
+# hessian: auto = gauss-newton up to this horizon, exact beyond (measured, far objects, no
+# noise: N = 40 GN 3.3 ms against exact 5.0 ms median; N = 80 GN needed up to 30 iterations
+# and 11 solves hit the budget, N = 160 it lost the arm, exact took 3-6 iterations)
+GAUSS_NEWTON_MAX_HORIZON = 40
 ESTIMATORS = ('ekf', 'none')
 
 
@@ -114,11 +118,12 @@ class Settings:
                       "weight on torque changes (u_k - u_k-1); 0 = the paper's cost", length=2,
                       low=0.0, used_by='mpc')
     solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
-    hessian: str = _p('gauss-newton', 'str', '-',
+    hessian: str = _p('auto', 'str', '-',
                       'IPOPT Hessian of the warm-started MPC solves: gauss-newton (the cost '
                       'Hessian, constant per solve: cheaper iterations, same converged '
-                      'solution) or exact (cold starts always use exact)',
-                      choices=HESSIANS, used_by='mpc')
+                      'solution), exact, or auto (gauss-newton for horizon <= 40, exact '
+                      'beyond); cold starts always use exact',
+                      choices=('auto',) + HESSIANS, used_by='mpc')
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')
     deadline: float = _p(0.1, 'float', 's', 'control deadline, measurement arrival to command',
@@ -254,6 +259,13 @@ class Settings:
     @property
     def xf(self) -> np.ndarray:
         return np.array(self.target, float)
+
+    @property
+    def warm_hessian(self) -> str:
+        """IPOPT Hessian of the warm solves, `auto` resolved by the horizon."""
+        if self.hessian != 'auto':
+            return self.hessian
+        return 'gauss-newton' if self.horizon <= GAUSS_NEWTON_MAX_HORIZON else 'exact'
 
     def arm(self):
         """Return the arm's ArmParams."""

@@ -99,7 +99,7 @@ class MpcController:
             kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
                   'tol': MPC_TOL}
             warm = make_solver(ocp, s.solver, warm=True, **kw,
-                               **({'hessian': s.hessian} if s.solver == 'ipopt' else {}))
+                               **({'hessian': s.warm_hessian} if s.solver == 'ipopt' else {}))
             # cold starts keep IPOPT's exact Hessian: from a state inside an object the
             # Gauss-Newton one ran into the iteration limit (1000) where exact converges
             cold = make_solver(ocp, s.solver, warm=False, **kw) if s.solver != 'rti' else warm

@@ -243,3 +243,7 @@ def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
     assert plans['exact'][1] == pytest.approx(plans['gauss-newton'][1], rel=1e-6)
     with pytest.raises(ConfigError, match='hessian'):
         NlpSolver(ocp, 'ipopt', hessian='bfgs')
+    # auto: Gauss-Newton on short horizons only (it converges slowly on long ones)
+    assert load_settings(FAR).warm_hessian == 'gauss-newton'
+    assert load_settings(FAR, horizon=80).warm_hessian == 'exact'
+    assert load_settings(FAR, horizon=80, hessian='gauss-newton').warm_hessian == 'gauss-newton'
