@@ -46,7 +46,9 @@ class NlpSolver:
                               f'fatrop')
         self.ocp = ocp
         self.backend = backend
-        opts: dict = {'print_time': False, 'error_on_fail': False}
+        # calc_lam_p off: CasADi would otherwise evaluate the parameter sensitivities after
+        # every solve, which nothing here reads (measured 0.12-0.3 ms of a 1.7-2.1 ms solve)
+        opts: dict = {'print_time': False, 'error_on_fail': False, 'calc_lam_p': False}
         nlp = ocp.nlp
         if backend == 'ipopt':
             ip = {
