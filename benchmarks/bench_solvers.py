@@ -315,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         backends.insert(0, 'ipopt')       # the reference for the reach-time difference
     jit = not (args.quick or args.no_jit)
     if jit:
-        backends += [b + '+jit' for b in ('ipopt', 'rti') if b in backends]
+        backends += [b + '+jit' for b in ('ipopt', 'rti')
+                     if b in backends and b + '+jit' not in backends]
     seeds = list(range(3 if args.quick else 10))
     horizons = [10, 20, 40, 80] if args.quick else [10, 20, 40, 80, 160]
     t_start = time.perf_counter()
