@@ -121,8 +121,8 @@ class Settings:
     hessian: str = _p('auto', 'str', '-',
                       'IPOPT Hessian of the warm-started MPC solves: gauss-newton (the cost '
                       'Hessian, constant per solve: cheaper iterations, same converged '
-                      'solution), exact, or auto (gauss-newton for horizon <= 40, exact '
-                      'beyond); cold starts always use exact',
+                      'solution; after 15 iterations the exact one takes over), exact, or auto '
+                      '(gauss-newton for horizon <= 40, exact beyond); cold starts use exact',
                       choices=('auto',) + HESSIANS, used_by='mpc')
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')

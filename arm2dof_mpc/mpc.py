@@ -12,12 +12,15 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.model import NU, NX
 from arm2dof_mpc.ocp import MultipleShooting, OcpDims, reachable_points, weight_matrix
-from arm2dof_mpc.solvers import make_solver, SolveResult
+from arm2dof_mpc.solvers import make_solver, RescuedSolver, SolveResult
 import numpy as np
 
 __all__ = ['MpcController', 'MpcStep']
 
 MPC_TOL = 1e-4  # optimality tolerance of each MPC solve
+# iterations of a Gauss-Newton warm solve before the exact Hessian takes over (RescuedSolver)
+GAUSS_NEWTON_ITER = 15
+FAST_SHARE = 0.3  # part of solve_budget the Gauss-Newton attempt may use
 
 # a state this far from the start of the warm start (e.g. the arm was reset) is solved cold
 JUMP_ANGLE = 0.5   # [rad]
@@ -98,8 +101,17 @@ class MpcController:
             # tol 1e-4: measured 2 instead of 3 median iterations, same closed-loop result
             kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
                   'tol': MPC_TOL}
-            warm = make_solver(ocp, s.solver, warm=True, **kw,
-                               **({'hessian': s.warm_hessian} if s.solver == 'ipopt' else {}))
+            if s.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
+                # a few Gauss-Newton iterations, then the exact Hessian on the same guess;
+                # the two share the budget (FAST_SHARE of it for the first)
+                fast = make_solver(ocp, 'ipopt', warm=True, hessian='gauss-newton', **dict(
+                    kw, max_iter=min(s.max_iter, GAUSS_NEWTON_ITER),
+                    max_wall_time=FAST_SHARE * s.solve_budget))
+                robust = make_solver(ocp, 'ipopt', warm=True, **dict(
+                    kw, max_wall_time=(1 - FAST_SHARE) * s.solve_budget))
+                warm = RescuedSolver(fast, robust)
+            else:
+                warm = make_solver(ocp, s.solver, warm=True, **kw)
             # cold starts keep IPOPT's exact Hessian: from a state inside an object the
             # Gauss-Newton one ran into the iteration limit (1000) where exact converges
             cold = make_solver(ocp, s.solver, warm=False, **kw) if s.solver != 'rti' else warm

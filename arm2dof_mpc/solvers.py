@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 import time
 
@@ -15,7 +15,7 @@ from arm2dof_mpc.ocp import MultipleShooting
 import casadi as ca
 import numpy as np
 
-__all__ = ['SolveResult', 'NlpSolver', 'make_solver']
+__all__ = ['SolveResult', 'NlpSolver', 'RescuedSolver', 'make_solver']
 
 
 @dataclass
@@ -197,6 +197,34 @@ class _ReorderedNlpsol:
         flag = st.get('return_status')
         st['return_status'] = FATROP_STATUS.get(flag, f'fatrop_return_flag_{flag}')
         return st
+
+
+class RescuedSolver:
+    """
+    A fast solver, and a robust one on the same guess when the fast one does not converge.
+
+    The MPC's warm solves: IPOPT with the Gauss-Newton Hessian, capped at a few iterations,
+    then IPOPT with the exact Hessian. Gauss-Newton converges in 1-9 iterations in 90 % of
+    the solves but only linearly when the arm is far from its plan (p99 90 iterations on
+    noisy runs with excursions, and budget overruns); the exact Hessian takes over there.
+    """
+
+    def __init__(self, fast: NlpSolver, robust: NlpSolver) -> None:
+        self.fast = fast
+        self.robust = robust
+        self.ocp = fast.ocp
+        self.rescues = 0
+
+    def solve(self, w0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
+              lam_g0: np.ndarray | None = None) -> SolveResult:
+        """Solve with the fast solver; on failure again from the same guess, robustly."""
+        first = self.fast.solve(w0, p, lam_x0, lam_g0)
+        if first.success:
+            return first
+        self.rescues += 1
+        second = self.robust.solve(w0, p, lam_x0, lam_g0)
+        return replace(second, iterations=first.iterations + second.iterations,
+                       wall_s=first.wall_s + second.wall_s)
 
 
 def gauss_newton_hessian(ocp: MultipleShooting) -> ca.Function:

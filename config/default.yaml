@@ -22,7 +22,7 @@
     q_diag: [1000.0, 100.0, 0.1, 0.1]  # [-] diagonal of the state weight Q
     r_diag: [0.01, 0.01]  # [-] diagonal of the torque weight R
     solver: ipopt  # [-] optimiser back-end
-    hessian: auto  # [-] IPOPT Hessian of the warm-started MPC solves: gauss-newton (the cost Hessian, constant per solve: cheaper iterations, same converged solution), exact, or auto (gauss-newton for horizon <= 40, exact beyond); cold starts always use exact
+    hessian: auto  # [-] IPOPT Hessian of the warm-started MPC solves: gauss-newton (the cost Hessian, constant per solve: cheaper iterations, same converged solution; after 15 iterations the exact one takes over), exact, or auto (gauss-newton for horizon <= 40, exact beyond); cold starts use exact
     estimator: ekf  # [-] state estimator: ekf, or none (raw measurement)
     deadline: 0.1  # [s] control deadline, measurement arrival to command
     rate_hz: 10.0  # [Hz] simulator sample rate

@@ -247,3 +247,24 @@ def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
     assert load_settings(FAR).warm_hessian == 'gauss-newton'
     assert load_settings(FAR, horizon=80).warm_hessian == 'exact'
     assert load_settings(FAR, horizon=80, hessian='gauss-newton').warm_hessian == 'gauss-newton'
+
+
+def test_rescued_solver_hands_a_failed_fast_solve_to_the_robust_one(near_ocp):
+    """A Gauss-Newton solve cut short is solved again, from the same guess, exactly."""
+    from arm2dof_mpc.solvers import RescuedSolver
+
+    s, ocp = near_ocp
+    x = np.array([2.6, -0.9, 1.5, 2.0])
+    guess = MpcController(s).cold_guess(x)
+    p = _parameters(s, ocp, x)
+    fast = NlpSolver(ocp, 'ipopt', warm=False, max_iter=1, hessian='gauss-newton')
+    rescued = RescuedSolver(fast, NlpSolver(ocp, 'ipopt', warm=False, max_iter=500))
+    res = rescued.solve(guess, p)
+    assert res.success, res.status
+    assert rescued.rescues == 1
+    assert res.iterations > 1
+    # a fast solve that converges is the answer as it is
+    easy = RescuedSolver(NlpSolver(ocp, 'ipopt', warm=False, max_iter=500,
+                                   hessian='gauss-newton'), fast)
+    assert easy.solve(guess, p).success
+    assert easy.rescues == 0
