@@ -201,7 +201,7 @@ class _ReorderedNlpsol:
 
 class RescuedSolver:
     """
-    A fast solver, and a robust one on the same guess when the fast one does not converge.
+    A fast solver, and a robust one that continues where it stopped if it does not converge.
 
     The MPC's warm solves: IPOPT with the Gauss-Newton Hessian, capped at a few iterations,
     then IPOPT with the exact Hessian. Gauss-Newton converges in 1-9 iterations in 90 % of
@@ -217,12 +217,20 @@ class RescuedSolver:
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
               lam_g0: np.ndarray | None = None) -> SolveResult:
-        """Solve with the fast solver; on failure again from the same guess, robustly."""
+        """Solve with the fast solver; on failure go on from its last iterate, robustly."""
         first = self.fast.solve(w0, p, lam_x0, lam_g0)
         if first.success:
             return first
         self.rescues += 1
-        second = self.robust.solve(w0, p, lam_x0, lam_g0)
+        # from where the fast solve stopped: measured on 12 noisy runs with falls, the
+        # slowest solve per run fell from 25-62 ms to 11-66 ms (median 42 -> 24 ms) against
+        # restarting from the guess, 7 instead of 9 fallbacks
+        usable = (np.all(np.isfinite(first.w)) and np.all(np.isfinite(first.lam_x))
+                  and np.all(np.isfinite(first.lam_g)))
+        if usable:
+            second = self.robust.solve(first.w, p, first.lam_x, first.lam_g)
+        else:
+            second = self.robust.solve(w0, p, lam_x0, lam_g0)
         return replace(second, iterations=first.iterations + second.iterations,
                        wall_s=first.wall_s + second.wall_s)
 

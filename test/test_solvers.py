@@ -250,7 +250,7 @@ def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
 
 
 def test_rescued_solver_hands_a_failed_fast_solve_to_the_robust_one(near_ocp):
-    """A Gauss-Newton solve cut short is solved again, from the same guess, exactly."""
+    """A Gauss-Newton solve cut short is continued with the exact Hessian."""
     from arm2dof_mpc.solvers import RescuedSolver
 
     s, ocp = near_ocp
