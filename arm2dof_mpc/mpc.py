@@ -102,8 +102,8 @@ class MpcController:
             kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
                   'tol': MPC_TOL}
             if s.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
-                # a few Gauss-Newton iterations, then the exact Hessian on the same guess;
-                # the two share the budget (FAST_SHARE of it for the first)
+                # a few Gauss-Newton iterations, then the exact Hessian from where they
+                # stopped; the two share the budget (FAST_SHARE of it for the first)
                 fast = make_solver(ocp, 'ipopt', warm=True, hessian='gauss-newton', **dict(
                     kw, max_iter=min(s.max_iter, GAUSS_NEWTON_ITER),
                     max_wall_time=FAST_SHARE * s.solve_budget))
