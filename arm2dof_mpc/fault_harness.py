@@ -50,7 +50,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 __all__ = ['FaultSystem', 'Witness', 'RELAY_TOPIC', 'MEASUREMENT_FAULTS', 'COMMAND_FAULTS',
            'SIM_DIAG_NAME', 'UPRIGHT_TOL', 'is_upright', 'bad_command', 'bag_losses',
-           'CaseResult', 'bag_state', 'rss_kib', 'quiet_case']
+           'CaseResult', 'bag_state', 'rss_kib', 'quiet_case', 'recorder_path_cases']
 
 RELAY_TOPIC = '/fault/joint_states'   # what mpc_node listens to in the fault runs
 SIM_DIAG_NAME = 'arm2dof_sim: plant'
@@ -924,6 +924,18 @@ def recorder_signal_case(system: FaultSystem, delay: float, sig: int) -> CaseRes
     if not res.ok:
         res.notes.append(found)
     return res
+
+
+def recorder_path_cases(existing_bag: Path, root: Path
+                        ) -> list[tuple[str, Path, Callable[[Path], None] | None]]:
+    """(label, --out path, prepare) of every output path the recorder must refuse."""
+    return [
+        ('an existing bag', existing_bag, None),
+        ('an existing empty folder', root / 'empty', lambda p: p.mkdir()),
+        ('a path below a file', root / 'file' / 'bag', lambda p: p.parent.write_text('x')),
+        ('a 300-character name', root / ('b' * 300), None),
+        ('a folder it cannot create', Path('/proc/arm2dof_bag'), None),
+    ]
 
 
 def recorder_path_case(system: FaultSystem, label: str, out: Path,

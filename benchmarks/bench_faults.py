@@ -191,14 +191,7 @@ def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
                 results.append(fh.recorder_signal_case(system, delay, sig))
                 _say('  ' + results[-1].line())
         bag = system.bag  # a complete bag from the last case
-        paths = [
-            ('an existing bag', bag, None),
-            ('an existing empty folder', out / 'empty', lambda p: p.mkdir()),
-            ('a path below a file', out / 'file' / 'bag', lambda p: p.parent.write_text('x')),
-            ('a 300-character name', out / ('b' * 300), None),
-            ('a folder it cannot create', Path('/proc/arm2dof_bag'), None),
-        ]
-        for label, path, prepare in paths:
+        for label, path, prepare in fh.recorder_path_cases(bag, out):
             results.append(fh.recorder_path_case(system, label, path, prepare))
             _say('  ' + results[-1].line())
     finally:

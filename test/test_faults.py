@@ -284,14 +284,7 @@ def test_recorder_refuses_bad_paths(tmp_path):
         sink = BagSink(bag)
         sink.add_topic(JOINT_STATES, 'sensor_msgs/msg/JointState')
         sink.close()
-        cases = [
-            ('an existing bag', bag, None),
-            ('an existing empty folder', tmp_path / 'empty', lambda p: p.mkdir()),
-            ('a path below a file', tmp_path / 'file' / 'bag', lambda p: p.parent.write_text('')),
-            ('a 300-character name', tmp_path / ('b' * 300), None),
-            ('a folder it cannot create', Path('/proc/arm2dof_bag'), None),
-        ]
-        for label, path, prepare in cases:
+        for label, path, prepare in fh.recorder_path_cases(bag, tmp_path):
             res = fh.recorder_path_case(system, label, path, prepare)
             assert res.ok, res.line()
         assert topic_counts(bag) == {JOINT_STATES: 0}  # the existing bag is untouched

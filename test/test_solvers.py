@@ -22,13 +22,18 @@ FAR = CONFIG / 'default.yaml'
 NOISE_FREE = {'noise_std': [0.0] * 4}
 
 
-@pytest.fixture(scope='module')
-def near_ocp():
-    """Build the MPC transcription of the near-object case (with its settings)."""
-    s = load_settings(NEAR)
+def _mpc_ocp(cfg):
+    """Return the settings of `cfg` and the MPC transcription (every link-2 point)."""
+    s = load_settings(cfg)
     dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
                    link_points=s.link_points)
     return s, MultipleShooting(s.arm(), dims, s.tau_max)
+
+
+@pytest.fixture(scope='module')
+def near_ocp():
+    """Build the MPC transcription of the near-object case (with its settings)."""
+    return _mpc_ocp(NEAR)
 
 
 def _parameters(s, ocp, x, r_rate=(0.0, 0.0)):
@@ -39,10 +44,7 @@ def _parameters(s, ocp, x, r_rate=(0.0, 0.0)):
 @pytest.fixture(scope='module')
 def far_ocp():
     """Build the MPC transcription of the far-object case (with its settings)."""
-    s = load_settings(FAR)
-    dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
-                   link_points=s.link_points)
-    return s, MultipleShooting(s.arm(), dims, s.tau_max)
+    return _mpc_ocp(FAR)
 
 
 @pytest.mark.parametrize('solver', ['ipopt', 'fatrop', 'rti'])
