@@ -31,7 +31,7 @@ test: venv
 # doc/ (angles, speeds, torques, solve time, snapshots, animation.gif) from a fresh 8 s ROS 2
 # demo run; figures are never placed there by hand.
 docs: venv
-	$(PY) -m arm2dof_mpc.docs
+	$(PY) -m arm2dof_tools.readme
 	$(VENV)/bin/arm2dof demo --config config/default.yaml --duration 8 --no-plots --out $(RUN)-docs
 	$(VENV)/bin/arm2dof plot $(RUN)-docs --out doc --animate --title 'ROS 2 demo, far objects'
 

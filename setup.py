@@ -11,7 +11,7 @@ package_name = 'arm2dof_mpc'
 setup(
     name=package_name,
     version='0.1.0',
-    packages=find_packages(exclude=['test']),
+    packages=find_packages(exclude=['test', 'test.*', 'arm2dof_tools', 'arm2dof_tools.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -25,12 +25,11 @@ setup(
     description=('Nonlinear MPC swing-up of a two-link arm past two round objects '
                  '(CasADi + IPOPT).'),
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'sim_node = arm2dof_mpc.sim_node:main',
-            'mpc_node = arm2dof_mpc.mpc_node:main',
-            'arm2dof = arm2dof_mpc.cli:main',
+            'sim_node = arm2dof_mpc.ros.sim_node:main',
+            'mpc_node = arm2dof_mpc.ros.mpc_node:main',
+            'arm2dof = arm2dof_mpc.commands.cli:main',
         ],
     },
 )

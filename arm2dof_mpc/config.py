@@ -269,7 +269,7 @@ class Settings:
 
     def arm(self):
         """Return the arm's ArmParams."""
-        from arm2dof_mpc.model import ArmParams
+        from arm2dof_mpc.control.model import ArmParams
         return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
                          lc2=self.lc2, g=self.g)
 

@@ -4,7 +4,8 @@
 
 from __future__ import annotations
 
-__all__ = ['Arm2dofError', 'ConfigError', 'SolverError', 'BagError']
+__all__ = ['Arm2dofError', 'ConfigError', 'SolverError', 'BagError', 'MessageError',
+           'last_line']
 
 
 class Arm2dofError(Exception):
@@ -21,3 +22,17 @@ class SolverError(Arm2dofError, RuntimeError):
 
 class BagError(Arm2dofError, OSError):
     """A rosbag2 bag cannot be written or read."""
+
+
+class MessageError(Arm2dofError, ValueError):
+    """A message that cannot be used; `kind` says why (for counting and throttled logging)."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+def last_line(exc: BaseException) -> str:
+    """Return the last non-blank line of an exception's text (CasADi puts the cause there)."""
+    lines = [t for t in str(exc).strip().splitlines() if t.strip()]
+    return lines[-1] if lines else type(exc).__name__

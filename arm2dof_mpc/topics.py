@@ -1,17 +1,28 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Names shared by the nodes, the recorder and the bag reader: topics, joints, diagnostics keys."""
+"""
+Names shared by the nodes, the recorder, the demo and the bag reader (one home each).
+
+Topics, joints, the names and keys of the DiagnosticStatus entries, and the log lines that
+say a node is ready. Plain strings: importing this module needs no ROS package.
+"""
 
 from __future__ import annotations
 
 __all__ = ['JOINT_NAMES', 'SIM_NODE', 'MPC_NODE', 'JOINT_STATES', 'GROUND_TRUTH', 'COMMANDS',
            'DIAGNOSTICS', 'ESTIMATED_STATE', 'PREDICTED_TRAJECTORY', 'SIM_MARKERS',
-           'MPC_MARKERS', 'RECORDED_TOPICS', 'DIAG_NAME', 'DIAG_KEYS']
+           'MPC_MARKERS', 'RECORDED_TOPICS', 'DIAG_NAME', 'DIAG_KEYS', 'MEASUREMENT_DIAG_NAME',
+           'SIM_DIAG_NAME', 'SIM_DIAG_KEYS', 'MPC_READY', 'SIM_READY', 'FRAME_ID', 'LINK_NS',
+           'OBJECT_NS', 'PLAN_NS']
 
 JOINT_NAMES = ('joint1', 'joint2')
 
 SIM_NODE = 'arm2dof_sim'
 MPC_NODE = 'arm2dof_mpc'
+
+# the first words of the line each node logs once it runs (the demo and the tests wait for them)
+MPC_READY = 'MPC ready'
+SIM_READY = 'simulating at'
 
 JOINT_STATES = '/joint_states'                        # sensor_msgs/JointState, noisy
 GROUND_TRUTH = '/ground_truth/joint_states'           # sensor_msgs/JointState, true
@@ -21,6 +32,12 @@ ESTIMATED_STATE = f'/{MPC_NODE}/estimated_state'      # sensor_msgs/JointState (
 PREDICTED_TRAJECTORY = f'/{MPC_NODE}/predicted_trajectory'  # trajectory_msgs/JointTrajectory
 SIM_MARKERS = f'/{SIM_NODE}/markers'   # visualization_msgs/MarkerArray: links (true), objects
 MPC_MARKERS = f'/{MPC_NODE}/markers'   # visualization_msgs/MarkerArray: predicted tip path
+
+# the markers' frame (RViz's fixed frame, the URDF's root link) and namespaces (markers.py)
+FRAME_ID = 'world'
+LINK_NS = 'links'        # sim: the two links
+OBJECT_NS = 'objects'    # sim: one cylinder per object, id = its index
+PLAN_NS = 'plan'         # mpc: the predicted tip path
 
 # topic -> message type, what `arm2dof record` records by default
 RECORDED_TOPICS = {
@@ -53,3 +70,12 @@ DIAG_KEYS = (
     'slack',                # largest slack of the state constraints in this plan
     'solves',               # running count
 )
+
+# the supervisor's own DiagnosticStatus on /diagnostics (next to the controller's)
+MEASUREMENT_DIAG_NAME = 'arm2dof_mpc: measurements'
+
+# the sim's DiagnosticStatus (once per DIAG_PERIOD): its counters and the command latency
+SIM_DIAG_NAME = 'arm2dof_sim: plant'
+SIM_DIAG_KEYS = ('samples', 'commands', 'rejected_length', 'rejected_nonfinite', 'saturated',
+                 'timeouts', 'resets', 'command_age_ms', 'latency_count', 'latency_last_ms',
+                 'latency_median_ms', 'latency_p99_ms', 'latency_max_ms')

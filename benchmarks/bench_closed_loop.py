@@ -15,9 +15,9 @@ import argparse
 from pathlib import Path
 import time
 
-from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.mpc import MpcController
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@
 The fault matrix of issue 5 on the real ROS 2 system, one line per case, then the soak.
 
 sim_node, mpc_node and the recorder run as processes on a private DDS domain (the
-`arm2dof_mpc.fault_harness` machinery: mpc_node listens through an in-process relay that can
+`arm2dof_tools.fault_harness` machinery: mpc_node listens through an in-process relay that can
 replace or drop measurements). Each line: the case, what was injected and how many, what the
 nodes did (their own counters from /diagnostics), bad commands mpc_node sent (must be 0),
 whether the true arm was upright (both angles within 0.6 rad of the target over the whole
@@ -25,13 +25,16 @@ import sys
 import tempfile
 import time
 
-from arm2dof_mpc import fault_harness as fh, model
-from arm2dof_mpc.cli import write_run_parameters
 from arm2dof_mpc.config import load_settings, Settings
+from arm2dof_mpc.control import model
+from arm2dof_mpc.runs.run_folder import write_run_parameters
 from arm2dof_mpc.topics import DIAG_NAME, GROUND_TRUTH, JOINT_STATES
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.append(str(ROOT))  # arm2dof_tools: development tooling, not installed with the package
+
+from arm2dof_tools import fault_harness as fh  # noqa: E402,I100
 
 
 def _say(line: str) -> None:
@@ -231,8 +234,7 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
                 next_line += 60.0
             time.sleep(5.0)
         truth = system.witness.messages(GROUND_TRUTH, reach if reach is not None else end)
-        target = np.array([math.pi, 0.0])
-        err = np.array([np.abs(model.wrap_angle(np.asarray(m.position, float) - target))
+        err = np.array([model.angle_errors(m.position, settings.xf)
                         for _, m in truth]).reshape(-1, 2)
         upright = np.all(err < fh.UPRIGHT_TOL, axis=1)
         alive = all(system.node(n).alive() for n in ('sim_node', 'mpc_node'))

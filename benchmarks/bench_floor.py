@@ -25,8 +25,8 @@ from pathlib import Path
 import sys
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.estimator import StateEstimator
-from arm2dof_mpc.model import NU, NX
+from arm2dof_mpc.control.estimator import StateEstimator
+from arm2dof_mpc.control.model import NU, NX
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,9 +17,9 @@ import shutil
 import sys
 import tempfile
 
-from arm2dof_mpc.bag import read_messages
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.demo import run_demo
+from arm2dof_mpc.ros.demo import run_demo
+from arm2dof_mpc.runs.bag import read_messages
 from arm2dof_mpc.topics import COMMANDS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH
 import numpy as np
 

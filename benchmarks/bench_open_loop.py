@@ -10,8 +10,8 @@ import statistics
 import sys
 import time
 
-from arm2dof_mpc import open_loop
 from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.control import open_loop
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_S = 51.6     # [s] the paper's open-loop solve

@@ -31,12 +31,13 @@ from pathlib import Path
 import sys
 import time
 
-from arm2dof_mpc import open_loop
-from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings, Settings
-from arm2dof_mpc.mpc import MpcController
-from arm2dof_mpc.ocp import MultipleShooting
-from arm2dof_mpc.solvers import make_solver, NlpSolver
+from arm2dof_mpc.control import open_loop
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.nlp import NlpSolver
+from arm2dof_mpc.control.ocp import MultipleShooting
+from arm2dof_mpc.control.solvers import make_solver
+from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,6 +10,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config'
+# arm2dof_tools (the fault harness, the README generator) is development tooling next to the
+# package, not installed with it; appended, so that an installed arm2dof_mpc still comes first
+if str(ROOT) not in sys.path:
+    sys.path.append(str(ROOT))
 
 
 @pytest.fixture

@@ -11,8 +11,7 @@ import sys
 import time
 from typing import Any, Callable
 
-from arm2dof_mpc.procs import ChildProcess, script
-from arm2dof_mpc.ros_common import child_env, DDS_ENV, reserve_domain
+from arm2dof_mpc.ros.processes import child_env, ChildProcess, DDS_ENV, reserve_domain, script
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node

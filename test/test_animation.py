@@ -7,11 +7,11 @@ from __future__ import annotations
 import json
 import signal
 
-from arm2dof_mpc.bag import objects_per_sample, read_messages, read_overlays, read_run
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.markers import sim_markers
-from arm2dof_mpc.procs import ChildProcess, script
-from arm2dof_mpc.ros_common import ns_to_stamp
+from arm2dof_mpc.ros.markers import sim_markers
+from arm2dof_mpc.ros.messages import ns_to_stamp
+from arm2dof_mpc.ros.processes import ChildProcess, script
+from arm2dof_mpc.runs.bag import objects_per_sample, read_messages, read_overlays, read_run
 from arm2dof_mpc.topics import MPC_MARKERS, SIM_MARKERS
 import numpy as np
 from PIL import Image, ImageSequence

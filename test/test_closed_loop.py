@@ -5,14 +5,14 @@
 import math
 import subprocess
 
-from arm2dof_mpc import model
-from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.control import model
+from arm2dof_mpc.control.estimator import StateEstimator
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.ocp import weight_matrix
+from arm2dof_mpc.control.plant import Plant
 from arm2dof_mpc.errors import ConfigError
-from arm2dof_mpc.estimator import StateEstimator
-from arm2dof_mpc.mpc import MpcController
-from arm2dof_mpc.ocp import weight_matrix
-from arm2dof_mpc.plant import Plant
+from arm2dof_mpc.runs.simulation import simulate
 from conftest import CONFIG, venv_bin
 import numpy as np
 import pytest

@@ -8,10 +8,10 @@ import csv
 import json
 import signal
 
-from arm2dof_mpc.bag import read_messages, topic_counts
-from arm2dof_mpc.procs import ChildProcess, script
-from arm2dof_mpc.recorder import parse_counts
-from arm2dof_mpc.results import TRUE_COLUMNS
+from arm2dof_mpc.ros.processes import ChildProcess, script
+from arm2dof_mpc.ros.recorder import parse_counts
+from arm2dof_mpc.runs.bag import read_messages, topic_counts
+from arm2dof_mpc.runs.results import TRUE_COLUMNS
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH,
                                 JOINT_STATES, RECORDED_TOPICS)
 import numpy as np

@@ -1,12 +1,12 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The README's parameter reference is the one `python -m arm2dof_mpc.docs` makes from the code."""
+"""The README parameter reference is what `python -m arm2dof_tools.readme` makes of the code."""
 
 from __future__ import annotations
 
-from arm2dof_mpc import docs
 from arm2dof_mpc.config import param_specs, Settings
-from arm2dof_mpc.live_params import RUNTIME_PARAMETERS
+from arm2dof_mpc.ros.live_params import RUNTIME_PARAMETERS
+from arm2dof_tools import readme as docs
 import pytest
 
 

@@ -9,13 +9,14 @@ from pathlib import Path
 import signal
 import time
 
-from arm2dof_mpc import fault_harness as fh
-from arm2dof_mpc.bag import read_messages, topic_counts
-from arm2dof_mpc.cli import write_run_parameters
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.recorder import BagSink, parse_counts
-from arm2dof_mpc.resilience import MEASUREMENT_DIAG_NAME, REJECT_KINDS
-from arm2dof_mpc.topics import COMMANDS, DIAG_NAME, ESTIMATED_STATE, JOINT_STATES
+from arm2dof_mpc.control.supervisor import REJECT_KINDS
+from arm2dof_mpc.ros.recorder import parse_counts
+from arm2dof_mpc.runs.bag import BagSink, read_messages, topic_counts
+from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, ESTIMATED_STATE, JOINT_STATES,
+                                MEASUREMENT_DIAG_NAME)
+from arm2dof_tools import fault_harness as fh
 import numpy as np
 import pytest
 from ros_probe import CONFIG

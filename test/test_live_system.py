@@ -14,13 +14,15 @@ from __future__ import annotations
 import math
 import signal
 
-from arm2dof_mpc import model
 from arm2dof_mpc.config import param_specs, Settings
-from arm2dof_mpc.docs import README, readme_parameter_rows
-from arm2dof_mpc.markers import arm_points, FRAME_ID, markers_to_objects, tip_path
-from arm2dof_mpc.ros_common import arrays_to_joint_state, joint_state_to_arrays, stamp_to_ns
+from arm2dof_mpc.control import model
+from arm2dof_mpc.ros.markers import arm_points, tip_path
+from arm2dof_mpc.ros.messages import arrays_to_joint_state, joint_state_to_arrays, stamp_to_ns
+from arm2dof_mpc.runs.bag import markers_to_objects
+from arm2dof_mpc.topics import FRAME_ID
 from arm2dof_mpc.topics import (GROUND_TRUTH, MPC_MARKERS, MPC_NODE, PREDICTED_TRAJECTORY,
                                 SIM_MARKERS, SIM_NODE)
+from arm2dof_tools.readme import README, readme_parameter_rows
 import numpy as np
 import pytest
 from rcl_interfaces.srv import (GetParameters, ListParameters, SetParameters,

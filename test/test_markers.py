@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import math
 
-from arm2dof_mpc import live_params, markers, model
 from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control import model
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.ros import live_params
+from arm2dof_mpc.ros import markers
+from arm2dof_mpc.runs.bag import markers_to_objects
 from builtin_interfaces.msg import Time
 import numpy as np
 import pytest
@@ -35,7 +38,7 @@ def test_sim_markers_links_and_objects():
     assert np.allclose([link2.points[1].x, link2.points[1].y], [tx, ty])
     cyl = arr.markers[2]
     assert cyl.type == Marker.CYLINDER and cyl.scale.x == cyl.scale.y == 1.0
-    assert np.allclose(markers.markers_to_objects(arr), s.obstacles)
+    assert np.allclose(markers_to_objects(arr), s.obstacles)
 
 
 def test_plan_markers_tip_path_and_delete():
@@ -82,11 +85,11 @@ def test_run_time_change_reparameterises_without_rebuild():
     """An accepted change costs well under a sample and the next solve obeys it."""
     import time
 
-    from arm2dof_mpc.mpc import MpcController
+    from arm2dof_mpc.control.mpc import MpcController
 
     s = Settings()
     mpc = MpcController(s)
-    solver = mpc.solver
+    solver = mpc.solvers.warm
     built = dict(mpc._variants)
     upright = np.array([math.pi, 0.0, 0.0, 0.0])
     first = mpc.solve(upright)
@@ -100,7 +103,7 @@ def test_run_time_change_reparameterises_without_rebuild():
     assert elapsed < 0.01, f'set_problem took {elapsed * 1e3:.1f} ms'
     # the moved object comes within reach of link-2 points the far objects could not reach:
     # the controller switched to its prebuilt problem with every point; nothing was built
-    assert mpc.solver is not solver
+    assert mpc.solvers.warm is not solver
     assert mpc._variants == built
     assert mpc.ocp.dims.checked_points == mpc._all_points
     for _ in range(5):
@@ -109,5 +112,5 @@ def test_run_time_change_reparameterises_without_rebuild():
     clearance = model.min_clearance(step.X[3:], s.arm(), moved.obstacles, s.link_points)
     assert clearance >= s.obstacle_margin - 0.02
     mpc.set_problem(**live_params.problem_changes(moved, s))  # back: the smaller problem
-    assert mpc.solver is solver
+    assert mpc.solvers.warm is solver
     assert mpc.solve(upright).success

@@ -4,9 +4,9 @@
 
 import math
 
-from arm2dof_mpc import model
+from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import ArmParams
 from arm2dof_mpc.errors import ConfigError
-from arm2dof_mpc.model import ArmParams
 import casadi as ca
 import numpy as np
 import pytest

@@ -9,8 +9,10 @@ import json
 import math
 from pathlib import Path
 
-from arm2dof_mpc import model, open_loop
 from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.control import model
+from arm2dof_mpc.control import open_loop
+from arm2dof_mpc.runs import open_loop_run
 import numpy as np
 import pytest
 
@@ -64,7 +66,7 @@ def check_trajectory_csv(path: Path, objects) -> None:
 def far_run(tmp_path_factory):
     """Open-loop run folder for config/default.yaml (no figures)."""
     out = tmp_path_factory.mktemp('far')
-    open_loop.run_open_loop(load_settings(ROOT / 'config' / 'default.yaml'), out, plots=False)
+    open_loop_run.run_open_loop(load_settings(ROOT / 'config' / 'default.yaml'), out, plots=False)
     return out
 
 
@@ -72,8 +74,8 @@ def far_run(tmp_path_factory):
 def near_run(tmp_path_factory):
     """Open-loop run folder for config/near_obstacles.yaml (no figures)."""
     out = tmp_path_factory.mktemp('near')
-    open_loop.run_open_loop(load_settings(ROOT / 'config' / 'near_obstacles.yaml'), out,
-                            plots=False)
+    open_loop_run.run_open_loop(load_settings(ROOT / 'config' / 'near_obstacles.yaml'), out,
+                                plots=False)
     return out
 
 
@@ -111,7 +113,7 @@ def test_near_solution_from_csv_alone(near_run):
 def test_near_homotopy_alone(tmp_path):
     """The homotopy strategy by itself (objects moved in from out of reach) solves near."""
     settings = load_settings(ROOT / 'config' / 'near_obstacles.yaml')
-    summary = open_loop.run_open_loop(settings, tmp_path, guesses=['homotopy'], plots=False)
+    summary = open_loop_run.run_open_loop(settings, tmp_path, guesses=['homotopy'], plots=False)
     assert summary['success'] is True and summary['guess'] == 'homotopy'
     check_trajectory_csv(tmp_path / 'trajectory.csv', NEAR)
 
@@ -175,12 +177,12 @@ def test_replay_with_the_controller_step_reproduces_the_plan(far_solution):
 def test_replay_summary_keys(far_solution):
     """--replay reports the final error from the exact and from noisy initial states."""
     settings, res = far_solution
-    keys, cols = open_loop.replay_summary(settings, res.U, seeds=2)
+    keys, cols = open_loop_run.replay_summary(settings, res.U, seeds=2)
     assert keys['replay_plant_dt_s'] == 0.001 and keys['replay_seeds'] == [0, 1]
     for k in ('replay_final_error_nominal_rad', 'replay_final_error_noisy_rad',
               'replay_final_tip_distance_nominal_m', 'replay_final_error_noisy_median_rad'):
         assert math.isfinite(keys[k]) and keys[k] >= 0
     assert len(cols['t']) == N + 1 and 'noisy_theta1' in cols
     # deterministic for a fixed seed
-    again, _ = open_loop.replay_summary(settings, res.U, seeds=2)
+    again, _ = open_loop_run.replay_summary(settings, res.U, seeds=2)
     assert again == keys

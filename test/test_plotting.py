@@ -4,8 +4,9 @@
 
 from __future__ import annotations
 
-from arm2dof_mpc import plotting, results
 from arm2dof_mpc.config import Settings
+from arm2dof_mpc.runs import plotting
+from arm2dof_mpc.runs import results
 import numpy as np
 
 

@@ -8,8 +8,9 @@ import signal
 import time
 
 from arm2dof_mpc.errors import BagError, ConfigError
-from arm2dof_mpc.procs import ChildProcess, script
-from arm2dof_mpc.recorder import BagSink, MATCHED_LINE, parse_counts, parse_topics, READY_LINE
+from arm2dof_mpc.ros.processes import ChildProcess, script
+from arm2dof_mpc.ros.recorder import MATCHED_LINE, parse_counts, parse_topics, READY_LINE
+from arm2dof_mpc.runs.bag import BagSink
 from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS
 import numpy as np
 import pytest

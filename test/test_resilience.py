@@ -7,12 +7,13 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control_loop import ControlLoop
-from arm2dof_mpc.mpc import MpcController
-from arm2dof_mpc.resilience import (COASTING, ERROR, FailureInjector, MEASURED,
-                                    MeasurementSupervisor, OK, read_joint_state, REJECT_KINDS,
-                                    STOPPED, WARN)
-from arm2dof_mpc.ros_common import MessageError, ns_to_stamp
+from arm2dof_mpc.control.control_loop import ControlLoop
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.solvers import FailureInjector
+from arm2dof_mpc.control.supervisor import (COASTING, ERROR, MEASURED, MeasurementSupervisor, OK,
+                                            REJECT_KINDS, STOPPED, WARN)
+from arm2dof_mpc.errors import MessageError
+from arm2dof_mpc.ros.messages import ns_to_stamp, read_joint_state
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
@@ -195,10 +196,11 @@ def test_values_have_every_kind(sup):
 
 def test_failure_injector():
     """Solves 3..5 report failure (fallback, finite bounded torque), then the solver recovers."""
-    s = Settings(deadline=5.0, solve_budget=5.0)  # no wall-time failure on a loaded machine
+    # no wall-time failure on a loaded machine
+    s = Settings(deadline=5.0, solve_budget=5.0, inject_solver_failures=3,
+                 inject_failures_after=2)
     mpc = MpcController(s)
-    inj = FailureInjector(count=3, after=2)
-    inj.install(mpc)
+    inj = mpc.injector
     steps = [mpc.solve(np.zeros(4)) for _ in range(8)]
     assert [st.fallback for st in steps] == [False, False, True, True, True, False, False,
                                              False]
@@ -207,11 +209,27 @@ def test_failure_injector():
     assert inj.injected == 3 and mpc.fallbacks == 3 and mpc.consecutive_failures == 0
 
 
+def test_injected_failures_survive_a_live_problem_change():
+    """An object moved within reach at run time switches problems; injection goes on."""
+    s = Settings(deadline=5.0, solve_budget=5.0, inject_solver_failures=3,
+                 inject_failures_after=2)
+    mpc = MpcController(s)
+    first = [mpc.solve(np.zeros(4)) for _ in range(2)]
+    old_ocp = mpc.ocp
+    near = np.array([[1.45, 1.45, 0.5], [1.45, -1.45, 0.5]])
+    mpc.set_problem(obstacles=near)  # what `ros2 param set /arm2dof_mpc obstacle_x` does
+    assert mpc.ocp is not old_ocp  # a left-out point came within reach: the other problem
+    steps = [mpc.solve(np.zeros(4)) for _ in range(4)]
+    assert [st.fallback for st in first + steps] == [False, False, True, True, True, False]
+    assert all(st.status == FailureInjector.STATUS for st in steps[:3])
+    assert mpc.injector.injected == 3
+
+
 def test_used_up_plan_gives_zero_torque():
     """Failing for longer than the horizon: the plan's torques, then zero (not its last one)."""
-    s = Settings(deadline=5.0, solve_budget=5.0, fallback_cold_start=1000)
+    s = Settings(deadline=5.0, solve_budget=5.0, fallback_cold_start=1000,
+                 inject_solver_failures=20 + 3, inject_failures_after=1)
     mpc = MpcController(s)
-    FailureInjector(count=s.horizon + 3, after=1).install(mpc)
     first = mpc.solve(np.zeros(4))
     steps = [mpc.solve(np.zeros(4)) for _ in range(s.horizon + 3)]
     assert all(st.fallback for st in steps)
@@ -223,7 +241,7 @@ def test_used_up_plan_gives_zero_torque():
 
 def test_cold_start_resumes_from_the_failed_iterate():
     """Solves cut short (15 iterations) on a spinning arm still converge over a few samples."""
-    from arm2dof_mpc.closed_loop import simulate
+    from arm2dof_mpc.runs.simulation import simulate
 
     s = Settings(initial_state=[-2.0, 1.0, -9.0, 5.0], max_iter=15, deadline=5.0,
                  solve_budget=5.0)
@@ -253,14 +271,13 @@ def test_overrun_solve_torque_switch_after_the_next_sample(loop):
 def test_without_a_plan_the_fallback_brakes_excess_speed():
     """Every solve failing on a spinning arm: torques against the excess speed, energy falls."""
     from arm2dof_mpc import model
-    from arm2dof_mpc.plant import Plant
+    from arm2dof_mpc.control.plant import Plant
 
     s = Settings(deadline=5.0, solve_budget=5.0, initial_state=[-2.0, 1.0, -9.0, 5.0],
-                 noise_std=[0.0] * 4)
+                 noise_std=[0.0] * 4, inject_solver_failures=1000)
     mpc = MpcController(s)
     np.testing.assert_array_equal(mpc.brake(np.array([0.0, 0.0, 2.0, -2.4])), [0.0, 0.0])
     np.testing.assert_allclose(mpc.brake(np.array([0.0, 0.0, 3.5, -4.5])), [-5.0, 10.0])
-    FailureInjector(count=1000).install(mpc)
     mpc._initial_warm = None
     mpc.reset()
     plant = Plant.from_settings(s)
@@ -276,7 +293,7 @@ def test_without_a_plan_the_fallback_brakes_excess_speed():
 
 def test_wound_up_angles_are_not_unwound():
     """Link 2 wound up by ten turns (a free fall): the MPC holds it up, it does not unwind."""
-    from arm2dof_mpc.closed_loop import simulate
+    from arm2dof_mpc.runs.simulation import simulate
 
     turns = -20 * math.pi
     s = Settings(initial_state=[math.pi, turns, 0.0, 0.0], noise_std=[0.0] * 4, deadline=5.0,

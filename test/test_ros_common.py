@@ -7,9 +7,12 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import param_specs, Settings
-from arm2dof_mpc.ros_common import (arrays_to_joint_state, child_env, command_to_torque,
-                                    joint_state_to_arrays, LogThrottle, MessageError,
-                                    ns_to_stamp, stamp_to_ns, torque_to_command)
+from arm2dof_mpc.errors import MessageError
+from arm2dof_mpc.ros.messages import (arrays_to_joint_state, command_to_torque,
+                                      joint_state_to_arrays, ns_to_stamp, stamp_to_ns,
+                                      torque_to_command)
+from arm2dof_mpc.ros.node_common import LogThrottle
+from arm2dof_mpc.ros.processes import child_env
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
@@ -151,7 +154,7 @@ def _node(ctx, **overrides):
 
 def test_declare_settings_reads_overrides(ros_context):
     """Integers for floats work; only this role's parameters are declared, others default."""
-    from arm2dof_mpc.ros_common import declare_settings
+    from arm2dof_mpc.ros.node_common import declare_settings
 
     node = _node(ros_context, m1=2, obstacle_x=[1, 2], horizon=5, seed=3)
     try:
@@ -169,7 +172,7 @@ def test_declare_settings_reads_overrides(ros_context):
 def test_declare_settings_bad_value(ros_context):
     """A bad value: ConfigError naming it, or SystemExit(2) after one logged line."""
     from arm2dof_mpc.errors import ConfigError
-    from arm2dof_mpc.ros_common import declare_settings
+    from arm2dof_mpc.ros.node_common import declare_settings
 
     node = _node(ros_context, tau_max=-1.0)
     try:
@@ -191,11 +194,11 @@ def test_reserve_domain_is_exclusive_across_processes(tmp_path):
     import subprocess
     import sys
 
-    from arm2dof_mpc.ros_common import release_domain, reserve_domain
+    from arm2dof_mpc.ros.processes import release_domain, reserve_domain
 
     mine = [reserve_domain(str(tmp_path)) for _ in range(20)]
     assert len(set(mine)) == 20 and all(100 <= d <= 200 for d in mine)
-    code = ('import sys; from arm2dof_mpc.ros_common import reserve_domain\n'
+    code = ('import sys; from arm2dof_mpc.ros.processes import reserve_domain\n'
             'ids = [reserve_domain(sys.argv[1]) for _ in range(81)]\n'
             'try:\n    reserve_domain(sys.argv[1])\nexcept RuntimeError:\n'
             '    ids.append("exhausted")\nprint(*ids)')

@@ -8,8 +8,8 @@ import math
 import signal
 import time
 
-from arm2dof_mpc.ros_common import joint_state_to_arrays
-from arm2dof_mpc.sim_node import SIM_DIAG_NAME
+from arm2dof_mpc.ros.messages import joint_state_to_arrays
+from arm2dof_mpc.ros.sim_node import SIM_DIAG_NAME
 from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_NODE
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np

@@ -5,14 +5,15 @@
 import math
 from pathlib import Path
 
-from arm2dof_mpc import jit_cache
-from arm2dof_mpc.closed_loop import simulate
 from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.control import jit_cache
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.nlp import FatropOrder, NlpSolver
+from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims
+from arm2dof_mpc.control.rti import RtiSolver
+from arm2dof_mpc.control.solvers import make_solver
 from arm2dof_mpc.errors import ConfigError
-from arm2dof_mpc.mpc import MpcController
-from arm2dof_mpc.ocp import MultipleShooting, OcpDims
-from arm2dof_mpc.rti import RtiSolver
-from arm2dof_mpc.solvers import FatropOrder, make_solver, NlpSolver
+from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 import pytest
 
@@ -134,7 +135,7 @@ def test_rti_qp_failure_is_reported_and_controller_falls_back():
     assert not res.success
     assert res.status.startswith('QP failed')
     mpc.solve(s.x0)                 # one good step: a plan to fall back on
-    mpc.solver = mpc.cold_solver = broken
+    mpc.solvers.warm = mpc.solvers.cold = broken
     step = mpc.solve(s.x0)
     assert step.fallback and not step.success
     assert step.status.startswith('QP failed')
@@ -191,7 +192,7 @@ def test_jit_cache_compiles_once(tmp_path, monkeypatch):
 def test_left_out_points_never_come_near_an_object():
     """reachable_points keeps every point that any pose brings within the margin."""
     from arm2dof_mpc import model
-    from arm2dof_mpc.ocp import reachable_points
+    from arm2dof_mpc.control.ocp import reachable_points
 
     rng = np.random.default_rng(3)
     angles = rng.uniform(-math.pi, math.pi, (20000, 2))
@@ -253,7 +254,7 @@ def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
 
 def test_rescued_solver_hands_a_failed_fast_solve_to_the_robust_one(near_ocp):
     """A Gauss-Newton solve cut short is continued with the exact Hessian."""
-    from arm2dof_mpc.solvers import RescuedSolver
+    from arm2dof_mpc.control.nlp import RescuedSolver
 
     s, ocp = near_ocp
     x = np.array([2.6, -0.9, 1.5, 2.0])

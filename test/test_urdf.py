@@ -9,8 +9,8 @@ from pathlib import Path
 import runpy
 import xml.etree.ElementTree as ET
 
-from arm2dof_mpc import model
 from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control import model
 import numpy as np
 import pytest
 import setuptools

@@ -1,0 +1,199 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+One controller sample, as `simulate` and `mpc_node` both run it: estimate, predict, solve.
+
+The torque computed from the measurement taken at t_k reaches the arm only at t_k + d, d the
+computation (and transport) delay; until then the previous torque still acts. With
+`delay_compensation` the loop therefore solves from the estimate predicted to t_k + d_hat
+(d_hat: the median of the recent delays) under the torque still applied, and afterwards
+integrates the estimator exactly: the old torque until the new one was published, the new
+one from then on. With d = 0 (the in-process simulation) this is the plain EKF + MPC loop.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control.estimator import StateEstimator
+from arm2dof_mpc.control.model import NU, NX
+from arm2dof_mpc.control.mpc import MpcController, MpcStep
+import numpy as np
+
+__all__ = ['ControlLoop', 'LoopSample']
+
+DELAY_WINDOW = 20     # samples in the running median of the delay
+MAX_DELAY_FRACTION = 0.5  # never predict further ahead than this part of a sample period
+
+
+@dataclass
+class LoopSample:
+    """What one sample produced."""
+
+    x_hat: np.ndarray       # estimate at the measurement time
+    x_solve: np.ndarray     # state the MPC started from (x_hat predicted by the delay)
+    delay_s: float          # predicted delay used
+    step: MpcStep
+
+
+class ControlLoop:
+    """Estimator + MPC with exact bookkeeping of which torque acted when."""
+
+    def __init__(self, settings: Settings, controller: MpcController | None = None,
+                 estimator: StateEstimator | None = None) -> None:
+        self.settings = settings
+        self.controller = controller if controller is not None else MpcController(settings)
+        self.estimator = (estimator if estimator is not None
+                          else StateEstimator.from_settings(settings))
+        self.compensate = settings.delay_compensation
+        self.period = 1.0 / settings.rate_hz
+        self.reset()
+
+    def reset(self) -> None:
+        """Start over: estimator back to its prior, no warm start, no torque history."""
+        self.estimator.reset(*self.estimator.default_prior)
+        self.controller.reset()
+        self.u_applied = np.zeros(NU)     # torque acting at t_est (as far as we know)
+        self.t_est: float | None = None   # time [s] the estimate refers to
+        self.delays: deque[float] = deque(maxlen=DELAY_WINDOW)
+        # torques published but not yet integrated into the estimate: (acting from [s], u).
+        # A solve that overruns the sample period publishes after the next measurement was
+        # taken; that measurement must be fused at its own time, before the switch.
+        self.pending: list[tuple[float, np.ndarray]] = []
+        self._prediction: tuple | None = None  # (key, x, P) of the last _predicted
+
+    def _segments(self, t: float, u_at_t=None) -> tuple[list[tuple[float, np.ndarray]], Any]:
+        """Return [(duration, torque)] from t_est to t, and the torque acting at t."""
+        segs: list[tuple[float, np.ndarray]] = []
+        t0, u = self.t_est, self.u_applied
+        for ts, un in self.pending:
+            if ts > t:
+                break
+            if ts > t0:
+                segs.append((ts - t0, u))
+                t0 = ts
+            u = un
+        if u_at_t is not None:  # what the arm reports acting at t rules the last stretch
+            u = u_at_t
+        if t > t0:
+            segs.append((t - t0, u))
+        return segs, u
+
+    def _predicted(self, t: float, u_at_t=None) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Return the EKF estimate and covariance predicted to t under the torques in force.
+
+        Cached: the measurement check (innovation_nis) and the update that follows it
+        (_advance) need the same prediction; computing it once saves two model calls.
+        """
+        est = self.estimator
+        key = (t, None if u_at_t is None else tuple(np.asarray(u_at_t, float).ravel()),
+               self.t_est, tuple((ts, tuple(u)) for ts, u in self.pending),
+               tuple(self.u_applied), est.x.tobytes(), est.P.tobytes())
+        if self._prediction is not None and self._prediction[0] == key:
+            return self._prediction[1], self._prediction[2]
+        x, P = est.x, est.P
+        for h, u in self._segments(t, u_at_t)[0]:
+            x, A = est.propagate(x, u, h)
+            P = A @ P @ A.T + est.Qw * (h / est.dt)
+        self._prediction = (key, x, P)
+        return x, P
+
+    def _advance(self, t: float, u_at_t=None) -> None:
+        """Predict the estimate to t under the torques in force (pending switches applied)."""
+        segs, u = self._segments(t, u_at_t)
+        est = self.estimator
+        if est.mode == 'ekf':
+            est.x, est.P = self._predicted(t, u_at_t)
+        else:
+            for h, uk in segs:
+                est.predict(uk, h)
+        self.pending = [p for p in self.pending if p[0] > t]
+        self.u_applied = np.asarray(u, float).copy()
+        self.t_est = max(self.t_est, t)
+
+    @property
+    def expected_delay(self) -> float:
+        """[s] median of the recent measurement-to-command delays (0 without compensation)."""
+        if not self.compensate or not self.delays:
+            return 0.0
+        return min(float(np.median(self.delays)), MAX_DELAY_FRACTION * self.period)
+
+    def sample(self, z, t: float, u_applied=None) -> LoopSample:
+        """
+        Fuse the measurement z taken at time t [s] and solve.
+
+        `u_applied`: the torque the arm reports acting at t (e.g. JointState.effort); default:
+        the last torque this loop published.
+        """
+        u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
+        est = self.estimator
+        if self.t_est is not None and est.initialised:
+            self._advance(t, u_t)
+        else:
+            self.t_est = t
+            self.pending.clear()
+            if u_t is not None:
+                self.u_applied = u_t
+        x_hat = est.correct(z).copy()
+        d = self.expected_delay
+        x_solve = x_hat
+        if d > 0:
+            x_solve, _ = est.propagate(x_hat, self.u_applied, d)
+        step = self.controller.solve(x_solve)
+        return LoopSample(x_hat, x_solve, d, step)
+
+    def published(self, sample: LoopSample, t_published: float) -> None:
+        """Note that the torque of `sample` acts from t_published [s] (integrated later)."""
+        if self.t_est is None:
+            return
+        self.delays.append(max(t_published - self.t_est, 0.0))
+        self.pending.append((max(t_published, self.t_est),
+                             np.asarray(sample.step.u, float).copy()))
+
+    def innovation_nis(self, z, t: float, u_applied=None, components=None) -> float | None:
+        """
+        Return the normalised innovation squared of z at t against the prediction.
+
+        z - x_pred weighted by (P_pred + R)^-1 over `components` (indices, default all):
+        chi-square with that many degrees of freedom while the filter is consistent, far
+        larger after a jump of the arm (a reset or restart of the plant). Nothing changes;
+        None before the first measurement or without the EKF.
+        """
+        est = self.estimator
+        if self.t_est is None or not est.initialised or est.mode != 'ekf':
+            return None
+        u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
+        x, P = self._predicted(t, u_t)
+        idx = list(range(NX)) if components is None else list(components)
+        d = (np.asarray(z, float).reshape(-1) - x)[idx]
+        return float(d @ np.linalg.solve((P + est.R)[np.ix_(idx, idx)], d))
+
+    def predicted_sample(self, t: float) -> LoopSample | None:
+        """
+        Solve from the estimate predicted to time t [s], without a measurement (coasting).
+
+        The estimator is advanced to t under the applied torque (its covariance grows, so the
+        next measurement weighs more); None before the first measurement.
+        """
+        est = self.estimator
+        if self.t_est is None or not est.initialised:
+            return None
+        self._advance(t)
+        x_hat = est.x.copy()
+        d = self.expected_delay
+        x_solve = est.propagate(x_hat, self.u_applied, d)[0] if d > 0 else x_hat
+        step = self.controller.solve(x_solve)
+        return LoopSample(x_hat, x_solve, d, step)
+
+    def coast(self, t: float) -> np.ndarray | None:
+        """Estimate at time t without a measurement (prediction under the applied torque)."""
+        if self.t_est is None or not self.estimator.initialised:
+            return None
+        x = self.estimator.x
+        for h, u in self._segments(t)[0]:
+            x, _ = self.estimator.propagate(x, u, h)
+        return x

@@ -1,0 +1,223 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The two-link arm: Lagrangian dynamics, RK4, kinematics, energy and clearance to circles.
+
+Conventions (DESIGN.md section 1): x = [theta1, theta2, omega1, omega2], u = [tau1, tau2];
+theta1 from the negative y axis counter-clockwise (0 = hanging), theta2 relative to link 1.
+
+The equations of motion are written once, symbolically in CasADi; numeric evaluation goes
+through CasADi Functions built from them, so the plant and every optimiser share one model.
+The kinematics are written once for any array library (`numpy` or `casadi`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import functools
+import math
+from typing import Any
+
+from arm2dof_mpc.errors import ConfigError
+import casadi as ca
+import numpy as np
+
+__all__ = ['ArmParams', 'forward_dynamics', 'mass_matrix', 'bias_forces',
+           'dynamics_expr', 'rk4_step', 'rk4_expr', 'elbow', 'tip', 'link2_points',
+           'energy', 'clearances', 'min_clearance', 'wrap_angle', 'angle_errors', 'NX', 'NU']
+
+NX = 4  # [theta1, theta2, omega1, omega2]
+NU = 2  # [tau1, tau2]
+
+
+@dataclass(frozen=True)
+class ArmParams:
+    """Arm parameters (paper Table I); I1, I2 are about each link's own pivot."""
+
+    m1: float = 1.0     # [kg]
+    m2: float = 1.0     # [kg]
+    l1: float = 1.0     # [m]
+    l2: float = 1.0     # [m]
+    lc1: float = 0.5    # [m] pivot -> centre of mass of link 1
+    lc2: float = 0.5    # [m] elbow -> centre of mass of link 2
+    g: float = 9.81     # [m/s^2]
+    I1: float | None = None  # [kg m^2] default m1 l1^2 / 3 (uniform rod about its end)
+    I2: float | None = None  # [kg m^2] default m2 l2^2 / 3
+
+    def __post_init__(self) -> None:
+        for name in ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2'):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f'ArmParams.{name} = {v!r}: must be a finite number > 0')
+        if not (math.isfinite(self.g) and self.g >= 0):
+            raise ConfigError(f'ArmParams.g = {self.g!r}: must be a finite number >= 0')
+        if self.lc1 > self.l1:
+            raise ConfigError(f'ArmParams.lc1 = {self.lc1} must be <= l1 = {self.l1}')
+        if self.lc2 > self.l2:
+            raise ConfigError(f'ArmParams.lc2 = {self.lc2} must be <= l2 = {self.l2}')
+        if self.I1 is None:
+            object.__setattr__(self, 'I1', self.m1 * self.l1 ** 2 / 3.0)
+        if self.I2 is None:
+            object.__setattr__(self, 'I2', self.m2 * self.l2 ** 2 / 3.0)
+        for name in ('I1', 'I2'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f'ArmParams.{name} = {v!r}: must be a finite number > 0')
+
+
+# ---------------------------------------------------------------------------
+# dynamics: M(q) qdd + C(q, qd) + G(q) = tau, from the Lagrangian
+#   T = 1/2 I1 w1^2 + 1/2 m2 l1^2 w1^2 + m2 l1 lc2 cos(th2) w1 (w1 + w2) + 1/2 I2 (w1 + w2)^2
+#   V = -m1 g lc1 cos(th1) - m2 g (l1 cos(th1) + lc2 cos(th1 + th2))
+# (the paper's printed eq. (9) has m1 for m2 in the Coriolis term and l2 for lc2 in gravity)
+# ---------------------------------------------------------------------------
+
+def mass_matrix(theta2: Any, p: ArmParams, lib: Any = ca) -> tuple:
+    """Entries (M11, M12, M22) of the symmetric inertia matrix."""
+    c2 = lib.cos(theta2)
+    m12 = p.I2 + p.m2 * p.l1 * p.lc2 * c2
+    m11 = p.I1 + p.I2 + p.m2 * p.l1 ** 2 + 2.0 * p.m2 * p.l1 * p.lc2 * c2
+    return m11, m12, p.I2
+
+
+def bias_forces(x: Any, p: ArmParams, lib: Any = ca) -> tuple:
+    """Coriolis/centrifugal plus gravity generalised forces (b1, b2) = C(q, qd) + G(q)."""
+    th1, th2, w1, w2 = x[0], x[1], x[2], x[3]
+    h = p.m2 * p.l1 * p.lc2 * lib.sin(th2)
+    s1 = lib.sin(th1)
+    s12 = lib.sin(th1 + th2)
+    b1 = -h * (2.0 * w1 * w2 + w2 ** 2) + p.m1 * p.g * p.lc1 * s1 + p.m2 * p.g * (
+        p.l1 * s1 + p.lc2 * s12)
+    b2 = h * w1 ** 2 + p.m2 * p.g * p.lc2 * s12
+    return b1, b2
+
+
+def dynamics_expr(x: ca.SX | ca.MX, u: ca.SX | ca.MX, p: ArmParams) -> ca.SX | ca.MX:
+    """Symbolic dx/dt = f(x, u) (solves the 2x2 inertia system in closed form)."""
+    m11, m12, m22 = mass_matrix(x[1], p)
+    b1, b2 = bias_forces(x, p)
+    r1 = u[0] - b1
+    r2 = u[1] - b2
+    det = m11 * m22 - m12 * m12
+    a1 = (m22 * r1 - m12 * r2) / det
+    a2 = (m11 * r2 - m12 * r1) / det
+    return ca.vertcat(x[2], x[3], a1, a2)
+
+
+def rk4_expr(x: Any, u: Any, h: Any, p: ArmParams, steps: int = 1) -> Any:
+    """Symbolic state after `steps` RK4 steps of length h/steps with constant u."""
+    f = _dynamics_function(p)
+    hs = h / steps
+    for _ in range(steps):
+        k1 = f(x, u)
+        k2 = f(x + hs / 2 * k1, u)
+        k3 = f(x + hs / 2 * k2, u)
+        k4 = f(x + hs * k3, u)
+        x = x + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+@functools.lru_cache(maxsize=32)
+def _dynamics_function(p: ArmParams) -> ca.Function:
+    x = ca.SX.sym('x', NX)
+    u = ca.SX.sym('u', NU)
+    return ca.Function('f', [x, u], [dynamics_expr(x, u, p)], ['x', 'u'], ['xdot'])
+
+
+@functools.lru_cache(maxsize=32)
+def _rk4_function(p: ArmParams) -> ca.Function:
+    x = ca.SX.sym('x', NX)
+    u = ca.SX.sym('u', NU)
+    h = ca.SX.sym('h')
+    return ca.Function('rk4', [x, u, h], [rk4_expr(x, u, h, p)], ['x', 'u', 'h'], ['xn'])
+
+
+def forward_dynamics(x: Any, u: Any, params: ArmParams = ArmParams()) -> np.ndarray:
+    """Numeric dx/dt, shape (4,), for state x (4,) and torques u (2,)."""
+    return np.asarray(_dynamics_function(params)(np.asarray(x, float), np.asarray(u, float)),
+                      float).reshape(NX)
+
+
+def rk4_step(x: Any, u: Any, h: float, params: ArmParams = ArmParams()) -> np.ndarray:
+    """Numeric state after one RK4 step of length h [s] with constant torques u."""
+    return np.asarray(_rk4_function(params)(np.asarray(x, float), np.asarray(u, float), h),
+                      float).reshape(NX)
+
+
+# ---------------------------------------------------------------------------
+# kinematics (y up; the target has the tip at (0, l1 + l2))
+# ---------------------------------------------------------------------------
+
+def elbow(theta1: Any, p: ArmParams, lib: Any = np) -> tuple:
+    """Elbow position (x, y)."""
+    return p.l1 * lib.sin(theta1), -p.l1 * lib.cos(theta1)
+
+
+def link2_points(theta1: Any, theta2: Any, p: ArmParams, n_points: int = 5,
+                 lib: Any = np) -> list[tuple]:
+    """Return the P+1 points p = 0..P of link 2, elbow first, tip last, as (x, y) pairs."""
+    ex, ey = elbow(theta1, p, lib)
+    s12 = lib.sin(theta1 + theta2)
+    c12 = lib.cos(theta1 + theta2)
+    return [(ex + p.l2 * (k / n_points) * s12, ey - p.l2 * (k / n_points) * c12)
+            for k in range(n_points + 1)]
+
+
+def tip(theta1: Any, theta2: Any, p: ArmParams, lib: Any = np) -> tuple:
+    """Tip position (x, y)."""
+    return link2_points(theta1, theta2, p, 1, lib)[-1]
+
+
+def energy(x: Any, p: ArmParams = ArmParams(), lib: Any = np) -> Any:
+    """Total mechanical energy T + V [J] (V = 0 with the pivot height as reference)."""
+    th1, th2, w1, w2 = x[0], x[1], x[2], x[3]
+    m11, m12, m22 = mass_matrix(th2, p, lib)
+    kinetic = 0.5 * (m11 * w1 ** 2 + 2 * m12 * w1 * w2 + m22 * w2 ** 2)
+    potential = -p.m1 * p.g * p.lc1 * lib.cos(th1) - p.m2 * p.g * (
+        p.l1 * lib.cos(th1) + p.lc2 * lib.cos(th1 + th2))
+    return kinetic + potential
+
+
+def clearances(theta1: Any, theta2: Any, p: ArmParams, obstacles: Any, n_points: int = 5,
+               lib: Any = np, eps: float = 0.0, points: Any = None) -> list:
+    """
+    Distance to the surface of each object of each link-2 point (negative = inside).
+
+    `obstacles` rows are [x, y, r]; entries are ordered object-major, point-minor.
+    `eps` smooths the square root for symbolic use. `points`: per object, the indices of
+    the points to measure (default all P+1).
+    """
+    pts = link2_points(theta1, theta2, p, n_points, lib)
+    out = []
+    for j, (cx, cy, r) in enumerate(obstacles):
+        for i in (range(n_points + 1) if points is None else points[j]):
+            px, py = pts[i]
+            out.append(lib.sqrt((px - cx) ** 2 + (py - cy) ** 2 + eps) - r)
+    return out
+
+
+def min_clearance(states: np.ndarray, p: ArmParams, obstacles: np.ndarray,
+                  n_points: int = 5) -> float:
+    """Smallest clearance over a (T, >=2) array of states (inf without objects)."""
+    states = np.atleast_2d(np.asarray(states, float))
+    obstacles = np.asarray(obstacles, float).reshape(-1, 3)
+    if len(obstacles) == 0 or len(states) == 0:
+        return math.inf
+    c = clearances(states[:, 0], states[:, 1], p, obstacles, n_points, np)
+    return float(np.min(np.array(c)))
+
+
+def wrap_angle(a: Any) -> Any:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def angle_errors(x: Any, target: Any) -> np.ndarray:
+    """
+    |wrap(theta_i - target_i)| of the two joint angles [rad], whole turns ignored.
+
+    `x`: one state (>= 2 entries) or an (n, >= 2) array of states; `target`: the target
+    state (its first two entries are used). The one test of "how far from upright".
+    """
+    X = np.asarray(x, float)
+    return np.abs(wrap_angle(X[..., :2] - np.asarray(target, float)[:2]))

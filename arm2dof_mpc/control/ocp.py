@@ -1,0 +1,352 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Direct multiple-shooting transcription shared by the open-loop problem and the MPC.
+
+Decision vector, stage-wise (the order a structure-exploiting solver expects):
+    w = [x_0, u_0, (s_0), x_1, u_1, (s_1), ..., x_N, (s_N)]
+Constraints, stage-wise: stage k holds [x_0 - x_init (k = 0)], [path constraints of node k],
+[x_{k+1} - F(x_k, u_k)]; the last block holds the path constraints of node N and, for the
+open loop, the terminal equality. Path constraints are the speed bounds and the clearance of
+the P+1 link-2 points to every object; with `soft=True` each node has one slack s_k >= 0
+that relaxes all of them under an exact L1 penalty.
+
+Everything that may change between solves (initial state, target, objects, weights,
+margins) is a parameter p of the NLP, so a solver is built once and re-used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import ArmParams, NU, NX
+from arm2dof_mpc.errors import ConfigError
+import casadi as ca
+import numpy as np
+
+__all__ = ['OcpDims', 'MultipleShooting', 'reachable_points', 'weight_matrix']
+
+
+def weight_matrix(w, n: int, name: str) -> np.ndarray:
+    """Diagonal (vector of n) or full (n x n, symmetric PSD) weight as an n x n matrix."""
+    a = np.asarray(w, float)
+    if a.ndim == 1:
+        if a.shape != (n,):
+            raise ConfigError(f'{name} must have {n} diagonal entries, got {a.shape[0]}')
+        a = np.diag(a)
+    elif a.shape != (n, n):
+        raise ConfigError(f'{name} must be {n}x{n} (square), got {a.shape[0]}x{a.shape[1]}')
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f'{name} has non-finite entries')
+    if not np.allclose(a, a.T):
+        raise ConfigError(f'{name} must be symmetric')
+    if np.linalg.eigvalsh(a).min() < -1e-12:
+        raise ConfigError(f'{name} must be positive semi-definite (no negative weights)')
+    return a
+
+
+@dataclass(frozen=True)
+class OcpDims:
+    """The structure of one transcription (fixed when the solver is built)."""
+
+    N: int                          # number of intervals
+    dt: float                       # [s] interval length (one RK4 step)
+    n_obstacles: int
+    link_points: int = 5            # P
+    soft: bool = True               # slack on the state constraints
+    first_constrained_node: int = 1  # state constraints on nodes first..N
+    terminal_nodes: int = 0         # x_k = xf for k = N - terminal_nodes .. N (0: none)
+    rk4_steps: int = 1              # RK4 sub-steps per interval (1: the paper's)
+    # per object, the link-2 points (0 = elbow .. P = tip) whose clearance is constrained;
+    # None: all of them. `reachable_points` leaves out those that can never come near.
+    checked_points: tuple[tuple[int, ...], ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.N < 1:
+            raise ConfigError(f'horizon N = {self.N} must be >= 1')
+        if not self.dt > 0:
+            raise ConfigError(f'dt = {self.dt} must be > 0')
+        if self.terminal_nodes > self.N:
+            raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= N = {self.N}')
+        if self.checked_points is not None and len(self.checked_points) != self.n_obstacles:
+            raise ConfigError(f'checked_points: {len(self.checked_points)} entries for '
+                              f'{self.n_obstacles} objects')
+
+    @property
+    def points(self) -> tuple[tuple[int, ...], ...]:
+        """Per object, the indices of the constrained link-2 points."""
+        if self.checked_points is None:
+            return tuple(tuple(range(self.link_points + 1)) for _ in range(self.n_obstacles))
+        return tuple(tuple(sorted(set(c))) for c in self.checked_points)
+
+
+# a point is left out only when it stays this much further from an object than required
+REACH_TOL = 0.05  # [m]
+
+
+def reachable_points(arm: ArmParams, obstacles, margin: float, n_points: int,
+                     tol: float = REACH_TOL) -> tuple[tuple[int, ...], ...]:
+    """
+    Per object, the link-2 points that can come within `margin` (+ tol) of it in any pose.
+
+    Point i lies at s = i / P along link 2, so at a distance from the shoulder between
+    |l1 - s l2| and l1 + s l2, whatever the angles. When the object's circle stays outside
+    that annulus by more than margin + tol, the point's clearance constraint can never be
+    active: the NLP without it has the same solutions and is smaller (fewer rows for the
+    linear solver in every iteration).
+    """
+    out = []
+    for cx, cy, r in np.asarray(obstacles, float).reshape(-1, 3):
+        d = math.hypot(cx, cy)
+        keep = []
+        for i in range(n_points + 1):
+            s = i / n_points
+            lo, hi = abs(arm.l1 - s * arm.l2), arm.l1 + s * arm.l2
+            gap = d - hi if d > hi else (lo - d if d < lo else 0.0)
+            if gap - r <= margin + tol:
+                keep.append(i)
+        out.append(tuple(keep))
+    return tuple(out)
+
+
+class MultipleShooting:
+    """The NLP of one horizon: symbolic expressions, bounds, and (un)packing helpers."""
+
+    def __init__(self, arm: ArmParams, dims: OcpDims, tau_max: float) -> None:
+        self.arm = arm
+        self.dims = dims
+        self.tau_max = float(tau_max)
+        self.ns = 1 if dims.soft else 0
+        self.n_path = 4 + sum(len(c) for c in dims.points)
+        self._declare_parameters()
+        xs = ca.SX.sym('x', NX)
+        us = ca.SX.sym('u', NU)
+        # ---- dynamics: one RK4 interval ----
+        self.F = ca.Function('F', [xs, us],
+                             [model.rk4_expr(xs, us, dims.dt, arm, dims.rk4_steps)])
+        self._assemble()
+
+    # ---- parameters ----
+    def _declare_parameters(self) -> None:
+        """Lay out the parameter vector p by name: `p_index[name]` is its slice of p."""
+        n_obs = self.dims.n_obstacles
+        parts = [
+            ('x_init', ca.SX.sym('x_init', NX)),
+            ('x_target', ca.SX.sym('x_target', NX)),
+            ('obstacles', ca.SX.sym('obstacles', 3 * n_obs)),   # [x, y, r] per object [m]
+            ('Q', ca.SX.sym('Q', NX, NX)),
+            ('R', ca.SX.sym('R', NU, NU)),
+            ('obstacle_margin', ca.SX.sym('obstacle_margin')),  # [m]
+            ('omega_limit', ca.SX.sym('omega_limit')),          # [rad/s]
+            ('slack_weight', ca.SX.sym('slack_weight')),
+            ('r_rate', ca.SX.sym('R_rate', NU)),                # weight on torque changes
+            ('u_prev', ca.SX.sym('u_prev', NU)),                # [N m] torque before u_0
+        ]
+        self.p_sym: dict[str, ca.SX] = dict(parts)
+        self.p_index: dict[str, slice] = {}
+        n = 0
+        for name, sym in parts:
+            self.p_index[name] = slice(n, n + sym.numel())
+            n += sym.numel()
+        self.p = ca.vertcat(*(ca.vec(sym) for _, sym in parts))
+        self.n_p = n
+
+    # ---- objects and speed bounds (path constraints of one node) ----
+    def _path(self, x, s) -> list:
+        """Return g in g >= 0 form: speed bounds (4), then clearances (object-major)."""
+        ps = self.p_sym
+        obs, wmax, margin = ps['obstacles'], ps['omega_limit'], ps['obstacle_margin']
+        obstacles = [(obs[3 * j], obs[3 * j + 1], obs[3 * j + 2])
+                     for j in range(self.dims.n_obstacles)]
+        slack = s[0] if self.ns else 0
+        g = [wmax - x[2] + slack, wmax + x[2] + slack, wmax - x[3] + slack, wmax + x[3] + slack]
+        for c in model.clearances(x[0], x[1], self.arm, obstacles, self.dims.link_points, ca,
+                                  eps=1e-12, points=self.dims.points):
+            g.append(c - margin + slack)
+        return g
+
+    # ---- assemble stage-wise ----
+    def _assemble(self) -> None:
+        """Decision vector, constraints and cost, stage by stage (see the module docstring)."""
+        dims, ns, N = self.dims, self.ns, self.dims.N
+        x_sym = [ca.SX.sym(f'x_{k}', NX) for k in range(N + 1)]
+        u_sym = [ca.SX.sym(f'u_{k}', NU) for k in range(N)]
+        s_sym = [ca.SX.sym(f's_{k}', ns) for k in range(N + 1)]
+        w, lbw, ubw = [], [], []
+        g, lbg, ubg, eq = [], [], [], []
+        self.x_index, self.u_index, self.s_index = [], [], []
+        self.g_blocks: list[dict[str, slice]] = []
+
+        def add_w(sym, lo, hi, store):
+            n0 = sum(v.numel() for v in w)
+            w.append(sym)
+            lbw.extend(lo)
+            ubw.extend(hi)
+            store.append(slice(n0, n0 + sym.numel()))
+
+        def add_g(expr, lo, hi, is_eq):
+            n0 = len(lbg)
+            g.append(expr)
+            lbg.extend([lo] * expr.numel())
+            ubg.extend([hi] * expr.numel())
+            eq.extend([is_eq] * expr.numel())
+            return slice(n0, len(lbg))
+
+        inf = math.inf
+        first = dims.first_constrained_node
+        term_from = N - dims.terminal_nodes if dims.terminal_nodes > 0 else N + 1
+        x_init, x_target = self.p_sym['x_init'], self.p_sym['x_target']
+        for k in range(N + 1):
+            add_w(x_sym[k], [-inf] * NX, [inf] * NX, self.x_index)
+            if k < N:
+                add_w(u_sym[k], [-self.tau_max] * NU, [self.tau_max] * NU, self.u_index)
+            if ns:
+                add_w(s_sym[k], [0.0], [inf if k >= first else 0.0], self.s_index)
+            block = {}
+            if k == 0:
+                block['init'] = add_g(x_sym[0] - x_init, 0.0, 0.0, True)
+            if k >= first:
+                block['path'] = add_g(ca.vertcat(*self._path(x_sym[k], s_sym[k])), 0.0, inf,
+                                      False)
+            if k >= term_from:
+                block['terminal'] = add_g(x_sym[k] - x_target, 0.0, 0.0, True)
+            if k < N:
+                block['gap'] = add_g(self.F(x_sym[k], u_sym[k]) - x_sym[k + 1], 0.0, 0.0, True)
+            self.g_blocks.append(block)
+        self.w = ca.vertcat(*w)
+        self.f = self._cost(x_sym, u_sym, s_sym)
+        self.g = ca.vertcat(*g)
+        self.lbw, self.ubw = np.array(lbw), np.array(ubw)
+        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        self.equality = eq
+        self.nw = self.w.numel()
+        self.ng = self.g.numel()
+
+    # ---- cost ----
+    def _cost(self, x_sym: list, u_sym: list, s_sym: list) -> ca.SX:
+        """Quadratic tracking, torque and torque-rate cost, exact L1 penalty on the slacks."""
+        ps = self.p_sym
+        Q, R, r_rate, u_prev = ps['Q'], ps['R'], ps['r_rate'], ps['u_prev']
+        N, first = self.dims.N, self.dims.first_constrained_node
+        J = 0
+        for k in range(N + 1):
+            dx = x_sym[k] - ps['x_target']
+            J += 0.5 * ca.bilin(Q, dx, dx)
+            if k < N:
+                J += 0.5 * ca.bilin(R, u_sym[k], u_sym[k])
+                du = u_sym[k] - (u_prev if k == 0 else u_sym[k - 1])
+                J += 0.5 * ca.dot(r_rate, du * du)
+            if self.ns and k >= first:
+                J += ps['slack_weight'] * s_sym[k][0]
+        return J
+
+    # ------------------------------------------------------------------
+    @property
+    def nlp(self) -> dict:
+        """Return the NLP dictionary for ca.nlpsol."""
+        return {'x': self.w, 'p': self.p, 'f': self.f, 'g': self.g}
+
+    def parameters(self, x_init, x_target, obstacles, Q, R, obstacle_margin: float = 0.0,
+                   omega_limit: float = math.inf, slack_weight: float = 1e4,
+                   r_rate=(0.0, 0.0), u_prev=(0.0, 0.0)) -> np.ndarray:
+        """Return the numeric parameter vector p (obstacles: (n, 3) rows [x, y, r])."""
+        obstacles = np.asarray(obstacles, float).reshape(-1, 3)
+        if obstacles.shape[0] != self.dims.n_obstacles:
+            raise ConfigError(f'the problem was built for {self.dims.n_obstacles} objects, '
+                              f'got {obstacles.shape[0]}')
+        values = {
+            'x_init': np.asarray(x_init, float).reshape(NX),
+            'x_target': np.asarray(x_target, float).reshape(NX),
+            'obstacles': obstacles.ravel(),
+            'Q': weight_matrix(Q, NX, 'Q').ravel(order='F'),
+            'R': weight_matrix(R, NU, 'R').ravel(order='F'),
+            'obstacle_margin': obstacle_margin,
+            'omega_limit': omega_limit if math.isfinite(omega_limit) else 1e6,
+            'slack_weight': slack_weight,
+            'r_rate': np.broadcast_to(np.asarray(r_rate, float), (NU,)),
+            'u_prev': np.asarray(u_prev, float).reshape(NU),
+        }
+        p = np.empty(self.n_p)
+        for name, sl in self.p_index.items():
+            p[sl] = values[name]
+        return p
+
+    def g_labels(self) -> list[tuple]:
+        """One label per constraint row: (node, block, row), path rows named by what they bound."""
+        path_rows = [('speed', i) for i in range(4)] + [
+            ('clearance', j, i) for j, keep in enumerate(self.dims.points) for i in keep]
+        labels = []
+        for k, block in enumerate(self.g_blocks):
+            for key, sl in sorted(block.items(), key=lambda kv: kv[1].start):
+                rows = path_rows if key == 'path' else range(sl.stop - sl.start)
+                labels.extend((k, key, r) for r in rows)
+        return labels
+
+    def map_lam_g(self, lam_g: np.ndarray | None, other: MultipleShooting) -> np.ndarray | None:
+        """Constraint multipliers of `other`'s problem for this one (same rows, new ones 0)."""
+        if lam_g is None:
+            return None
+        old = {lab: i for i, lab in enumerate(other.g_labels())}
+        lam_g = np.asarray(lam_g, float)
+        return np.array([lam_g[old[lab]] if lab in old else 0.0 for lab in self.g_labels()])
+
+    def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
+        """Decision vector from states (N+1, 4), controls (N, 2) and slacks (N+1,)."""
+        w = np.zeros(self.nw)
+        for k, sl in enumerate(self.x_index):
+            w[sl] = X[k]
+        for k, sl in enumerate(self.u_index):
+            w[sl] = U[k]
+        if self.ns and S is not None:
+            for k, sl in enumerate(self.s_index):
+                w[sl] = S[k]
+        return w
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X (N+1, 4), U (N, 2), S (N+1,)) from a decision vector."""
+        w = np.asarray(w, float).ravel()
+        X = np.array([w[sl] for sl in self.x_index])
+        U = np.array([w[sl] for sl in self.u_index])
+        S = (np.array([w[sl][0] for sl in self.s_index]) if self.ns
+             else np.zeros(self.dims.N + 1))
+        return X, U, S
+
+    def shift(self, w: np.ndarray, lam_x: np.ndarray | None = None,
+              lam_g: np.ndarray | None = None):
+        """
+        Warm start for the next sample: everything moved one stage earlier, last repeated.
+
+        The new last state is the model's step from the old last state under the last torque.
+        """
+        if not hasattr(self, '_perm_w'):
+            self._build_shift()
+        w = np.asarray(w, float)
+        ws = w[self._perm_w]
+        last_x, last_u = self.x_index[-1], self.u_index[-1]
+        ws[last_x] = self.F(w[last_x], w[last_u]).full().ravel()
+        lxs = None if lam_x is None else np.asarray(lam_x, float)[self._perm_w]
+        lgs = None if lam_g is None else np.asarray(lam_g, float)[self._perm_g]
+        return ws, lxs, lgs
+
+    def _build_shift(self) -> None:
+        """Index maps of `shift`: entry i of the shifted vector is entry perm[i] of the old."""
+        perm_w = np.arange(self.nw)
+        for index in (self.x_index, self.u_index, self.s_index if self.ns else []):
+            for k in range(len(index) - 1):
+                perm_w[index[k]] = np.arange(self.nw)[index[k + 1]]
+        perm_g = np.arange(self.ng)
+        for k in range(self.dims.N):
+            nxt = self.g_blocks[k + 1]
+            for key, sl in self.g_blocks[k].items():
+                if key in nxt and key != 'init':
+                    perm_g[sl] = np.arange(self.ng)[nxt[key]]
+        self._perm_w, self._perm_g = perm_w, perm_g
+
+    def guess_from_rollout(self, x_init: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Decision vector from simulating the model from x_init under controls U (N, 2)."""
+        X = [np.asarray(x_init, float)]
+        for k in range(self.dims.N):
+            X.append(self.F(X[-1], U[k]).full().ravel())
+        return self.pack(np.array(X), U, np.zeros(self.dims.N + 1))

@@ -1,0 +1,145 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The one place that builds solvers: a back-end by name, and the MPC's recipe of solvers.
+
+Every back-end implements `solve_result.Solver` (`solve(w0, p, lam_x0, lam_g0) ->
+SolveResult`). Adding one touches `make_solver`, the `solver` choices in `config.SOLVERS`
+and its tests. `mpc_solvers` is the MPC's recipe: which solver serves warm starts, which
+cold starts, how they share the time budget, and the test hook that reports failures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+from arm2dof_mpc.config import Settings, SOLVERS
+from arm2dof_mpc.control.nlp import NlpSolver, RescuedSolver
+from arm2dof_mpc.control.ocp import MultipleShooting
+from arm2dof_mpc.control.rti import RtiSolver
+from arm2dof_mpc.control.solve_result import Solver, SolveResult
+from arm2dof_mpc.errors import ConfigError
+
+__all__ = ['make_solver', 'MpcSolvers', 'mpc_solvers', 'setup_solver', 'FailureInjector',
+           'MPC_TOL', 'GAUSS_NEWTON_ITER', 'FAST_SHARE']
+
+MPC_TOL = 1e-4  # optimality tolerance of each MPC solve (2 instead of 3 median iterations)
+# iterations of a Gauss-Newton warm solve before the exact Hessian takes over (RescuedSolver)
+GAUSS_NEWTON_ITER = 15
+FAST_SHARE = 0.3  # part of solve_budget the Gauss-Newton attempt may use
+SETUP_MAX_ITER = 500  # the unbudgeted solve that prepares the first warm start
+
+
+def make_solver(ocp: MultipleShooting, backend: str, **kw: Any) -> Solver:
+    """Build the back-end named by the `solver` parameter on a problem."""
+    if backend not in SOLVERS:
+        raise ConfigError(f'solver = {backend!r}: unknown back-end; allowed: {", ".join(SOLVERS)}')
+    if backend == 'rti':
+        return RtiSolver(ocp, **kw)
+    return NlpSolver(ocp, backend, **kw)
+
+
+@dataclass
+class MpcSolvers:
+    """The solvers of one MPC problem."""
+
+    warm: Solver   # every sample, from the shifted previous solution
+    cold: Solver   # from a cold guess: the first solve, after a jump or repeated failures
+
+
+def mpc_solvers(ocp: MultipleShooting, settings: Settings,
+                injector: FailureInjector | None = None) -> MpcSolvers:
+    """
+    Build the MPC's solvers for `settings` (back-end, Hessian, budget) on a problem.
+
+    IPOPT with the Gauss-Newton Hessian: a few GN iterations, then the exact Hessian from
+    where they stopped (RescuedSolver), the two sharing the budget (FAST_SHARE for the
+    first). Cold starts keep IPOPT's exact Hessian: from a state inside an object the
+    Gauss-Newton one ran into the iteration limit (1000) where exact converges. With an
+    active `injector` both are wrapped so that the injected failures count across every
+    solver (and every problem variant) of the controller.
+    """
+    s = settings
+    kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
+          'tol': MPC_TOL}
+    if s.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
+        fast = make_solver(ocp, 'ipopt', warm=True, hessian='gauss-newton', **dict(
+            kw, max_iter=min(s.max_iter, GAUSS_NEWTON_ITER),
+            max_wall_time=FAST_SHARE * s.solve_budget))
+        robust = make_solver(ocp, 'ipopt', warm=True, **dict(
+            kw, max_wall_time=(1 - FAST_SHARE) * s.solve_budget))
+        warm: Solver = RescuedSolver(fast, robust)
+    else:
+        warm = make_solver(ocp, s.solver, warm=True, **kw)
+    cold = make_solver(ocp, s.solver, warm=False, **kw) if s.solver != 'rti' else warm
+    if injector is not None and injector.active:
+        same = cold is warm
+        warm = _FailingSolver(warm, injector)
+        cold = warm if same else _FailingSolver(cold, injector)
+    return MpcSolvers(warm, cold)
+
+
+def setup_solver(ocp: MultipleShooting, settings: Settings) -> Solver:
+    """
+    Build the unbudgeted solver whose solve from initial_state warm-starts the first sample.
+
+    IPOPT whatever the back-end: RTI's and FATROP's own cold starts fail on long horizons
+    (measured at N >= 80).
+    """
+    return make_solver(ocp, 'ipopt', warm=False, max_iter=max(settings.max_iter, SETUP_MAX_ITER),
+                       max_wall_time=None, jit=settings.jit)
+
+
+# ---------------------------------------------------------------------------
+# test hook: solver failures on demand
+# ---------------------------------------------------------------------------
+
+class FailureInjector:
+    """
+    TEST HOOK: make solves after+1 .. after+count report failure (`inject_solver_failures`).
+
+    The real solve still runs (its time counts), only its result is marked failed, so the
+    controller takes its fallback path exactly as on a real IPOPT failure.
+    """
+
+    STATUS = 'Injected_Failure (test hook)'
+
+    def __init__(self, count: int, after: int = 0) -> None:
+        self.count = int(count)
+        self.after = int(after)
+        self.calls = 0
+        self.injected = 0
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> FailureInjector:
+        """Return the injector that `inject_solver_failures` / `inject_failures_after` set."""
+        return cls(settings.inject_solver_failures, settings.inject_failures_after)
+
+    @property
+    def active(self) -> bool:
+        """Tell whether any failure is configured."""
+        return self.count > 0
+
+    def next_fails(self) -> bool:
+        """Count one solve; tell whether it is to fail."""
+        self.calls += 1
+        fail = self.after < self.calls <= self.after + self.count
+        self.injected += int(fail)
+        return fail
+
+
+class _FailingSolver:
+    """A solver whose results the FailureInjector may mark as failed."""
+
+    def __init__(self, inner: Solver, injector: FailureInjector) -> None:
+        self.inner = inner
+        self.injector = injector
+        self.ocp = inner.ocp
+
+    def solve(self, *args: Any, **kwargs: Any) -> SolveResult:
+        """Solve with the real back-end, then maybe mark the result failed."""
+        res = self.inner.solve(*args, **kwargs)
+        if self.injector.next_fails():
+            return replace(res, success=False, status=FailureInjector.STATUS)
+        return res

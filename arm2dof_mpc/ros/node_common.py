@@ -1,0 +1,165 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+What both nodes share: parameters into Settings, the main() idiom, QoS, log throttling.
+
+Nothing here does control or model math; the nodes stay thin.
+"""
+
+from __future__ import annotations
+
+import gc
+import re
+import sys
+from typing import Any, Callable, Sequence
+
+from arm2dof_mpc.config import param_specs, Settings
+from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.ros.messages import plain_value
+from arm2dof_mpc.ros.stop_flag import install_stop_handlers, stop_requested
+import rclpy
+from rclpy.executors import ExternalShutdownException
+
+__all__ = ['declare_settings', 'spin_node', 'EXIT_BAD_PARAMETER', 'LogThrottle', 'sample_qos',
+           'SAMPLE_HISTORY']
+
+EXIT_BAD_PARAMETER = 2
+
+# sim_node keeps this many samples for late-joining TRANSIENT_LOCAL subscribers (the recorder)
+SAMPLE_HISTORY = 100
+
+# parameters that rclpy declares itself or that belong to ROS 2 mechanisms, never "unknown"
+_ROS_OWNED = re.compile(r'^(use_sim_time|start_type_description_service|qos_overrides\..*)$')
+
+
+def sample_qos() -> Any:
+    """
+    Return the sim's joint-state QoS: reliable, TRANSIENT_LOCAL, the last 100 samples.
+
+    DDS discovery of a newly started node can take most of a second; a TRANSIENT_LOCAL
+    subscriber (the recorder) matched that late still receives every sample from the first.
+    VOLATILE subscribers (mpc_node, rviz, `ros2 topic echo`) are compatible and get no history.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SAMPLE_HISTORY,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+# ---------------------------------------------------------------------------
+# parameters
+# ---------------------------------------------------------------------------
+
+def _descriptor(spec: Any) -> Any:
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    return ParameterDescriptor(
+        dynamic_typing=True,  # `m1: 1` and `m1: 1.0` both reach Settings, which coerces
+        description=f'{spec.doc} [{spec.unit}]; allowed: {spec.allowed()}')
+
+
+def declare_settings(node: Any, role: str, exit_on_error: bool = True) -> Settings:
+    """
+    Declare the parameters this node uses (role 'sim' or 'mpc') and return them validated.
+
+    Parameters used by the other node only keep their defaults. On a bad value the node logs
+    one error line naming the parameter and its allowed range, then raises SystemExit(2)
+    (or ConfigError when exit_on_error is False).
+    """
+    if role not in ('sim', 'mpc'):
+        raise ValueError(f'role must be sim or mpc, not {role!r}')
+    specs = param_specs()
+    defaults = Settings().to_dict()
+    values: dict[str, Any] = {}
+    for name, spec in specs.items():
+        if spec.used_by not in (role, 'both'):
+            continue
+        node.declare_parameter(name, defaults[name], _descriptor(spec))
+        values[name] = plain_value(node.get_parameter(name).value)
+    source = 'parameters'
+    try:
+        unknown = sorted(n for n in getattr(node, '_parameter_overrides', {})
+                         if n not in specs and not _ROS_OWNED.match(n)
+                         and not node.has_parameter(n))
+        if unknown:
+            raise ConfigError(f'{source}: unknown parameter {unknown[0]!r} (known: '
+                              f'{", ".join(sorted(specs))})')
+        return Settings.from_dict(values, source=source)
+    except ConfigError as exc:
+        if not exit_on_error:
+            raise
+        node.get_logger().error(str(exc))
+        raise SystemExit(EXIT_BAD_PARAMETER) from None
+
+
+# ---------------------------------------------------------------------------
+# main() idiom
+# ---------------------------------------------------------------------------
+
+def spin_node(node_cls: Callable[[], Any], args: Sequence[str] | None = None,
+              cleanup: Callable[[], Any] | None = None) -> int:
+    """
+    Run one node the Jazzy way; return the exit status (0 on SIGINT/SIGTERM, 2 bad input).
+
+    `rclpy.init`, build the node, `rclpy.spin`, KeyboardInterrupt/ExternalShutdownException,
+    `destroy_node`, `rclpy.try_shutdown` (STYLE.md), with install_stop_handlers first so that
+    a signal at any moment, even while the node is being built, ends it with status 0.
+    `cleanup` runs on every way out once the node is destroyed (e.g. closing a bag).
+    """
+    install_stop_handlers()
+    try:
+        rclpy.init(args=args)
+    except Exception as exc:  # rcl could not parse --ros-args, e.g. a broken parameter file
+        print(f'[ERROR] {_rcl_message(exc)}', file=sys.stderr, flush=True)
+        return EXIT_BAD_PARAMETER
+    node = None
+    status = 0
+    try:
+        node = node_cls()
+        # everything built so far (CasADi functions, solvers, rclpy) lives as long as the
+        # node: out of the collector's sight, a full collection takes 0.01 ms instead of 6 ms
+        # (measured in-process with the MPC built), which would otherwise land in a solve now
+        # and then
+        gc.collect()
+        gc.freeze()
+        if not stop_requested():
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as exc:
+        status = exc.code if isinstance(exc.code, int) else 1
+    except Exception:
+        if rclpy.ok() and not stop_requested():
+            raise
+        # a signal arrived while the node was being built: the context is gone, end quietly
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if cleanup is not None:
+            cleanup()
+        rclpy.try_shutdown()
+    return status
+
+
+def _rcl_message(exc: BaseException) -> str:
+    """Shorten an RCLError to its useful part (drop the C source locations)."""
+    text = ' '.join(str(exc).split())
+    text = re.sub(r', at /\S+:\d+', '', text)
+    return text
+
+
+class LogThrottle:
+    """At most one log line per kind and period (rclpy throttles per call site, not per kind)."""
+
+    def __init__(self, period: float = 5.0) -> None:
+        self.period_ns = int(period * 1e9)
+        self._last: dict[str, int] = {}
+
+    def ready(self, kind: str, now_ns: int) -> bool:
+        """Tell whether a line about `kind` may be logged now (and remember that it was)."""
+        last = self._last.get(kind)
+        if last is not None and now_ns - last < self.period_ns:
+            return False
+        self._last[kind] = now_ns
+        return True

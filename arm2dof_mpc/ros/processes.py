@@ -1,0 +1,211 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Child ROS processes for the demo, the tests and the benchmarks: environment, domain, stop.
+
+Every ROS 2 process the package starts itself runs with shared-memory transport, localhost
+discovery and a private domain id (`child_env`, `reserve_domain`).
+
+A background child ignores a terminal's SIGINT unless it runs in its own process group, so
+every child is started with `start_new_session=True` and stopped with a signal to its group,
+then SIGKILL if it does not end in time.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from typing import Any, IO, Mapping, Sequence
+
+__all__ = ['ChildProcess', 'script', 'stop_all', 'child_env', 'reserve_domain',
+           'release_domain', 'DDS_ENV']
+
+# DESIGN.md section 2: what the package sets for the processes it starts itself
+DDS_ENV = {
+    'FASTDDS_BUILTIN_TRANSPORTS': 'SHM',
+    'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+}
+DOMAIN_ID_RANGE = (100, 200)  # private domains are picked from here (Fast DDS allows 0..232)
+
+
+def script(name: str) -> str:
+    """Path of a console script of this package (next to the interpreter, else on PATH)."""
+    here = Path(sys.executable).parent / name
+    if here.exists():
+        return str(here)
+    found = shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f'console script {name!r} not found (is the package installed?)')
+    return found
+
+
+class ChildProcess:
+    """One child process in its own process group, stdout and stderr into a log file."""
+
+    def __init__(self, name: str, argv: Sequence[str], env: Mapping[str, str],
+                 log_path: str | Path) -> None:
+        self.name = name
+        self.argv = list(argv)
+        self.log_path = Path(log_path)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log: IO[bytes] = open(self.log_path, 'wb')
+        self.popen = subprocess.Popen(self.argv, env=dict(env), stdout=self._log,
+                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      start_new_session=True)
+        self.killed = False
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.popen.poll()
+
+    def alive(self) -> bool:
+        """Tell whether the process still runs."""
+        return self.popen.poll() is None
+
+    def send(self, sig: int = signal.SIGINT) -> None:
+        """Send a signal to the child's process group (no-op once it has ended)."""
+        if self.popen.poll() is None:
+            try:
+                os.killpg(self.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout: float) -> int | None:
+        """Wait up to timeout seconds; the exit status, or None if still running."""
+        try:
+            return self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Signal, wait, SIGKILL the group after timeout; return the exit status."""
+        self.send(sig)
+        code = self.wait(timeout)
+        if code is None:
+            self.kill()
+            code = self.popen.wait()
+        self.close()
+        return code
+
+    def kill(self) -> None:
+        """SIGKILL the whole process group."""
+        if self.popen.poll() is None:
+            self.killed = True
+            try:
+                os.killpg(self.popen.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+    def close(self) -> None:
+        """Close the log file."""
+        if not self._log.closed:
+            self._log.close()
+
+    def output(self) -> str:
+        """Return what the child has written so far."""
+        if not self._log.closed:
+            self._log.flush()
+        try:
+            return self.log_path.read_text(errors='replace')
+        except FileNotFoundError:
+            return ''
+
+    def wait_for_output(self, text: str, timeout: float) -> bool:
+        """Poll the log until it contains text, the child ends, or timeout passes."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if text in self.output():
+                return True
+            if not self.alive():
+                return text in self.output()
+            time.sleep(0.05)
+        return False
+
+
+def stop_all(children: Sequence[ChildProcess], sig: int = signal.SIGINT,
+             timeout: float = 15.0) -> dict[str, int]:
+    """Signal every child first, then wait for each (SIGKILL on timeout); name -> status."""
+    for child in children:
+        child.send(sig)
+    codes: dict[str, int] = {}
+    end = time.monotonic() + timeout
+    for child in children:
+        code = child.wait(max(0.1, end - time.monotonic()))
+        if code is None:
+            child.kill()
+            code = child.popen.wait()
+        child.close()
+        codes[child.name] = code
+    return codes
+
+
+# ---------------------------------------------------------------------------
+# environment of the processes the package starts itself
+# ---------------------------------------------------------------------------
+
+_DOMAIN_LOCKS: dict[tuple[str, int], Any] = {}  # open lock files, held until process end
+
+
+def reserve_domain(lock_dir: str | None = None) -> int:
+    """
+    Pick a random private domain id that no other run of this package on the machine holds.
+
+    Each id is claimed with an exclusive lock on `<tmp>/arm2dof_mpc-domain-<id>.lock`, held
+    while this process lives (the kernel drops it when the process ends, even on SIGKILL), so
+    concurrent demos, tests and benchmarks never share a domain.
+    """
+    import fcntl
+    import tempfile
+
+    folder = lock_dir or tempfile.gettempdir()
+    ids = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
+    random.SystemRandom().shuffle(ids)  # independent of any seeding of the global generator
+    for domain in ids:
+        if (folder, domain) in _DOMAIN_LOCKS:
+            continue
+        fh = open(os.path.join(folder, f'arm2dof_mpc-domain-{domain}.lock'), 'a')
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue
+        _DOMAIN_LOCKS[(folder, domain)] = fh
+        return domain
+    raise RuntimeError(f'no free ROS domain id in {DOMAIN_ID_RANGE}')
+
+
+def release_domain(domain: int, lock_dir: str | None = None) -> None:
+    """Give a domain id from reserve_domain back (its processes have ended)."""
+    import tempfile
+
+    fh = _DOMAIN_LOCKS.pop((lock_dir or tempfile.gettempdir(), domain), None)
+    if fh is not None:
+        fh.close()
+
+
+def child_env(base: Mapping[str, str] | None = None, domain_id: int | None = None
+              ) -> dict[str, str]:
+    """
+    Environment for child ROS processes: SHM transport, localhost discovery, own domain.
+
+    Values already present in `base` (default: os.environ) are kept; `domain_id` forces one;
+    otherwise a private id is taken with reserve_domain.
+    """
+    env = dict(os.environ if base is None else base)
+    for key, value in DDS_ENV.items():
+        env.setdefault(key, value)
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(int(domain_id))
+    elif not env.get('ROS_DOMAIN_ID'):
+        env['ROS_DOMAIN_ID'] = str(reserve_domain())
+    return env

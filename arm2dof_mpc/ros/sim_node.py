@@ -1,0 +1,208 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""sim_node: the simulated arm as a ROS 2 node (noisy /joint_states, ground truth, torques in)."""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Sequence
+
+from arm2dof_mpc.control.plant import Plant
+from arm2dof_mpc.errors import MessageError
+from arm2dof_mpc.ros.live_params import parameters_callback
+from arm2dof_mpc.ros.markers import sim_markers
+from arm2dof_mpc.ros.messages import arrays_to_joint_state, command_to_torque, ns_to_stamp
+from arm2dof_mpc.ros.node_common import declare_settings, LogThrottle, sample_qos, spin_node
+from arm2dof_mpc.topics import (COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, SIM_DIAG_KEYS,
+                                SIM_DIAG_NAME, SIM_NODE, SIM_READY)
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+__all__ = ['SimNode', 'main']
+DIAG_PERIOD = 1.0  # [s] how often the sim reports its counters on /diagnostics
+LATENCY_WINDOW = 20000  # commands kept for the latency statistics (over half an hour at 10 Hz)
+
+
+class SimNode(Node):
+    """Owns the Plant; integrates it on the wall clock under the zero-order-held command."""
+
+    def __init__(self) -> None:
+        super().__init__(SIM_NODE)
+        self.settings = declare_settings(self, 'sim')
+        s = self.settings
+        self.plant = Plant.from_settings(s)
+        self.timeout_ns = int(s.command_timeout * 1e9)
+        self.period_ns = int(round(1e9 / s.rate_hz))
+        self.counts = dict.fromkeys(SIM_DIAG_KEYS[:7], 0)
+        # latency: stamp of the latest published sample to the arrival of a valid command [ms]
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.sample_ns: int | None = None
+        self.throttle = LogThrottle(period=5.0)
+        # with history for a late-matching recorder; the controller subscribes VOLATILE
+        self.meas_pub = self.create_publisher(JointState, JOINT_STATES, sample_qos())
+        self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, sample_qos())
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        # with history like the samples: a recorder matched late still gets every pose
+        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', sample_qos())
+        self.arm = s.arm()
+        self.command_sub = self.create_subscription(
+            Float64MultiArray, COMMANDS, self.command_callback, 10)
+        self.reset_srv = self.create_service(Trigger, '~/reset', self.reset_callback)
+        self.sim_ns = self._now_ns()     # the plant state is the true state at this instant
+        self._ahead: tuple | None = None  # (x, t, sim_ns) before an integration ahead
+        self.command_ns: int | None = None  # arrival of the last valid command
+        self.timer = self.create_timer(1.0 / s.rate_hz, self.tick_callback)
+        # the objects can move at run time (markers; the bag's clearance reads them back)
+        self.add_on_set_parameters_callback(parameters_callback(self, 'sim'))
+        self.diag_timer = self.create_timer(DIAG_PERIOD, self.diag_callback)
+        self.get_logger().info(
+            f'{SIM_READY} {s.rate_hz:g} Hz from x0 = {list(s.initial_state)}, '
+            f'noise std {list(s.noise_std)}, seed {s.seed}, command timeout '
+            f'{s.command_timeout:g} s')
+
+    # ---- time ----
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _advance_to(self, t_ns: int) -> None:
+        """Integrate the plant under the held torque up to t_ns, zeroing it on a timeout."""
+        if self.command_ns is not None:
+            deadline = self.command_ns + self.timeout_ns
+            if deadline <= t_ns:
+                self._integrate(deadline)
+                self.plant.set_torque(np.zeros(2))
+                self.command_ns = None
+                self.counts['timeouts'] += 1
+                self.get_logger().warning(
+                    f'no valid command for {self.settings.command_timeout:g} s: '
+                    'applying zero torque')
+        self._integrate(t_ns)
+
+    def _integrate(self, t_ns: int) -> None:
+        if t_ns < self.sim_ns and self._ahead is not None:
+            # integrated ahead (see _integrate_ahead) past a new event: back to the snapshot
+            x, t, self.sim_ns = self._ahead
+            self.plant.x, self.plant.t = x.copy(), t
+        self._ahead = None
+        if t_ns <= self.sim_ns:
+            return
+        try:
+            self.plant.advance((t_ns - self.sim_ns) * 1e-9)
+        except FloatingPointError as exc:  # cannot happen with saturated torques; stay sane
+            self.get_logger().error(f'{exc}; resetting the arm to x0')
+            self.plant.reset()
+            self.command_ns = None
+        self.sim_ns = t_ns
+
+    # ---- callbacks ----
+    def tick_callback(self) -> None:
+        """Sample: integrate up to now, publish the noisy and the true joint states."""
+        now = self._now_ns()
+        self._advance_to(now)
+        u = self.plant.u.copy()
+        self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
+        self.truth_pub.publish(arrays_to_joint_state(self.plant.x, u, now))
+        self.marker_pub.publish(sim_markers(self.plant.x, self.arm, self.settings.obstacles,
+                                            ns_to_stamp(now)))
+        self.sample_ns = now
+        self.counts['samples'] += 1
+
+    def command_callback(self, msg: Float64MultiArray) -> None:
+        """Apply a valid command from its arrival on (zero-order hold); reject a bad one."""
+        now = self._now_ns()
+        try:
+            u = command_to_torque(msg)
+        except MessageError as exc:
+            self.counts[f'rejected_{exc.kind}'] += 1
+            if self.throttle.ready(exc.kind, now):
+                self.get_logger().warning(
+                    f'rejected command ({exc}); {self.counts[f"rejected_{exc.kind}"]} so far, '
+                    'keeping the last valid one')
+            return
+        self._advance_to(now)
+        before = self.plant.saturations
+        self.plant.set_torque(u)
+        if self.plant.saturations > before:
+            self.counts['saturated'] += 1
+            if self.throttle.ready('saturated', now):
+                self.get_logger().warning(
+                    f'command {list(u)} beyond tau_max = {self.settings.tau_max:g} N m: '
+                    f'saturated ({self.counts["saturated"]} so far)')
+        if self.command_ns is None and self.counts['commands'] > 0:
+            self.get_logger().info('valid commands again')
+        self.command_ns = now
+        self.counts['commands'] += 1
+        if self.sample_ns is not None:
+            self.latencies.append((now - self.sample_ns) * 1e-6)
+        self._integrate_ahead()
+
+    def _integrate_ahead(self) -> None:
+        """
+        Integrate now, while idle, up to the next sample under the torque just applied.
+
+        The sample then only integrates the timer's lateness before it is published (the
+        whole period took ~1 ms between the sample's stamp and its publication). A command
+        or reset before that instant rolls the plant back to the snapshot (_integrate).
+        """
+        wait_ns = self.timer.time_until_next_call()
+        # None or huge when the timer is cancelled (shutting down): nothing to integrate
+        if wait_ns is None or self.command_ns is None or not 0 < wait_ns <= self.period_ns:
+            return
+        t_next = self.sim_ns + int(wait_ns)
+        if self.command_ns + self.timeout_ns <= t_next:  # the timeout comes first
+            return
+        snapshot = (self.plant.x.copy(), self.plant.t, self.sim_ns)
+        self._integrate(t_next)
+        self._ahead = snapshot
+
+    def reset_callback(self, request: Trigger.Request, response: Trigger.Response
+                       ) -> Trigger.Response:
+        """Put the arm back at x0 at rest with zero torque."""
+        self._advance_to(self._now_ns())
+        self.plant.reset()
+        self.command_ns = None
+        self.sample_ns = None
+        self.counts['resets'] += 1
+        response.success = True
+        response.message = f'arm reset to x0 = {list(self.settings.initial_state)}'
+        self.get_logger().info(response.message)
+        return response
+
+    def diag_callback(self) -> None:
+        """Report the counters on /diagnostics (WARN while no command is in force)."""
+        now = self._now_ns()
+        st = DiagnosticStatus(name=SIM_DIAG_NAME, hardware_id=SIM_NODE)
+        age = '' if self.command_ns is None else f'{(now - self.command_ns) * 1e-6:.1f}'
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        st.values.append(KeyValue(key='command_age_ms', value=age))
+        lat = np.asarray(self.latencies, float)
+        stats = {'latency_count': str(lat.size)}
+        if lat.size:
+            stats.update({'latency_last_ms': f'{lat[-1]:.3f}',
+                          'latency_median_ms': f'{np.median(lat):.3f}',
+                          'latency_p99_ms': f'{np.percentile(lat, 99):.3f}',
+                          'latency_max_ms': f'{lat.max():.3f}'})
+        st.values += [KeyValue(key=k, value=v) for k, v in stats.items()]
+        if self.command_ns is None:
+            st.level = DiagnosticStatus.WARN
+            st.message = 'no valid command in force: zero torque'
+        else:
+            st.level = DiagnosticStatus.OK
+            st.message = 'commanded'
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(arr)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Console script `sim_node`."""
+    return spin_node(SimNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

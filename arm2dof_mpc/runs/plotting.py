@@ -1,0 +1,281 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Figures of any run (open loop, closed loop, bag) from its trajectory columns; `arm2dof plot`.
+
+Everything works on the column dict of `results.read_trajectory` (`t`, the true state and
+torques, optionally `meas_*`, `est_*`, `solve_ms`, `slack`), so every producer of a run
+folder or a bag gets the same figures:
+
+    angles.png      theta1, theta2 against time, with the target (and measurement/estimate)
+    speeds.png      omega1, omega2 with the +-omega_max limits (and measurement/estimate)
+    torques.png     tau1, tau2 (zero-order hold) with the +-tau_max limits
+    solve_time.png  solve time per step against the deadline (when `solve_ms` exists)
+    snapshots.png   a strip of arm poses with the circles (the paper's Fig. 2a / Fig. 3)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+from arm2dof_mpc.config import load_settings, Settings
+from arm2dof_mpc.control import model
+from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.runs.results import read_trajectory, STATE_COLUMNS as STATE
+from arm2dof_mpc.runs.run_folder import find_run_parameters
+import numpy as np
+
+__all__ = ['plot_run', 'plot_replay', 'snapshot_times', 'load_source']
+
+SNAPSHOTS = 8
+LIMIT_STYLE = {'color': 'tab:red', 'linestyle': '--', 'linewidth': 1.0}
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _col(columns: Mapping[str, Any], name: str) -> np.ndarray | None:
+    """Return a numeric column as a float array, or None when absent or not numeric."""
+    if name not in columns:
+        return None
+    try:
+        return np.asarray(columns[name], float)
+    except (TypeError, ValueError):
+        return None
+
+
+def _state_figure(plt, columns, t, names, ylabels, title, limit=None, target=None):
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.6 * len(names)), sharex=True,
+                             squeeze=False)
+    for ax, name, ylabel, j in zip(axes[:, 0], names, ylabels, range(len(names))):
+        meas = _col(columns, f'meas_{name}')
+        est = _col(columns, f'est_{name}')
+        if meas is not None:
+            ax.plot(t, meas, '.', color='0.6', markersize=3, label='measured')
+        ax.plot(t, _col(columns, name), color='tab:blue', linewidth=1.6, label='true')
+        if est is not None:
+            ax.plot(t, est, color='tab:orange', linewidth=1.0, linestyle='-.',
+                    label='estimate')
+        if target is not None:
+            ax.axhline(target[j], color='tab:green', linestyle=':', linewidth=1.0,
+                       label='target')
+        if limit is not None:
+            ax.axhline(limit, label=f'limit +-{limit:g}', **LIMIT_STYLE)
+            ax.axhline(-limit, **LIMIT_STYLE)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='best', fontsize=8)
+    axes[-1, 0].set_xlabel('t [s]')
+    axes[0, 0].set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def snapshot_times(t: np.ndarray, X: np.ndarray, settings: Settings,
+                   n: int = SNAPSHOTS) -> np.ndarray:
+    """Pick n poses evenly spread over the motion (start to 1 s after reaching): indices."""
+    from arm2dof_mpc.runs.results import reach_time
+
+    ok = np.all(np.isfinite(X[:, :2]), axis=1)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return idx
+    tt, XX = t[idx], X[idx]
+    tr = reach_time(tt, XX, settings.xf)
+    t_end = tt[-1] if tr is None else min(tt[-1], tr + 1.0)
+    want = np.linspace(tt[0], t_end, n)
+    picks = np.unique([idx[np.argmin(np.abs(tt - w))] for w in want])
+    return picks
+
+
+def _draw_objects(ax, settings: Settings) -> None:
+    from matplotlib.patches import Circle
+    for cx, cy, r in settings.obstacles:
+        ax.add_patch(Circle((cx, cy), r, facecolor='0.8', edgecolor='0.3'))
+
+
+def _snapshot_figure(plt, t, X, settings: Settings, title: str):
+    arm = settings.arm()
+    picks = snapshot_times(t, X, settings)
+    reach = arm.l1 + arm.l2
+    lim = max(reach, *(np.hypot(o[0], o[1]) + o[2] for o in settings.obstacles)) + 0.2
+    n = max(len(picks), 1)
+    fig, axes = plt.subplots(1, n, figsize=(2.3 * n, 2.9), squeeze=False)
+    ok = np.all(np.isfinite(X[:, :2]), axis=1)
+    tip_path = np.array([model.tip(x[0], x[1], arm) for x in X[ok]]).reshape(-1, 2)
+    goal = model.tip(settings.xf[0], settings.xf[1], arm)
+    for ax, i in zip(axes[0], picks):
+        _draw_objects(ax, settings)
+        if len(tip_path):
+            ax.plot(tip_path[:, 0], tip_path[:, 1], color='tab:blue', alpha=0.2, linewidth=0.8)
+        for j in picks[picks < i]:  # earlier poses, faint
+            _draw_arm(ax, X[j], arm, settings.link_points, alpha=0.15)
+        _draw_arm(ax, X[i], arm, settings.link_points, alpha=1.0)
+        ax.plot(*goal, marker='*', color='tab:green', markersize=8)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect('equal')
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f't = {t[i]:.1f} s', fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _draw_arm(ax, x, arm, n_points: int, alpha: float) -> None:
+    ex, ey = model.elbow(x[0], arm)
+    pts = np.array(model.link2_points(x[0], x[1], arm, n_points))
+    ax.plot([0, ex], [0, ey], color='k', linewidth=2.0, alpha=alpha)
+    ax.plot(pts[:, 0], pts[:, 1], color='tab:blue', linewidth=2.0, alpha=alpha)
+    if alpha >= 1.0:
+        ax.plot(pts[:, 0], pts[:, 1], '.', color='tab:blue', markersize=4)
+        ax.plot(0, 0, 'ko', markersize=3)
+
+
+def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path,
+             title: str = '') -> list[Path]:
+    """Write every figure the columns allow into out_dir; returns their paths."""
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = _col(columns, 't')
+    if t is None:
+        raise ConfigError('trajectory has no column t')
+    for name in STATE + ('tau1', 'tau2'):
+        if _col(columns, name) is None:
+            raise ConfigError(f'trajectory has no numeric column {name}')
+    X = np.stack([_col(columns, n) for n in STATE], axis=1)
+    prefix = f'{title}: ' if title else ''
+    paths: list[Path] = []
+
+    def save(fig, name):
+        path = out / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    save(_state_figure(plt, columns, t, STATE[:2], ['theta1 [rad]', 'theta2 [rad]'],
+                       prefix + 'joint angles', target=settings.xf[:2]), 'angles.png')
+    save(_state_figure(plt, columns, t, STATE[2:], ['omega1 [rad/s]', 'omega2 [rad/s]'],
+                       prefix + 'joint speeds', limit=settings.omega_max), 'speeds.png')
+
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
+    for ax, name in zip(axes, ('tau1', 'tau2')):
+        ax.step(t, _col(columns, name), where='post', color='tab:blue', label='applied')
+        ax.axhline(settings.tau_max, label=f'limit +-{settings.tau_max:g}', **LIMIT_STYLE)
+        ax.axhline(-settings.tau_max, **LIMIT_STYLE)
+        ax.set_ylabel(f'{name} [N m]')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='best', fontsize=8)
+    axes[0].set_title(prefix + 'joint torques')
+    axes[-1].set_xlabel('t [s]')
+    fig.tight_layout()
+    save(fig, 'torques.png')
+
+    solve_ms = _col(columns, 'solve_ms')
+    if solve_ms is not None and np.any(np.isfinite(solve_ms)):
+        slack = _col(columns, 'slack')
+        rows = 2 if slack is not None and np.any(np.isfinite(slack)) else 1
+        fig, axes = plt.subplots(rows, 1, figsize=(8, 2.8 * rows), sharex=True, squeeze=False)
+        ax = axes[0, 0]
+        ax.plot(t, solve_ms, '.-', color='tab:blue', markersize=3, linewidth=0.8,
+                label='solve time')
+        ax.axhline(settings.deadline * 1e3, label=f'deadline {settings.deadline * 1e3:g} ms',
+                   **LIMIT_STYLE)
+        fin = solve_ms[np.isfinite(solve_ms)]
+        if fin.min() > 0:  # log scale: milliseconds against a 100 ms deadline stay readable
+            ax.set_yscale('log')
+            ax.set_ylim(fin.min() / 2, max(settings.deadline * 1e3, float(fin.max())) * 2)
+        else:
+            ax.set_ylim(0, max(settings.deadline * 1e3, float(fin.max())) * 1.1)
+        ax.set_ylabel('solve [ms]')
+        ax.set_title(prefix + f'solve time per step (median {np.median(fin):.1f} ms, '
+                     f'max {fin.max():.1f} ms)')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='best', fontsize=8)
+        if rows == 2:
+            axes[1, 0].plot(t, slack, color='tab:purple')
+            axes[1, 0].set_ylabel('slack')
+            axes[1, 0].grid(True, alpha=0.3)
+        axes[-1, 0].set_xlabel('t [s]')
+        fig.tight_layout()
+        save(fig, 'solve_time.png')
+
+    save(_snapshot_figure(plt, t, X, settings, prefix + 'arm snapshots'), 'snapshots.png')
+    return paths
+
+
+def plot_replay(columns: Mapping[str, Any], reference: Mapping[str, Any], settings: Settings,
+                out_dir: str | Path, title: str = '') -> Path:
+    """replay.png: angles of the open-loop replays (nominal_*, noisy_*) against the plan."""
+    plt = _pyplot()
+    t = _col(columns, 't')
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
+    for ax, name in zip(axes, STATE[:2]):
+        ax.plot(_col(reference, 't'), _col(reference, name), color='tab:blue', linewidth=2.0,
+                label='optimised (RK4 at dt)')
+        ax.plot(t, _col(columns, f'nominal_{name}'), color='tab:orange', linestyle='--',
+                label=f'plant (RK4 at {settings.plant_dt:g} s)')
+        noisy = _col(columns, f'noisy_{name}')
+        if noisy is not None:
+            ax.plot(t, noisy, color='tab:red', linewidth=1.0,
+                    label=f'plant, noisy x0 (std {settings.noise_std[0]:g})')
+        ax.axhline(settings.xf[STATE.index(name)], color='tab:green', linestyle=':')
+        ax.set_ylabel(f'{name} [rad]')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='best', fontsize=8)
+    axes[0].set_title((f'{title}: ' if title else '') + 'open-loop torques replayed on the plant')
+    axes[-1].set_xlabel('t [s]')
+    fig.tight_layout()
+    path = Path(out_dir) / 'replay.png'
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------
+# reading a run back
+# ---------------------------------------------------------------------------
+
+def load_source(source: str | Path, config: str | Path | None = None
+                ) -> tuple[dict[str, np.ndarray], Settings]:
+    """
+    Trajectory columns and settings of a run folder, a trajectory.csv, or a rosbag2 bag.
+
+    A directory holding `metadata.yaml` is a rosbag2 bag and is read by
+    `arm2dof_mpc.runs.bag.read_run(path)`, which returns `(columns, summary)`. The settings are,
+    in order: `config`, the run folder's `parameters.yaml` (next to the bag or the CSV), the
+    defaults.
+    """
+    src = Path(source)
+    settings = None
+    if not src.exists():
+        raise ConfigError(f'{src}: no such run folder, trajectory.csv or bag')
+    if src.is_dir() and (src / 'metadata.yaml').is_file():
+        try:
+            from arm2dof_mpc.runs.bag import read_run
+        except ImportError as exc:
+            raise ConfigError(f'{src}: reading a rosbag2 bag needs arm2dof_mpc.runs.bag '
+                              f'({exc})') from None
+        columns, _summary = read_run(src)  # (columns, summary); settings from parameters.yaml
+    else:
+        csv_path = src / 'trajectory.csv' if src.is_dir() else src
+        if not csv_path.is_file():
+            raise ConfigError(f'{src}: holds neither trajectory.csv nor a rosbag2 bag '
+                              f'(metadata.yaml)')
+        try:
+            columns = read_trajectory(csv_path)
+        except (IndexError, ValueError) as exc:
+            raise ConfigError(f'{csv_path}: not a trajectory.csv ({exc})') from None
+    if config is not None:
+        settings = load_settings(config)
+    elif settings is None:
+        params = find_run_parameters(src if src.is_dir() else src.parent)
+        settings = load_settings(params) if params is not None else Settings()
+    return columns, settings

@@ -1,0 +1,160 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Run folders: trajectory.csv and summary.json (DESIGN.md section 3), and the metrics in them."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control import model
+import numpy as np
+
+__all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
+           'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
+           'REACH_TOL']
+
+STATE_COLUMNS = ('theta1', 'theta2', 'omega1', 'omega2')   # [rad, rad, rad/s, rad/s]
+# the first columns of every trajectory.csv: time, TRUE state, torque applied from that row on
+TRUE_COLUMNS = ['t', *STATE_COLUMNS, 'tau1', 'tau2']
+REACH_TOL = 0.1  # [rad] |wrap(theta1 - pi)| and |wrap(theta2)| below this = reached
+
+
+def columns_of(prefix: str = '') -> tuple[str, ...]:
+    """Return the four state column names with a prefix ('meas_', 'est_', ...)."""
+    return tuple(prefix + c for c in STATE_COLUMNS)
+
+
+def reach_time(t: np.ndarray, X: np.ndarray, target: np.ndarray,
+               tol: float = REACH_TOL) -> float | None:
+    """First time with both angle errors of the true state below tol, or None."""
+    err = model.angle_errors(np.asarray(X, float).reshape(len(t), -1), target)
+    hit = np.flatnonzero((err[:, 0] < tol) & (err[:, 1] < tol))
+    return float(t[hit[0]]) if hit.size else None
+
+
+def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
+              solve_ms: np.ndarray | None = None, solver_failures: int | None = None,
+              deadline_misses: int | None = None, extra: Mapping[str, Any] | None = None
+              ) -> dict[str, Any]:
+    """Compute the summary.json keys of DESIGN.md section 3 from the TRUE X and tau."""
+    t = np.asarray(t, float)
+    X = np.asarray(X, float)
+    tau = np.asarray(tau, float)
+    target = settings.xf
+    tr = reach_time(t, X, target)
+    if tr is not None:
+        after = t >= tr
+        err = model.wrap_angle(X[after, :2] - target[:2])
+        rms = float(np.sqrt(np.mean(err ** 2)))
+    else:
+        rms = None
+    arm = settings.arm()
+    out: dict[str, Any] = {
+        'success': tr is not None,
+        'reach_time_s': tr,
+        'rms_error_after_reach_rad': rms,
+        'min_clearance_m': _finite_or_none(
+            model.min_clearance(X, arm, settings.obstacles, settings.link_points)),
+        'max_abs_omega': float(np.max(np.abs(X[:, 2:]))) if len(X) else None,
+        'max_abs_tau': float(np.nanmax(np.abs(tau))) if np.any(np.isfinite(tau)) else None,
+    }
+    if solve_ms is not None:
+        s = np.asarray(solve_ms, float)
+        s = s[np.isfinite(s)]
+        if s.size:
+            out.update({'solve_ms_median': float(np.median(s)),
+                        'solve_ms_p95': float(np.percentile(s, 95)),
+                        'solve_ms_max': float(np.max(s)),
+                        'solves': int(s.size)})
+            if deadline_misses is None:
+                deadline_misses = int(np.sum(s > settings.deadline * 1e3))
+    if deadline_misses is not None:
+        out['deadline_misses'] = int(deadline_misses)
+    if solver_failures is not None:
+        out['solver_failures'] = int(solver_failures)
+    if extra:
+        out.update(extra)
+    return out
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def write_trajectory(path: str | Path, columns: Mapping[str, Any]) -> None:
+    """
+    Write trajectory.csv: the TRUE_COLUMNS first, then the rest in the given order.
+
+    Non-finite numbers and None are written as empty cells.
+    """
+    missing = [c for c in TRUE_COLUMNS if c not in columns]
+    if missing:
+        raise ValueError(f'trajectory is missing columns {missing}')
+    write_csv(path, {c: columns[c] for c in TRUE_COLUMNS + [c for c in columns
+                                                            if c not in TRUE_COLUMNS]})
+
+
+def write_csv(path: str | Path, columns: Mapping[str, Any]) -> None:
+    """Write columns of equal length as a CSV with a header row (nan and None: empty)."""
+    names = list(columns)
+    n = len(columns[names[0]]) if names else 0
+    data = [list(columns[c]) for c in names]
+    for c, col in zip(names, data):
+        if len(col) != n:
+            raise ValueError(f'column {c} has {len(col)} rows, {names[0]} has {n}')
+    with open(path, 'w', newline='') as fh:
+        wr = csv.writer(fh)
+        wr.writerow(names)
+        for i in range(n):
+            wr.writerow([_cell(col[i]) for col in data])
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ''
+    if isinstance(v, str):
+        return v
+    if isinstance(v, (bool, np.bool_)):
+        return str(int(v))
+    f = float(v)
+    return repr(f) if math.isfinite(f) else ''
+
+
+def read_trajectory(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a trajectory.csv back: numeric columns as float arrays (empty -> nan)."""
+    with open(path, newline='') as fh:
+        rows = list(csv.reader(fh))
+    header, body = rows[0], rows[1:]
+    out: dict[str, np.ndarray] = {}
+    for j, name in enumerate(header):
+        col = [r[j] for r in body]
+        try:
+            out[name] = np.array([float(v) if v != '' else math.nan for v in col])
+        except ValueError:
+            out[name] = np.array(col, dtype=object)
+    return out
+
+
+def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
+    """Write summary.json (NaN/inf become null)."""
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, np.generic):
+            return clean(v.item())
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    Path(path).write_text(json.dumps(clean(dict(summary)), indent=2) + '\n')
+
+
+def read_summary(path: str | Path) -> dict[str, Any]:
+    """Read summary.json."""
+    return json.loads(Path(path).read_text())
