@@ -24,8 +24,19 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 demo: venv
 	$(VENV)/bin/arm2dof demo --config $(CONFIG) --duration 10 --out $(RUN)
 
+# The whole suite once, as a ROS 2 user runs it: `colcon build` of this package into a
+# throw-away workspace, then `colcon test` there (the children are the executables colcon
+# installed in install/arm2dof_mpc/lib/arm2dof_mpc); pytest's own summary line comes last.
+COLCON := $(VENV)/bin/colcon
 test: venv
-	$(PY) -m pytest test
+	@ws=$$(mktemp -d /tmp/arm2dof_colcon.XXXXXX); \
+	bases="--build-base $$ws/build --install-base $$ws/install"; \
+	echo "colcon workspace $$ws"; \
+	$(COLCON) --log-base $$ws/log build --paths . $$bases --event-handlers console_cohesion- \
+	  || { rm -rf $$ws; exit 1; }; \
+	$(COLCON) --log-base $$ws/log test --paths . $$bases --return-code-on-test-failure \
+	  --event-handlers console_direct+ console_stderr- console_start_end- summary-; \
+	rc=$$?; rm -rf $$ws; exit $$rc
 
 # The README's parameter reference (generated from arm2dof_mpc/config.py) and the figures in
 # doc/ (angles, speeds, torques, solve time, snapshots, animation.gif) from a fresh 8 s ROS 2

@@ -19,11 +19,15 @@
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- pip keys: not packaged for apt; rosdep installs them with pip -->
-  <exec_depend>python3-casadi-pip</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
+  <!-- pip keys (rosdistro rosdep/python.yaml): not packaged for apt; rosdep installs them
+       with pip (on Ubuntu Noble: PIP_BREAK_SYSTEM_PACKAGES=1 rosdep install ...) -->
+  <exec_depend>casadi-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>

@@ -25,6 +25,8 @@ setup(
     description=('Nonlinear MPC swing-up of a two-link arm past two round objects '
                  '(CasADi + IPOPT).'),
     license='Apache-2.0',
+    # colcon test runs pytest when setup.py names it as a test dependency (else unittest)
+    extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
             'sim_node = arm2dof_mpc.ros.sim_node:main',

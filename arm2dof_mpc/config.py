@@ -18,7 +18,9 @@ from typing import Any
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
-__all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
+__all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs', 'nested',
+           'check_value',
+           'ARM_NAMES',
            'SOLVERS', 'ESTIMATORS', 'HESSIANS', 'GAUSS_NEWTON_MAX_HORIZON']
 
 SOLVERS = ('ipopt', 'fatrop', 'rti')
@@ -43,9 +45,15 @@ class ParamSpec:
     length: int | None = None    # required length of a 'floats' list (None: any, >= 1)
     choices: tuple[str, ...] = ()
     used_by: str = 'both'        # 'sim', 'mpc' or 'both' (which node declares it)
+    optional: bool = False       # None allowed: unset (plant.*: the controller's value)
 
     def allowed(self) -> str:
         """Human-readable allowed range, used in messages and in the README."""
+        if self.optional:
+            return self._allowed() + "; unset: the controller's value"
+        return self._allowed()
+
+    def _allowed(self) -> str:
         if self.choices:
             return 'one of ' + ', '.join(self.choices)
         if self.kind == 'bool':
@@ -70,12 +78,20 @@ def _fmt(v: float) -> str:
     return f'{v:g}'
 
 
-def _p(default: Any, kind: str, unit: str, doc: str, **kw: Any) -> Any:
-    """Declare a Settings field together with its ParamSpec."""
+def _p(default: Any, kind: str, unit: str, doc: str, param: str | None = None,
+       **kw: Any) -> Any:
+    """Declare a Settings field with its ParamSpec (`param`: its name if not the field's)."""
     spec = ParamSpec(kind=kind, unit=unit, doc=doc, **kw)
+    meta = {'spec': spec, 'param': param}
     if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata={'spec': spec})
-    return field(default=default, metadata={'spec': spec})
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _plant(name: str, unit: str, doc: str, **kw: Any) -> Any:
+    """A plant-only value (model mismatch): ROS parameter `plant.<name>`, unset by default."""
+    return _p(None, 'float', unit, f'plant only: {doc} (the controller keeps its own)',
+              param=f'plant.{name}', optional=True, used_by='sim', **kw)
 
 
 @dataclass
@@ -189,6 +205,25 @@ class Settings:
     terminal_nodes: int = _p(10, 'int', 'steps',
                              'open loop: x_k = target for k = N - terminal_nodes .. N',
                              low=0, used_by='none')
+    # ---- the plant only (model mismatch, disturbances); nested under `plant:` in YAML ----
+    plant_m1: float | None = _plant('m1', 'kg', 'mass of link 1', low=0.0, low_open=True)
+    plant_m2: float | None = _plant('m2', 'kg', 'mass of link 2', low=0.0, low_open=True)
+    plant_l1: float | None = _plant('l1', 'm', 'length of link 1', low=0.0, low_open=True)
+    plant_l2: float | None = _plant('l2', 'm', 'length of link 2', low=0.0, low_open=True)
+    plant_lc1: float | None = _plant('lc1', 'm', 'pivot to centre of mass of link 1',
+                                     low=0.0, low_open=True)
+    plant_lc2: float | None = _plant('lc2', 'm', 'elbow to centre of mass of link 2',
+                                     low=0.0, low_open=True)
+    plant_g: float | None = _plant('g', 'm/s^2', 'gravity', low=0.0)
+    plant_tau_max: float | None = _plant('tau_max', 'N m', 'torque limit of each joint',
+                                         low=0.0, low_open=True)
+    plant_torque_disturbance: list = _p([0.0, 0.0], 'floats', 'N m',
+                                        'plant only: constant torque added to each joint',
+                                        param='plant.torque_disturbance', length=2,
+                                        used_by='sim')
+    plant_input_delay: float = _p(0.0, 'float', 's',
+                                  'plant only: a command acts this long after it arrives',
+                                  param='plant.input_delay', low=0.0, high=1.0, used_by='sim')
 
     # ------------------------------------------------------------------
     def __post_init__(self) -> None:
@@ -196,36 +231,43 @@ class Settings:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = 'parameters') -> Settings:
-        """Build from a flat name -> value mapping; unknown names are an error."""
+        """Build from a flat name -> value mapping (ROS names, `plant.m1`); unknown: error."""
         specs = param_specs()
         unknown = sorted(set(values) - set(specs))
         if unknown:
             raise ConfigError(f'{source}: unknown parameter {unknown[0]!r} '
                               f'(known: {", ".join(sorted(specs))})')
-        kwargs = {name: _coerce(name, specs[name], val, source) for name, val in values.items()}
+        fields = _field_names()
+        kwargs = {fields[name]: _coerce(name, specs[name], val, source)
+                  for name, val in values.items()}
         try:
             return cls(**kwargs)
         except ConfigError as exc:
             raise ConfigError(f'{source}: {exc}') from None
 
     def replace(self, **changes: Any) -> Settings:
-        """Return a validated copy with some parameters changed."""
+        """Return a validated copy with some parameters (by their ROS names) changed."""
         specs = param_specs()
         for name in changes:
             if name not in specs:
                 raise ConfigError(f'unknown parameter {name!r}')
-        coerced = {n: _coerce(n, specs[n], v, 'parameters') for n, v in changes.items()}
+        fields = _field_names()
+        coerced = {fields[n]: _coerce(n, specs[n], v, 'parameters') for n, v in changes.items()}
         return dataclasses.replace(self, **coerced)
 
     def to_dict(self) -> dict[str, Any]:
-        """Flat name -> value mapping (lists copied)."""
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), list) else v)
-                for f in dataclasses.fields(self)}
+        """Flat ROS name -> value mapping (lists copied; None: an unset plant value)."""
+        return {name: (list(v) if isinstance(v := getattr(self, f), list) else v)
+                for name, f in _field_names().items()}
+
+    def get(self, name: str) -> Any:
+        """Return a parameter by its ROS name (`plant.m1` as well as `m1`)."""
+        return getattr(self, _field_names()[name])
 
     def validate(self) -> None:
         """Check every value against its spec and the cross-parameter rules."""
         for name, spec in param_specs().items():
-            _check(name, spec, getattr(self, name))
+            _check(name, spec, self.get(name))
         if self.lc1 > self.l1:
             raise ConfigError(f'lc1 = {self.lc1:g} must be <= l1 = {self.l1:g} (m)')
         if self.lc2 > self.l2:
@@ -244,6 +286,12 @@ class Settings:
         if self.plant_dt > 1.0 / self.rate_hz:
             raise ConfigError(f'plant_dt = {self.plant_dt:g} must be <= 1/rate_hz = '
                               f'{1.0 / self.rate_hz:g} (s)')
+        arm = self.plant_arm()
+        for link in ('1', '2'):
+            if arm[f'lc{link}'] > arm[f'l{link}']:
+                raise ConfigError(f'plant.lc{link} = {arm[f"lc{link}"]:g} must be <= plant.l{link}'
+                                  f' = {arm[f"l{link}"]:g} (m; unset plant values are the '
+                                  "controller's)")
 
     # ---- convenient views ----
     @property
@@ -268,20 +316,54 @@ class Settings:
         return 'gauss-newton' if self.horizon <= GAUSS_NEWTON_MAX_HORIZON else 'exact'
 
     def arm(self):
-        """Return the arm's ArmParams."""
+        """Return the arm's ArmParams (the controller's model)."""
         from arm2dof_mpc.control.model import ArmParams
         return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
                          lc2=self.lc2, g=self.g)
 
+    def plant_arm(self) -> dict[str, float]:
+        """Return the simulated arm's values: `plant.<name>` where set, else the controller's."""
+        return {n: (v if (v := getattr(self, f'plant_{n}')) is not None else getattr(self, n))
+                for n in ARM_NAMES}
+
+    @property
+    def plant_torque_limit(self) -> float:
+        """[N m] the simulated arm's torque limit (`plant.tau_max`, else `tau_max`)."""
+        return self.tau_max if self.plant_tau_max is None else self.plant_tau_max
+
+    @property
+    def mismatched(self) -> list[str]:
+        """Return the plant-only parameters that make the plant differ from the model."""
+        return [f'plant.{n}' for n in (*ARM_NAMES, 'tau_max')
+                if getattr(self, f'plant_{n}') is not None] + [
+            n for n in ('plant.torque_disturbance', 'plant.input_delay') if any(
+                np.atleast_1d(self.get(n)) != 0)]
+
+
+ARM_NAMES = ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g')
+
 
 def param_specs() -> dict[str, ParamSpec]:
-    """Name -> ParamSpec of every parameter, in declaration order."""
-    return {f.name: f.metadata['spec'] for f in dataclasses.fields(Settings)}
+    """ROS name -> ParamSpec of every parameter, in declaration order."""
+    return {f.metadata['param'] or f.name: f.metadata['spec'] for f in dataclasses.fields(Settings)}
 
 
-def _default(name: str) -> Any:
-    f = {f.name: f for f in dataclasses.fields(Settings)}[name]
-    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+def _field_names() -> dict[str, str]:
+    """ROS name -> Settings field name (`plant.m1` -> `plant_m1`)."""
+    return {f.metadata['param'] or f.name: f.name for f in dataclasses.fields(Settings)}
+
+
+def check_value(name: str, value: Any, source: str = 'parameters') -> Any:
+    """Return one parameter's value in its type, checked against its range; ConfigError."""
+    specs = param_specs()
+    if name not in specs:
+        raise ConfigError(f'{source}: unknown parameter {name!r}')
+    value = _coerce(name, specs[name], value, source)
+    try:
+        _check(name, specs[name], value)
+    except ConfigError as exc:
+        raise ConfigError(f'{source}: {exc}') from None
+    return value
 
 
 def _coerce(name: str, spec: ParamSpec, value: Any, source: str) -> Any:
@@ -290,6 +372,8 @@ def _coerce(name: str, spec: ParamSpec, value: Any, source: str) -> Any:
         return ConfigError(f'{source}: {name} = {value!r}: {why}; allowed: {spec.allowed()}'
                            f' [{spec.unit}]')
 
+    if spec.optional and value is None:
+        return None
     if spec.kind == 'bool':
         if isinstance(value, bool):
             return value
@@ -326,6 +410,8 @@ def _check(name: str, spec: ParamSpec, value: Any) -> None:
     def bad(why: str) -> ConfigError:
         return ConfigError(f'{name} = {value!r}: {why}; allowed: {spec.allowed()} [{spec.unit}]')
 
+    if spec.optional and value is None:
+        return
     if spec.choices:
         if value not in spec.choices:
             raise bad('unknown name')
@@ -378,8 +464,33 @@ def load_parameter_file(path: str | Path) -> dict[str, Any]:
             continue
         if not isinstance(params, dict):
             raise ConfigError(f'{path}: {node}.ros__parameters must be a mapping')
-        merged.update(params)
+        merged.update(_flatten(params))
     return merged
+
+
+def _flatten(params: dict[str, Any], prefix: str = '') -> dict[str, Any]:
+    """Nested mappings become dotted names, as ROS 2 reads them (`plant: {m1: 1}`)."""
+    out: dict[str, Any] = {}
+    for key, value in params.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f'{prefix}{key}.'))
+        else:
+            out[f'{prefix}{key}'] = value
+    return out
+
+
+def nested(values: dict[str, Any]) -> dict[str, Any]:
+    """Dotted names as nested mappings (for a ROS 2 parameter file); None values left out."""
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        if value is None:
+            continue
+        *parents, leaf = name.split('.')
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
 
 
 def load_settings(path: str | Path | None = None, **overrides: Any) -> Settings:

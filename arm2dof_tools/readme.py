@@ -41,6 +41,8 @@ def _fmt_number(v: float) -> str:
 
 
 def _fmt_default(value: Any) -> str:
+    if value is None:
+        return 'unset'
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, (int, float)):

@@ -29,8 +29,10 @@ def near_config():
 
 
 def venv_bin(name: str) -> str:
-    """Path of a console script installed next to the running interpreter."""
-    return str(Path(sys.executable).parent / name)
+    """Path of an installed executable of the package, found as `ros2 run` finds it."""
+    from arm2dof_mpc.ros.processes import script
+
+    return script(name)
 
 
 os.environ.setdefault('MPLBACKEND', 'Agg')

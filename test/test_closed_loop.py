@@ -5,7 +5,7 @@
 import math
 import subprocess
 
-from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.estimator import StateEstimator
 from arm2dof_mpc.control.mpc import MpcController
@@ -234,3 +234,58 @@ def test_simulate_cli_writes_run_folder(tmp_path):
     assert len((out / 'trajectory.csv').read_text().splitlines()) == 32  # header + 31 samples
     for fig in ('angles.png', 'speeds.png', 'torques.png', 'solve_time.png', 'snapshots.png'):
         assert (out / fig).stat().st_size > 1000
+
+
+def test_mismatch_reaches_the_plant_not_the_controller():
+    """plant.* values change the simulated arm; the MPC's model and limits stay the file's."""
+    s = Settings(initial_state=[math.pi, 0.0, 0.0, 0.0], noise_std=[0.0] * 4).replace(
+        **{'plant.m2': 1.2, 'plant.l2': 0.8, 'plant.tau_max': 8.0,
+           'plant.torque_disturbance': [0.3, 0.0]})
+    p = Plant.from_settings(s)
+    assert (p.arm.m2, p.arm.l2, p.tau_max) == (1.2, 0.8, 8.0)
+    np.testing.assert_array_equal(p.set_torque([9.0, -9.0]), [8.0, -8.0])
+    mpc = MpcController(s)
+    assert mpc.ocp.arm == s.arm() and mpc.ocp.arm.m2 == 1.0 and mpc.tau_max == 10.0
+    # the disturbance acts on the plant: at rest upright with zero torque, link 1 drifts
+    p.reset(s.x0)
+    p.set_torque([0.0, 0.0])
+    x_dist = p.advance(0.2).copy()
+    q = Plant.from_settings(s.replace(**{'plant.torque_disturbance': [0.0, 0.0]}))
+    q.reset(s.x0)
+    q.set_torque([0.0, 0.0])
+    assert abs(x_dist[2] - q.advance(0.2)[2]) > 1e-3
+
+
+def test_input_delay_holds_the_previous_torque():
+    """With plant.input_delay a command acts only that long after it was given."""
+    s = Settings().replace(**{'plant.input_delay': 0.025})
+    p = Plant.from_settings(s)
+    x0 = np.array([0.5, 0.2, 0.0, 0.0])
+    p.reset(x0)
+    p.set_torque([2.0, 1.0])
+    x = p.advance(0.1).copy()
+    ref = Plant.from_settings(Settings())
+    ref.reset(x0)
+    ref.advance(0.025)          # zero torque first
+    ref.set_torque([2.0, 1.0])
+    np.testing.assert_allclose(x, ref.advance(0.075), atol=1e-9)
+    np.testing.assert_array_equal(p.u, [2.0, 1.0])
+
+
+def test_holding_keys_count_falls_and_box_time():
+    """falls = exits beyond 0.5 rad after the reach; held = reached and no fall."""
+    from arm2dof_mpc.runs.results import summarize
+
+    s = Settings()
+    t = np.arange(8) * 0.1
+    theta1 = np.pi + np.array([1.0, 0.05, 0.6, 0.7, 0.05, 0.0, 0.8, 0.02])
+    X = np.column_stack([theta1, np.zeros(8), np.zeros(8), [0, 0, 3.0, 0, 0, 0, 0, 0]])
+    tau = np.array([[10.0, 0.0]] + [[1.0, 1.0]] * 6 + [[np.nan, np.nan]])
+    out = summarize(t, X, tau, s)
+    assert out['reach_time_s'] == pytest.approx(0.1) and out['success']
+    assert out['falls'] == 2 and out['held'] is False
+    assert out['time_in_box'] == pytest.approx(4 / 7)   # 0.05, 0.05, 0.0, 0.02 of 7 samples
+    assert out['torque_saturation'] == pytest.approx(1 / 7)
+    assert out['omega_excess_share'] == pytest.approx(1 / 8)
+    never = summarize(t, X + [1.0, 0, 0, 0], tau, s)
+    assert never['held'] is False and never['falls'] is None

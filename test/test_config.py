@@ -130,3 +130,40 @@ def test_terminal_nodes_beyond_horizon(tmp_path):
     """The open-loop terminal hold cannot be longer than the horizon."""
     with pytest.raises(ConfigError, match='terminal_nodes = 200 must be <= open_loop_steps'):
         load_settings(edited(tmp_path, 'terminal_nodes', '200'))
+
+
+def test_plant_values_nest_under_plant_and_default_to_the_model(tmp_path):
+    """`plant: {m2: 1.2}` in the file is plant.m2; unset plant values are the controller's."""
+    path = tmp_path / 'mismatch.yaml'
+    path.write_text(DEFAULT.read_text() + '    plant:\n      m2: 1.2\n      tau_max: 8.0\n'
+                    '      input_delay: 0.025\n')
+    s = load_settings(path)
+    assert s.plant_m2 == 1.2 and s.get('plant.m2') == 1.2 and s.m2 == 1.0
+    assert s.plant_arm()['m2'] == 1.2 and s.plant_arm()['l2'] == s.l2
+    assert s.plant_torque_limit == 8.0 and s.tau_max == 10.0
+    assert s.mismatched == ['plant.m2', 'plant.tau_max', 'plant.input_delay']
+    assert Settings().mismatched == []
+
+
+@pytest.mark.parametrize('yaml, match', [
+    ('    plant:\n      m2: -1.0\n', r'plant\.m2 = -1\.0: out of range'),
+    ('    plant:\n      lc2: 1.5\n', r'plant\.lc2 = 1\.5 must be <= plant\.l2 = 1'),
+    ('    plant:\n      mass: 1.0\n', r"unknown parameter 'plant\.mass'"),
+    ('    plant:\n      input_delay: 2.0\n', r'plant\.input_delay = 2\.0: out of range'),
+])
+def test_bad_plant_value_names_it(tmp_path, yaml, match):
+    """A bad plant-only value is refused with its dotted name."""
+    path = tmp_path / 'bad.yaml'
+    path.write_text(DEFAULT.read_text() + yaml)
+    with pytest.raises(ConfigError, match=match):
+        load_settings(path)
+
+
+def test_run_parameters_file_round_trips_nested(tmp_path):
+    """parameters.yaml of a run nests plant.* values and loads back to the same settings."""
+    from arm2dof_mpc.runs.run_folder import write_run_parameters
+
+    s = Settings().replace(**{'plant.m2': 0.8, 'plant.torque_disturbance': [0.5, -0.5]})
+    path = write_run_parameters(tmp_path, s)
+    assert '  plant:\n' in path.read_text() and 'plant.m1' not in path.read_text()
+    assert load_settings(path) == s

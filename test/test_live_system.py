@@ -25,8 +25,8 @@ from arm2dof_mpc.topics import (GROUND_TRUTH, MPC_MARKERS, MPC_NODE, PREDICTED_T
 from arm2dof_tools.readme import README, readme_parameter_rows
 import numpy as np
 import pytest
-from rcl_interfaces.srv import (GetParameters, ListParameters, SetParameters,
-                                SetParametersAtomically)
+from rcl_interfaces.srv import (DescribeParameters, GetParameters, ListParameters,
+                                SetParameters, SetParametersAtomically)
 from rclpy.parameter import Parameter, parameter_value_to_python
 from ros_probe import CONFIG, isolated_env, private_domain, Probe, start_node
 from sensor_msgs.msg import JointState
@@ -166,6 +166,30 @@ def test_nodes_declare_their_parameters(system):
         assert declared == documented, (node, declared ^ documented)
 
 
+def test_parameter_descriptors_as_ros2_param_describe_shows_them(system):
+    """Types, ranges and read_only in each node's descriptors; an int array is refused."""
+    probe = system[0]
+    reply = probe.call(DescribeParameters, f'/{MPC_NODE}/describe_parameters',
+                       DescribeParameters.Request(names=['horizon', 'q_diag', 'dt', 'm1']))
+    horizon, q_diag, dt, m1 = reply.descriptors
+    assert horizon.type == Parameter.Type.INTEGER.value and horizon.read_only
+    assert (horizon.integer_range[0].from_value, horizon.integer_range[0].to_value) == (1, 1000)
+    assert q_diag.type == Parameter.Type.DOUBLE_ARRAY.value and not q_diag.read_only
+    assert '4 numbers' in q_diag.additional_constraints
+    assert dt.floating_point_range[0].to_value == 10.0 and dt.read_only and m1.read_only
+    reply = probe.call(DescribeParameters, f'/{SIM_NODE}/describe_parameters',
+                       DescribeParameters.Request(names=['obstacle_x', 'rate_hz']))
+    assert not reply.descriptors[0].read_only and reply.descriptors[1].read_only
+    # `ros2 param set /arm2dof_mpc q_diag "[1000, 100, 1, 1]"`: refused, no type drift
+    ints = Parameter('q_diag', Parameter.Type.INTEGER_ARRAY, [1000, 100, 1, 1])
+    reply = probe.call(SetParameters, f'/{MPC_NODE}/set_parameters',
+                       SetParameters.Request(parameters=[ints.to_parameter_msg()]))
+    assert not reply.results[0].successful and 'type' in reply.results[0].reason
+    reply = probe.call(GetParameters, f'/{MPC_NODE}/get_parameters',
+                       GetParameters.Request(names=['q_diag']))
+    assert reply.values[0].type == Parameter.Type.DOUBLE_ARRAY.value
+
+
 def test_move_object_at_run_time(system):
     """Move an object beside the upright arm: the plans keep the margin; bad values refused."""
     probe, stores, mpc, sim = system
@@ -199,7 +223,7 @@ def test_move_object_at_run_time(system):
     assert not result.successful and 'same length' in result.reason, result.reason
     reply = probe.call(SetParameters, f'/{MPC_NODE}/set_parameters', SetParameters.Request(
         parameters=[Parameter('horizon', Parameter.Type.INTEGER, 30).to_parameter_msg()]))
-    assert not reply.results[0].successful and 'fixed' in reply.results[0].reason
+    assert not reply.results[0].successful and 'read-only' in reply.results[0].reason
     n2 = len(stores['plans'])
     probe.spin_for(1.0)
     worst = min(_plan_clearance(m, new, 3) for _, m in stores['plans'][n2:])

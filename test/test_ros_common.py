@@ -164,7 +164,44 @@ def test_declare_settings_reads_overrides(ros_context):
         assert node.has_parameter('seed') and not node.has_parameter('horizon')
         assert not node.has_parameter('open_loop_steps')
         desc = node.describe_parameter('m1')
-        assert desc.dynamic_typing and '[kg]' in desc.description and '> 0' in desc.description
+        assert '[kg]' in desc.description and '> 0' in desc.additional_constraints
+    finally:
+        node.destroy_node()
+
+
+def test_descriptors_are_typed_ranged_and_read_only(ros_context):
+    """What `ros2 param describe` shows: type, range, read_only; no type drift on set."""
+    from rclpy.parameter import Parameter
+
+    from arm2dof_mpc.ros.node_common import declare_settings
+
+    node = _node(ros_context, **{'plant.m2': 1.2})
+    try:
+        s = declare_settings(node, 'mpc')
+        m1 = node.describe_parameter('m1')
+        assert m1.type == Parameter.Type.DOUBLE.value and not m1.dynamic_typing
+        assert m1.read_only  # the model is built once: fixed while the node runs
+        assert m1.floating_point_range[0].from_value == 0.0
+        horizon = node.describe_parameter('horizon')
+        assert horizon.type == Parameter.Type.INTEGER.value and horizon.read_only
+        assert (horizon.integer_range[0].from_value, horizon.integer_range[0].to_value) == (1, 1000)
+        q = node.describe_parameter('q_diag')
+        assert q.type == Parameter.Type.DOUBLE_ARRAY.value and not q.read_only  # run time
+        # `ros2 param set /arm2dof_mpc q_diag "[1000, 100, 1, 1]"`: refused, stays doubles
+        res = node.set_parameters([Parameter('q_diag', value=[1000, 100, 1, 1])])[0]
+        assert not res.successful and 'type' in res.reason
+        assert node.get_parameter('q_diag').type_ == Parameter.Type.DOUBLE_ARRAY
+        res = node.set_parameters([Parameter('horizon', value=30)])[0]
+        assert not res.successful and 'read-only' in res.reason
+        # plant-only values belong to the sim: the controller neither declares nor uses them
+        assert not node.has_parameter('plant.m2') and s.plant_m2 is None
+    finally:
+        node.destroy_node()
+    node = _node(ros_context, **{'plant.m2': 1.2})
+    try:
+        s = declare_settings(node, 'sim')
+        assert s.plant_m2 == 1.2 and s.plant_m1 is None and s.m2 == 1.0
+        assert node.describe_parameter('plant.m1').type == Parameter.Type.DOUBLE.value
     finally:
         node.destroy_node()
 

@@ -138,4 +138,7 @@ def _os_message(exc: OSError) -> str:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    # `python -m arm2dof_mpc.commands.cli`: the imported module's main, not this __main__
+    # copy, whose Command class differs from the one the subcommand modules import
+    from arm2dof_mpc.commands.cli import main as _main
+    sys.exit(_main())

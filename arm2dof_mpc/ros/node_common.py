@@ -9,18 +9,20 @@ Nothing here does control or model math; the nodes stay thin.
 from __future__ import annotations
 
 import gc
+import math
 import re
 import sys
 from typing import Any, Callable, Sequence
 
-from arm2dof_mpc.config import param_specs, Settings
+from arm2dof_mpc.config import check_value, param_specs, Settings
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.ros.live_params import RUNTIME_PARAMETERS
 from arm2dof_mpc.ros.messages import plain_value
 from arm2dof_mpc.ros.stop_flag import install_stop_handlers, stop_requested
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
-__all__ = ['declare_settings', 'spin_node', 'EXIT_BAD_PARAMETER', 'LogThrottle', 'sample_qos',
+__all__ = ['declare_settings', 'descriptor', 'PARAMETER_TYPES', 'spin_node', 'EXIT_BAD_PARAMETER', 'LogThrottle', 'sample_qos',
            'SAMPLE_HISTORY']
 
 EXIT_BAD_PARAMETER = 2
@@ -51,36 +53,74 @@ def sample_qos() -> Any:
 # parameters
 # ---------------------------------------------------------------------------
 
-def _descriptor(spec: Any) -> Any:
-    from rcl_interfaces.msg import ParameterDescriptor
+# Settings kind -> ROS 2 parameter type name (rclpy.Parameter.Type)
+PARAMETER_TYPES = {'float': 'DOUBLE', 'int': 'INTEGER', 'str': 'STRING', 'bool': 'BOOL',
+                   'floats': 'DOUBLE_ARRAY'}
 
-    return ParameterDescriptor(
-        dynamic_typing=True,  # `m1: 1` and `m1: 1.0` both reach Settings, which coerces
-        description=f'{spec.doc} [{spec.unit}]; allowed: {spec.allowed()}')
+
+def descriptor(name: str, spec: Any, read_only: bool) -> Any:
+    """
+    Return the ParameterDescriptor of one parameter: its type, range, read_only and help.
+
+    Statically typed (`ros2 param set` of an integer array on a double array is refused); a
+    scalar with both bounds gets a FloatingPointRange / IntegerRange (a bound only on one side
+    is open to +-inf; a strict lower bound is refused by the node's own check); parameters
+    the node cannot change while it runs are read_only.
+    """
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    from rclpy.parameter import Parameter
+
+    d = ParameterDescriptor(
+        name=name, type=getattr(Parameter.Type, PARAMETER_TYPES[spec.kind]).value,
+        description=f'{spec.doc} [{spec.unit}]', additional_constraints=spec.allowed(),
+        read_only=read_only, dynamic_typing=False)
+    if spec.kind in ('float', 'int') and (spec.low is not None or spec.high is not None):
+        lo = -math.inf if spec.low is None else spec.low
+        hi = math.inf if spec.high is None else spec.high
+        if spec.kind == 'float':
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                         to_value=float(hi), step=0.0)]
+        else:
+            big = 2 ** 63 - 1
+            d.integer_range = [IntegerRange(from_value=int(max(lo, -big)),
+                                            to_value=int(min(hi, big)), step=1)]
+    return d
 
 
 def declare_settings(node: Any, role: str, exit_on_error: bool = True) -> Settings:
     """
     Declare the parameters this node uses (role 'sim' or 'mpc') and return them validated.
 
-    Parameters used by the other node only keep their defaults. On a bad value the node logs
-    one error line naming the parameter and its allowed range, then raises SystemExit(2)
-    (or ConfigError when exit_on_error is False).
+    Parameters used by the other node only keep their defaults. A parameter-file value is
+    checked (and an integer for a double parameter made a double) before rclpy sees it, so a
+    bad value gives one error line naming the parameter and its allowed range; then the node
+    raises SystemExit(2) (or ConfigError when exit_on_error is False).
     """
+    from rclpy.parameter import Parameter
+
     if role not in ('sim', 'mpc'):
         raise ValueError(f'role must be sim or mpc, not {role!r}')
     specs = param_specs()
     defaults = Settings().to_dict()
+    runtime = set(RUNTIME_PARAMETERS[role])
+    overrides = getattr(node, '_parameter_overrides', {})
     values: dict[str, Any] = {}
-    for name, spec in specs.items():
-        if spec.used_by not in (role, 'both'):
-            continue
-        node.declare_parameter(name, defaults[name], _descriptor(spec))
-        values[name] = plain_value(node.get_parameter(name).value)
     source = 'parameters'
     try:
-        unknown = sorted(n for n in getattr(node, '_parameter_overrides', {})
-                         if n not in specs and not _ROS_OWNED.match(n)
+        for name, spec in specs.items():
+            if spec.used_by not in (role, 'both'):
+                continue
+            if name in overrides:  # as Settings reads it: `m1: 1` is 1.0, bad values named
+                value = check_value(name, plain_value(overrides[name].value), source)
+                overrides[name] = Parameter(name, value=value)
+            default = defaults[name]
+            node.declare_parameter(
+                name, default if default is not None else getattr(
+                    Parameter.Type, PARAMETER_TYPES[spec.kind]),
+                descriptor(name, spec, read_only=name not in runtime))
+            values[name] = (plain_value(node.get_parameter(name).value)
+                            if default is not None or name in overrides else None)
+        unknown = sorted(n for n in overrides if n not in specs and not _ROS_OWNED.match(n)
                          and not node.has_parameter(n))
         if unknown:
             raise ConfigError(f'{source}: unknown parameter {unknown[0]!r} (known: '

@@ -35,13 +35,29 @@ DOMAIN_ID_RANGE = (100, 200)  # private domains are picked from here (Fast DDS a
 
 
 def script(name: str) -> str:
-    """Path of a console script of this package (next to the interpreter, else on PATH)."""
+    """
+    Return the path of an executable of this package (`sim_node`, `mpc_node`, `arm2dof`).
+
+    Where `ros2 run` finds it first: `<prefix>/lib/arm2dof_mpc/` of the package's prefix in
+    the ament index (colcon's install/, a sourced ROS workspace); then next to the
+    interpreter (a venv's bin/, e.g. `pip install -e .`); then on PATH.
+    """
+    try:
+        from ament_index_python.packages import get_package_prefix
+        installed = Path(get_package_prefix('arm2dof_mpc')) / 'lib' / 'arm2dof_mpc' / name
+    except (ImportError, LookupError, OSError, ValueError):
+        installed = None  # no ament index (AMENT_PREFIX_PATH unset) or the package not in it
+    if installed is not None and installed.exists():
+        return str(installed)
     here = Path(sys.executable).parent / name
     if here.exists():
         return str(here)
     found = shutil.which(name)
     if found is None:
-        raise FileNotFoundError(f'console script {name!r} not found (is the package installed?)')
+        raise FileNotFoundError(
+            f'executable {name!r} of arm2dof_mpc not found in lib/arm2dof_mpc of the ament index '
+            f'(AMENT_PREFIX_PATH), next to {sys.executable} or on PATH (is the package installed? '
+            'with colcon: source install/setup.bash)')
     return found
 
 

@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 from collections import deque
-from typing import Sequence
+from typing import Any, Sequence
 
 from arm2dof_mpc.control.plant import Plant
 from arm2dof_mpc.errors import MessageError
@@ -49,12 +49,12 @@ class SimNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         # with history like the samples: a recorder matched late still gets every pose
         self.marker_pub = self.create_publisher(MarkerArray, '~/markers', sample_qos())
-        self.arm = s.arm()
+        self.arm = self.plant.arm  # the true arm (plant.* where set) for the markers
         self.command_sub = self.create_subscription(
             Float64MultiArray, COMMANDS, self.command_callback, 10)
         self.reset_srv = self.create_service(Trigger, '~/reset', self.reset_callback)
         self.sim_ns = self._now_ns()     # the plant state is the true state at this instant
-        self._ahead: tuple | None = None  # (x, t, sim_ns) before an integration ahead
+        self._ahead: tuple | None = None  # (plant snapshot, sim_ns) before integrating ahead
         self.command_ns: int | None = None  # arrival of the last valid command
         self.timer = self.create_timer(1.0 / s.rate_hz, self.tick_callback)
         # the objects can move at run time (markers; the bag's clearance reads them back)
@@ -63,7 +63,7 @@ class SimNode(Node):
         self.get_logger().info(
             f'{SIM_READY} {s.rate_hz:g} Hz from x0 = {list(s.initial_state)}, '
             f'noise std {list(s.noise_std)}, seed {s.seed}, command timeout '
-            f'{s.command_timeout:g} s')
+            f'{s.command_timeout:g} s' + _mismatch(s))
 
     # ---- time ----
     def _now_ns(self) -> int:
@@ -86,8 +86,8 @@ class SimNode(Node):
     def _integrate(self, t_ns: int) -> None:
         if t_ns < self.sim_ns and self._ahead is not None:
             # integrated ahead (see _integrate_ahead) past a new event: back to the snapshot
-            x, t, self.sim_ns = self._ahead
-            self.plant.x, self.plant.t = x.copy(), t
+            snap, self.sim_ns = self._ahead
+            self.plant.restore(snap)
         self._ahead = None
         if t_ns <= self.sim_ns:
             return
@@ -156,7 +156,7 @@ class SimNode(Node):
         t_next = self.sim_ns + int(wait_ns)
         if self.command_ns + self.timeout_ns <= t_next:  # the timeout comes first
             return
-        snapshot = (self.plant.x.copy(), self.plant.t, self.sim_ns)
+        snapshot = (self.plant.snapshot(), self.sim_ns)
         self._integrate(t_next)
         self._ahead = snapshot
 
@@ -197,6 +197,14 @@ class SimNode(Node):
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(arr)
+
+
+def _mismatch(s: Any) -> str:
+    """Say which plant-only values make the simulated arm differ from the controller's model."""
+    if not s.mismatched:
+        return ''
+    return '; plant differs from the model: ' + ', '.join(f'{n} = {s.get(n)}'
+                                                          for n in s.mismatched)
 
 
 def main(args: Sequence[str] | None = None) -> int:

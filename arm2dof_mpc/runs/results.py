@@ -15,6 +15,7 @@ from arm2dof_mpc.control import model
 import numpy as np
 
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
+           'holding_keys', 'FALL_TOL', 'BOX_TOL',
            'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
            'REACH_TOL']
 
@@ -22,6 +23,8 @@ STATE_COLUMNS = ('theta1', 'theta2', 'omega1', 'omega2')   # [rad, rad, rad/s, r
 # the first columns of every trajectory.csv: time, TRUE state, torque applied from that row on
 TRUE_COLUMNS = ['t', *STATE_COLUMNS, 'tau1', 'tau2']
 REACH_TOL = 0.1  # [rad] |wrap(theta1 - pi)| and |wrap(theta2)| below this = reached
+FALL_TOL = 0.5   # [rad] an angle error beyond this after the first reach is a fall
+BOX_TOL = 0.1    # [rad] time_in_box: both angle errors below this
 
 
 def columns_of(prefix: str = '') -> tuple[str, ...]:
@@ -54,15 +57,19 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
     else:
         rms = None
     arm = settings.arm()
+    speeds = np.abs(X[:, 2:])
     out: dict[str, Any] = {
         'success': tr is not None,
         'reach_time_s': tr,
         'rms_error_after_reach_rad': rms,
         'min_clearance_m': _finite_or_none(
             model.min_clearance(X, arm, settings.obstacles, settings.link_points)),
-        'max_abs_omega': float(np.max(np.abs(X[:, 2:]))) if len(X) else None,
+        'max_abs_omega': float(np.max(speeds)) if len(X) else None,
         'max_abs_tau': float(np.nanmax(np.abs(tau))) if np.any(np.isfinite(tau)) else None,
+        'omega_excess_share': (float(np.mean(np.any(speeds > settings.omega_max, axis=1)))
+                               if len(X) else None),
     }
+    out.update(holding_keys(t, X, tau, settings, tr))
     if solve_ms is not None:
         s = np.asarray(solve_ms, float)
         s = s[np.isfinite(s)]
@@ -79,6 +86,31 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
         out['solver_failures'] = int(solver_failures)
     if extra:
         out.update(extra)
+    return out
+
+
+def holding_keys(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
+                 reach: float | None) -> dict[str, Any]:
+    """
+    How well the arm was held after the first reach (TRUE state).
+
+    `falls`: times the larger angle error left FALL_TOL; `held`: reached and no fall;
+    `time_in_box`: share of the samples from the reach on with both errors below BOX_TOL;
+    `torque_saturation`: share of the samples with a torque at the plant's limit.
+    """
+    fin = np.all(np.isfinite(tau), axis=1)
+    limit = settings.plant_torque_limit * (1 - 1e-6)
+    out: dict[str, Any] = {
+        'torque_saturation': (float(np.mean(np.any(np.abs(tau[fin]) >= limit, axis=1)))
+                              if fin.any() else None)}
+    if reach is None:
+        out.update({'held': False, 'falls': None, 'time_in_box': None})
+        return out
+    err = model.angle_errors(X[t >= reach], settings.xf)
+    out_ = err.max(axis=1) > FALL_TOL
+    falls = int(np.sum(out_[1:] & ~out_[:-1]) + (out_[0] if out_.size else 0))
+    out.update({'held': falls == 0, 'falls': falls,
+                'time_in_box': float(np.mean(np.all(err < BOX_TOL, axis=1)))})
     return out
 
 
