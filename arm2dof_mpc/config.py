@@ -18,10 +18,9 @@ from typing import Any
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
-__all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs', 'nested',
-           'check_value',
-           'ARM_NAMES',
-           'SOLVERS', 'ESTIMATORS', 'HESSIANS', 'GAUSS_NEWTON_MAX_HORIZON']
+__all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
+           'nested', 'check_value', 'ARM_NAMES', 'SOLVERS', 'ESTIMATORS', 'HESSIANS',
+           'GAUSS_NEWTON_MAX_HORIZON']
 
 SOLVERS = ('ipopt', 'fatrop', 'rti')
 HESSIANS = ('gauss-newton', 'exact')
@@ -89,7 +88,7 @@ def _p(default: Any, kind: str, unit: str, doc: str, param: str | None = None,
 
 
 def _plant(name: str, unit: str, doc: str, **kw: Any) -> Any:
-    """A plant-only value (model mismatch): ROS parameter `plant.<name>`, unset by default."""
+    """Declare a plant-only value (model mismatch): `plant.<name>`, unset by default."""
     return _p(None, 'float', unit, f'plant only: {doc} (the controller keeps its own)',
               param=f'plant.{name}', optional=True, used_by='sim', **kw)
 
@@ -345,7 +344,8 @@ ARM_NAMES = ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g')
 
 def param_specs() -> dict[str, ParamSpec]:
     """ROS name -> ParamSpec of every parameter, in declaration order."""
-    return {f.metadata['param'] or f.name: f.metadata['spec'] for f in dataclasses.fields(Settings)}
+    return {f.metadata['param'] or f.name: f.metadata['spec']
+            for f in dataclasses.fields(Settings)}
 
 
 def _field_names() -> dict[str, str]:

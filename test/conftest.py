@@ -36,3 +36,9 @@ def venv_bin(name: str) -> str:
 
 
 os.environ.setdefault('MPLBACKEND', 'Agg')
+
+
+def pytest_configure(config):
+    """Silence a third-party warning (lark, imported by the ROS wheels) on every run."""
+    config.addinivalue_line(
+        'filterwarnings', 'ignore:module .sre_(parse|constants). is deprecated:DeprecationWarning')

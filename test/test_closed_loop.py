@@ -273,7 +273,7 @@ def test_input_delay_holds_the_previous_torque():
 
 
 def test_holding_keys_count_falls_and_box_time():
-    """falls = exits beyond 0.5 rad after the reach; held = reached and no fall."""
+    """Falls are exits beyond 0.5 rad after the reach; held = reached and no fall."""
     from arm2dof_mpc.runs.results import summarize
 
     s = Settings()

@@ -184,7 +184,8 @@ def test_descriptors_are_typed_ranged_and_read_only(ros_context):
         assert m1.floating_point_range[0].from_value == 0.0
         horizon = node.describe_parameter('horizon')
         assert horizon.type == Parameter.Type.INTEGER.value and horizon.read_only
-        assert (horizon.integer_range[0].from_value, horizon.integer_range[0].to_value) == (1, 1000)
+        rng = horizon.integer_range[0]
+        assert (rng.from_value, rng.to_value) == (1, 1000)
         q = node.describe_parameter('q_diag')
         assert q.type == Parameter.Type.DOUBLE_ARRAY.value and not q.read_only  # run time
         # `ros2 param set /arm2dof_mpc q_diag "[1000, 100, 1, 1]"`: refused, stays doubles

@@ -22,8 +22,8 @@ from arm2dof_mpc.ros.stop_flag import install_stop_handlers, stop_requested
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
-__all__ = ['declare_settings', 'descriptor', 'PARAMETER_TYPES', 'spin_node', 'EXIT_BAD_PARAMETER', 'LogThrottle', 'sample_qos',
-           'SAMPLE_HISTORY']
+__all__ = ['declare_settings', 'descriptor', 'PARAMETER_TYPES', 'spin_node', 'EXIT_BAD_PARAMETER',
+           'LogThrottle', 'sample_qos', 'SAMPLE_HISTORY']
 
 EXIT_BAD_PARAMETER = 2
 
