@@ -164,6 +164,11 @@ class Settings:
                              low=0.0, low_open=True, used_by='mpc')
     max_iter: int = _p(100, 'int', '-', 'iteration limit of one MPC solve', low=1,
                        used_by='mpc')
+    deterministic: bool = _p(False, 'bool', '-',
+                             'solves limited by iterations (max_iter) only, not by wall time, '
+                             'and simulate takes the feedback time as 0: results independent '
+                             'of the machine and its load (arm2dof sweep sets it)',
+                             used_by='mpc')
     obstacle_margin: float = _p(0.1, 'float', 'm',
                                 'MPC keeps link 2 this far outside the circles (estimation error)',
                                 low=0.0, used_by='mpc')

@@ -39,6 +39,7 @@ REGISTRY: tuple[str, ...] = (
     'arm2dof_mpc.commands.record',      # record
     'arm2dof_mpc.commands.demo',        # demo
     'arm2dof_mpc.commands.plot',        # plot
+    'arm2dof_mpc.commands.sweep',       # sweep
 )
 
 

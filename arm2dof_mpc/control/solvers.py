@@ -56,19 +56,20 @@ def mpc_solvers(ocp: MultipleShooting, settings: Settings,
     IPOPT with the Gauss-Newton Hessian: a few GN iterations, then the exact Hessian from
     where they stopped (RescuedSolver), the two sharing the budget (FAST_SHARE for the
     first). Cold starts keep IPOPT's exact Hessian: from a state inside an object the
-    Gauss-Newton one ran into the iteration limit (1000) where exact converges. With an
+    Gauss-Newton one ran into the iteration limit (1000) where exact converges. With
+    `deterministic` the solves have no wall-time limit, only their iteration limits. With an
     active `injector` both are wrapped so that the injected failures count across every
     solver (and every problem variant) of the controller.
     """
     s = settings
-    kw = {'max_iter': s.max_iter, 'max_wall_time': s.solve_budget, 'jit': s.jit,
-          'tol': MPC_TOL}
+    budget = None if s.deterministic else s.solve_budget  # [s] wall time, or iterations only
+    kw = {'max_iter': s.max_iter, 'max_wall_time': budget, 'jit': s.jit, 'tol': MPC_TOL}
     if s.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
         fast = make_solver(ocp, 'ipopt', warm=True, hessian='gauss-newton', **dict(
             kw, max_iter=min(s.max_iter, GAUSS_NEWTON_ITER),
-            max_wall_time=FAST_SHARE * s.solve_budget))
+            max_wall_time=None if budget is None else FAST_SHARE * budget))
         robust = make_solver(ocp, 'ipopt', warm=True, **dict(
-            kw, max_wall_time=(1 - FAST_SHARE) * s.solve_budget))
+            kw, max_wall_time=None if budget is None else (1 - FAST_SHARE) * budget))
         warm: Solver = RescuedSolver(fast, robust)
     else:
         warm = make_solver(ocp, s.solver, warm=True, **kw)

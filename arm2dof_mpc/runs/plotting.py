@@ -26,13 +26,14 @@ from arm2dof_mpc.runs.results import read_trajectory, STATE_COLUMNS as STATE
 from arm2dof_mpc.runs.run_folder import find_run_parameters
 import numpy as np
 
-__all__ = ['plot_run', 'plot_replay', 'snapshot_times', 'load_source']
+__all__ = ['plot_run', 'plot_replay', 'snapshot_times', 'load_source', 'pyplot']
 
 SNAPSHOTS = 8
 LIMIT_STYLE = {'color': 'tab:red', 'linestyle': '--', 'linewidth': 1.0}
 
 
-def _pyplot():
+def pyplot():
+    """Return matplotlib.pyplot on the Agg backend (no screen needed)."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -141,7 +142,7 @@ def _draw_arm(ax, x, arm, n_points: int, alpha: float) -> None:
 def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path,
              title: str = '') -> list[Path]:
     """Write every figure the columns allow into out_dir; returns their paths."""
-    plt = _pyplot()
+    plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = _col(columns, 't')
@@ -214,7 +215,7 @@ def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path
 def plot_replay(columns: Mapping[str, Any], reference: Mapping[str, Any], settings: Settings,
                 out_dir: str | Path, title: str = '') -> Path:
     """replay.png: angles of the open-loop replays (nominal_*, noisy_*) against the plan."""
-    plt = _pyplot()
+    plt = pyplot()
     t = _col(columns, 't')
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
     for ax, name in zip(axes, STATE[:2]):
