@@ -186,3 +186,58 @@ def test_object_over_the_target(tmp_path):
     assert 'target' in proc.stderr and 'inside an object' in proc.stderr
     s = json.loads((tmp_path / 'run' / 'summary.json').read_text())
     assert s['success'] is False
+
+
+def test_run_commands_refuse_a_non_empty_out_unless_forced(tmp_path):
+    """A folder holding files is refused (one line, exit 2, untouched); --force runs there."""
+    out = tmp_path / 'run'
+    out.mkdir()
+    (out / 'summary.json').write_text('{"from": "an earlier run"}')
+    (out / 'notes.txt').write_text('mine')
+    args = ['simulate', '--config', DEFAULT, '--duration', '0.5', '--no-plots', '--out', out]
+    _assert_one_line_error(arm2dof(*args), '--out', 'not empty', '--force')
+    assert (out / 'summary.json').read_text() == '{"from": "an earlier run"}'
+    for verb in (['open-loop', '--config', DEFAULT, '--no-plots'],
+                 ['demo', '--config', DEFAULT, '--duration', '1']):
+        _assert_one_line_error(arm2dof(*verb, '--out', out), '--out', 'not empty')
+    proc = arm2dof(*args, '--force')
+    assert proc.returncode in (0, 1), proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    assert 'reach_time_s' in s and (out / 'notes.txt').read_text() == 'mine'
+
+
+def test_record_refuses_an_existing_bag_unless_forced(tmp_path):
+    """An existing bag folder is refused; --force replaces a bag, never other data."""
+    from arm2dof_mpc.runs.bag import replace_bag
+
+    bag = tmp_path / 'bag'
+    bag.mkdir()
+    (bag / 'metadata.yaml').write_text('rosbag2_bagfile_information: {}\n')
+    _assert_one_line_error(arm2dof('record', '--out', bag), 'exists already')
+    replace_bag(bag)
+    assert not bag.exists()
+    data = tmp_path / 'data'
+    data.mkdir()
+    (data / 'keep.txt').write_text('x')
+    with pytest.raises(OSError, match='not a rosbag2 bag'):
+        replace_bag(data)
+    assert (data / 'keep.txt').is_file()
+
+
+def test_failed_open_loop_is_marked_and_consistent(tmp_path):
+    """An infeasible solve: every figure title says FAILED, no trajectory metric claims success."""
+    from PIL import Image
+
+    out = tmp_path / 'run'
+    proc = arm2dof('open-loop', '--config', NEAR, '--out', out, '--guess', 'linear')
+    assert proc.returncode == 1, proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['success'] is False and s['reach_time_s'] is None
+    assert s['min_clearance_m'] is None and 'reach_time_s' in s['last_iterate']
+    assert s['figures']
+    for name in s['figures']:
+        title = Image.open(out / name).info['Title']
+        assert title.startswith(f'FAILED ({s["status"]})'), (name, title)
+    figs = tmp_path / 'figs'
+    assert arm2dof('plot', out, '--out', figs).returncode == 0
+    assert Image.open(figs / 'angles.png').info['Title'].startswith('FAILED')

@@ -142,5 +142,32 @@ def test_demo_refuses_existing_bag(tmp_path):
     child.kill()
     child.close()
     lines = child.output().strip().splitlines()
-    assert code == 2 and len(lines) == 1 and 'exists already' in lines[0], lines
+    assert code == 2 and len(lines) == 1 and 'not empty' in lines[0], lines
     assert list((tmp_path / 'run' / 'bag').iterdir()) == []
+
+
+def test_demo_refuses_a_domain_with_another_system(tmp_path):
+    """A foreign /joint_states publisher in the domain: one line, exit 2, no result written."""
+    from ros_probe import Probe
+    from sensor_msgs.msg import JointState
+
+    domain = private_domain()
+    probe = Probe(domain, name='someone_elses_arm')
+    try:
+        probe.node.create_publisher(JointState, JOINT_STATES, 10)
+        probe.spin_for(0.5)
+        out = tmp_path / 'run'
+        child = ChildProcess('demo', [script('arm2dof'), 'demo', '--config', str(CONFIG),
+                                      '--duration', '3', '--out', str(out)],
+                             isolated_env(domain), tmp_path / 'demo.log')
+        code = child.wait(120.0)
+        if code is None:
+            child.stop(signal.SIGINT, timeout=60.0)
+        child.close()
+    finally:
+        probe.close()
+    lines = [ln for ln in child.output().splitlines() if ln.startswith('arm2dof: error')]
+    assert code == 2, child.output()
+    assert len(lines) == 1 and f'ROS_DOMAIN_ID={domain} is in use' in lines[0], child.output()
+    assert 'someone_elses_arm' in lines[0] and JOINT_STATES in lines[0]
+    assert not [p for p in out.rglob('*') if p.is_file()], list(out.rglob('*'))

@@ -93,6 +93,13 @@ def test_record_sim_topics(tmp_path, sig):
     assert sum(s in truth for s in meas) >= len(meas) - 1
     info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert info['storage_identifier'] == 'mcap' and info['version'] == 9
+    # each topic's offered QoS as its publisher offered it (`ros2 bag play` re-offers that)
+    qos = {t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
+           for t in info['topics_with_message_count']}
+    for topic in (JOINT_STATES, GROUND_TRUTH):
+        (profile,) = qos[topic]
+        assert profile['durability'] == 'transient_local'  # (discovery gives no history, depth)
+        assert profile['reliability'] == 'reliable'
 
 
 def test_topics_option_and_discovery(tmp_path):

@@ -235,7 +235,7 @@ def test_reserve_domain_is_exclusive_across_processes(tmp_path):
     from arm2dof_mpc.ros.processes import release_domain, reserve_domain
 
     mine = [reserve_domain(str(tmp_path)) for _ in range(20)]
-    assert len(set(mine)) == 20 and all(100 <= d <= 200 for d in mine)
+    assert len(set(mine)) == 20 and all(1 <= d <= 101 for d in mine)
     code = ('import sys; from arm2dof_mpc.ros.processes import reserve_domain\n'
             'ids = [reserve_domain(sys.argv[1]) for _ in range(81)]\n'
             'try:\n    reserve_domain(sys.argv[1])\nexcept RuntimeError:\n'
@@ -245,6 +245,8 @@ def test_reserve_domain_is_exclusive_across_processes(tmp_path):
     assert other[-1] == 'exhausted' and len(other) == 82, other
     assert not set(mine) & {int(d) for d in other[:-1]}
     rest = [reserve_domain(str(tmp_path)) for _ in range(81)]  # the child's ended with it
-    assert sorted(mine + rest) == list(range(100, 201))
+    assert sorted(mine + rest) == list(range(1, 102))
+    assert len(list(tmp_path.glob('*.lock'))) == 101
     for d in mine + rest:
         release_domain(d, str(tmp_path))
+    assert not list(tmp_path.glob('*.lock'))  # no lock file left behind

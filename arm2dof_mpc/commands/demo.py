@@ -11,6 +11,7 @@ from arm2dof_mpc.commands.cli import Command
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.ros.demo import run_demo
+from arm2dof_mpc.runs.results import outcome
 from arm2dof_mpc.runs.run_folder import prepare_out_dir
 
 __all__ = ['COMMAND']
@@ -25,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--out', required=True, metavar='DIR',
                         help='run folder: bag/, summary.json, trajectory.csv, figures, logs/')
     parser.add_argument('--no-plots', action='store_true', help='skip the figures')
+    parser.add_argument('--force', action='store_true',
+                        help='replace the run in a non-empty --out (its files only)')
 
 
 def _say(line: str) -> None:
@@ -36,15 +39,12 @@ def run(args: argparse.Namespace) -> int:
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f'--duration = {args.duration}: must be a number > 0 [s]')
     settings = load_settings(args.config)
-    out = prepare_out_dir(args.out)
+    out = prepare_out_dir(args.out, args.force)
     res = run_demo(settings, args.duration, out, config_path=str(args.config), progress=_say,
                    plots=not args.no_plots)
     s = res.summary
-    reach = s.get('reach_time_s')
-    outcome = (f'reached the target at {reach:.1f} s' if reach is not None
-               else 'did NOT reach the target')
     clearance = s.get('min_clearance_m')
-    _say(f'demo: {outcome}, min clearance '
+    _say(f'demo: {outcome(s)}, min clearance '
          f'{clearance if clearance is None else round(clearance, 3)} m, max |omega| '
          f'{s.get("max_abs_omega", math.nan):.2f} rad/s, solve median '
          f'{s.get("solve_ms_median", math.nan):.1f} ms, max {s.get("solve_ms_max", math.nan):.1f}'

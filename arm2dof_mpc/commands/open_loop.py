@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--max-iter', type=int, default=DEFAULT_MAX_ITER, metavar='N',
                         help=f'IPOPT iteration limit per attempt (default {DEFAULT_MAX_ITER})')
     parser.add_argument('--no-plots', action='store_true', help='skip the figures')
+    parser.add_argument('--force', action='store_true',
+                        help='replace the run in a non-empty --out (its files only)')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_iter < 1:
         raise ConfigError(f'--max-iter = {args.max_iter}: must be >= 1')
     settings = load_settings(args.config)
-    out = prepare_out_dir(args.out)
+    out = prepare_out_dir(args.out, args.force)
     summary = run_open_loop(settings, out, do_replay=args.replay, guesses=args.guess,
                             max_iter=args.max_iter, plots=not args.no_plots,
                             config_path=str(args.config))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from arm2dof_mpc.commands.cli import Command
 from arm2dof_mpc.runs.plotting import load_source, plot_run
-from arm2dof_mpc.runs.run_folder import prepare_out_dir
+from arm2dof_mpc.runs.run_folder import prepare_out_dir, run_failure
 
 __all__ = ['COMMAND']
 
@@ -31,9 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Write the figures, print their paths."""
     columns, settings = load_source(args.source, args.config)
-    out = prepare_out_dir(args.out)
+    out = prepare_out_dir(args.out, empty=False)  # figures only: next to what is there
     title = args.title if args.title is not None else Path(args.source).resolve().name
-    for path in plot_run(columns, settings, out, title):
+    for path in plot_run(columns, settings, out, title, failed=run_failure(args.source)):
         print(path)
     if args.animate:
         from arm2dof_mpc.runs.animation import animate_source

@@ -5,10 +5,12 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 
 from arm2dof_mpc.commands.cli import Command
 from arm2dof_mpc.ros.recorder import parse_topics, record
+from arm2dof_mpc.runs.bag import replace_bag
 from arm2dof_mpc.topics import RECORDED_TOPICS
 
 __all__ = ['COMMAND']
@@ -18,13 +20,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `arm2dof record`."""
     parser.add_argument('--out', required=True, metavar='BAG',
                         help='bag folder to create (must not exist yet)')
+    parser.add_argument('--force', action='store_true',
+                        help='replace an existing bag (a folder holding metadata.yaml) or an '
+                             'empty folder at --out')
     parser.add_argument('--topics', nargs='+', metavar='TOPIC[:TYPE]',
                         help='topics to record (default: ' + ' '.join(RECORDED_TOPICS) + ')')
 
 
 def run(args: argparse.Namespace) -> int:
     """Record until Ctrl-C / SIGTERM; the message count per topic goes to stdout."""
-    record(args.out, parse_topics(args.topics), stream=sys.stdout)
+    topics = parse_topics(args.topics)
+    if args.force:
+        replace_bag(Path(args.out))
+    record(args.out, topics, stream=sys.stdout)
     return 0
 
 

@@ -11,6 +11,7 @@ import sys
 from arm2dof_mpc.commands.cli import Command
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.runs.results import outcome
 from arm2dof_mpc.runs.run_folder import prepare_out_dir
 from arm2dof_mpc.runs.simulation import run_simulation
 
@@ -27,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='simulated time [s] (default 10)')
     parser.add_argument('--out', required=True, metavar='DIR', help='run folder to write')
     parser.add_argument('--no-plots', action='store_true', help='skip the figures')
+    parser.add_argument('--force', action='store_true',
+                        help='replace the run in a non-empty --out (its files only)')
 
 
 def _progress(line: str) -> None:
@@ -40,14 +43,11 @@ def run(args: argparse.Namespace) -> int:
     if args.seed is not None and args.seed < 0:
         raise ConfigError(f'--seed = {args.seed}: must be an integer >= 0')
     settings = load_settings(args.config)
-    out = prepare_out_dir(args.out)
+    out = prepare_out_dir(args.out, args.force)
     summary = run_simulation(settings, out, args.seed, args.duration, progress=_progress,
                              plots=not args.no_plots, config_path=str(args.config))
-    reach = summary['reach_time_s']
-    outcome = (f'reached the target at {reach:.1f} s' if reach is not None
-               else 'did NOT reach the target')
-    print(f'simulate: {outcome}, min clearance {summary["min_clearance_m"]:.3f} m, solve median '
-          f'{summary.get("solve_ms_median", math.nan):.1f} ms, max '
+    print(f'simulate: {outcome(summary)}, min clearance {summary["min_clearance_m"]:.3f} m, '
+          f'solve median {summary.get("solve_ms_median", math.nan):.1f} ms, max '
           f'{summary.get("solve_ms_max", math.nan):.1f} ms, {summary["deadline_misses"]} deadline '
           f'misses, {summary["fallbacks"]} fallbacks')
     print(f'wrote {out}: ' + ', '.join(['summary.json', 'trajectory.csv'] + summary['figures']))

@@ -30,9 +30,10 @@ from arm2dof_mpc.ros.processes import child_env, ChildProcess, DDS_ENV, script
 from arm2dof_mpc.ros.recorder import MATCHED_LINE, parse_counts, READY_LINE
 from arm2dof_mpc.runs import bag as bagmod
 from arm2dof_mpc.runs import results
-from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.runs.run_folder import PARAMETERS_FILE, write_run_parameters
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE, GROUND_TRUTH,
-                                MPC_MARKERS, MPC_READY, PREDICTED_TRAJECTORY, SIM_READY)
+                                JOINT_STATES, MPC_MARKERS, MPC_NODE, MPC_READY,
+                                PREDICTED_TRAJECTORY, SIM_NODE, SIM_READY)
 from diagnostic_msgs.msg import DiagnosticArray
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -40,7 +41,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 
-__all__ = ['DemoResult', 'DemoError', 'run_demo']
+__all__ = ['DemoResult', 'DemoError', 'BusyDomainError', 'run_demo', 'OWN_PUBLISHERS']
 
 RECORDER_START = 30.0   # [s] generous start-up limits on a loaded machine
 MPC_START = 180.0       # solver build (jit may compile C)
@@ -49,10 +50,17 @@ MATCH_WAIT = 15.0       # recorder matching mpc_node's topics
 STOP_TIMEOUT = 20.0     # SIGINT, then SIGKILL
 MPC_TOPICS_FOR_RECORDER = (COMMANDS, ESTIMATED_STATE, PREDICTED_TRAJECTORY, DIAGNOSTICS,
                            MPC_MARKERS)
+FOREIGN_WAIT = 3.0      # [s] for discovery to show a system already running in the domain
+# the topics the demo judges, and the one node that may publish each
+OWN_PUBLISHERS = {JOINT_STATES: SIM_NODE, GROUND_TRUTH: SIM_NODE, COMMANDS: MPC_NODE}
 
 
 class DemoError(Arm2dofError, RuntimeError):
     """A child process did not start or stop as it should."""
+
+
+class BusyDomainError(ConfigError):
+    """The ROS domain already carries another system's arm topics."""
 
 
 @dataclass
@@ -94,6 +102,7 @@ class _Monitor:
         self.start_ns: int | None = None  # stamp of the first measurement the MPC solved on
         self.last: Any = None
         self.diag: dict[str, str] = {}
+        self.publishers: dict[str, set[str]] = {}  # topic -> every node seen publishing it
         self.node.create_subscription(JointState, GROUND_TRUTH, self._truth, sample_qos())
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._diag, 10)
 
@@ -110,6 +119,28 @@ class _Monitor:
                     age_ms = _number(self.diag.get('measurement_age_ms'))
                     self.start_ns = stamp_to_ns(msg.header.stamp) - int(
                         (age_ms if math.isfinite(age_ms) else 0.0) * 1e6)
+
+    def others(self) -> list[str]:
+        """Return the publishers and subscribers of the demo's topics that are not this node."""
+        me = self.node.get_name()
+        found = []
+        for topic in OWN_PUBLISHERS:
+            for kind, infos in (('publisher', self.node.get_publishers_info_by_topic(topic)),
+                                ('subscriber',
+                                 self.node.get_subscriptions_info_by_topic(topic))):
+                found += [f'{kind} {i.node_name} on {topic}' for i in infos if i.node_name != me]
+        return found
+
+    def note_publishers(self) -> None:
+        """Remember every node publishing the judged topics (checked after the run)."""
+        for topic in OWN_PUBLISHERS:
+            for info in self.node.get_publishers_info_by_topic(topic):
+                self.publishers.setdefault(topic, set()).add(info.node_name)
+
+    def foreign_publishers(self) -> list[str]:
+        """Return the publishers seen on a judged topic other than the demo's own node."""
+        return [f'{name} on {topic}' for topic, names in sorted(self.publishers.items())
+                for name in sorted(names - {OWN_PUBLISHERS[topic]})]
 
     def elapsed(self) -> float | None:
         """Time of the newest ground-truth sample since control started [s]."""
@@ -171,18 +202,24 @@ def run_demo(settings: Settings, duration: float, out: Path, config_path: str | 
     bag = out / 'bag'
     if bag.exists():
         raise ConfigError(f'{bag} exists already; not overwriting it (choose a new --out)')
-    params = write_run_parameters(out, settings)
-    logs = out / 'logs'
-    logs.mkdir(exist_ok=True)
     env = child_env()
     env.setdefault('PYTHONUNBUFFERED', '1')
     domain = int(env['ROS_DOMAIN_ID'])
     for key in (*DDS_ENV, 'ROS_DOMAIN_ID'):  # the monitor in this process joins the same domain
         os.environ[key] = env[key]
-    say(f'demo: ROS_DOMAIN_ID={domain}, {env["FASTDDS_BUILTIN_TRANSPORTS"]} transport, '
-        f'discovery {env["ROS_AUTOMATIC_DISCOVERY_RANGE"]}; logs in {logs}')
+    logs = out / 'logs'
+    params = out / PARAMETERS_FILE
     run = _DemoRun(settings, duration, env, logs, ['--ros-args', '--params-file', str(params)],
                    say)
+    try:
+        run.check_domain()   # before anything is written: nothing of another system's
+    except BaseException:
+        run.monitor.close()
+        raise
+    write_run_parameters(out, settings)
+    logs.mkdir(exist_ok=True)
+    say(f'demo: ROS_DOMAIN_ID={domain}, {env["FASTDDS_BUILTIN_TRANSPORTS"]} transport, '
+        f'discovery {env["ROS_AUTOMATIC_DISCOVERY_RANGE"]}; logs in {logs}')
     previous_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         run.start(bag)
@@ -195,6 +232,10 @@ def run_demo(settings: Settings, duration: float, out: Path, config_path: str | 
     for name, code in run.codes.items():
         if code != 0:
             say(f'demo: {name} exited with status {code} (log: {logs / (name + ".log")})')
+    foreign = run.foreign
+    if foreign:  # the bag holds another system's messages too: nothing to judge
+        raise BusyDomainError(f'another system published in ROS_DOMAIN_ID={domain} during the '
+                              f'run ({", ".join(foreign)}); no summary written (the bag: {bag})')
     return _write_run(run, out, bag, domain, config_path, plots)
 
 
@@ -209,15 +250,28 @@ class _DemoRun:
         self.codes: dict[str, int] = {}
         self.monitor: _Monitor | None = None
         self.interrupted = False
+        self.foreign: list[str] = []   # publishers on the judged topics that are not ours
 
     # ---- start: recorder, mpc_node (solver built, topics matched), sim_node ----
+    def check_domain(self) -> None:
+        """Refuse a domain where another system's arm topics already have endpoints."""
+        self.monitor = _Monitor(int(self.env['ROS_DOMAIN_ID']))
+        end = time.monotonic() + FOREIGN_WAIT
+        while time.monotonic() < end:
+            self.monitor.spin(0.1)
+            others = self.monitor.others()
+            if others:
+                raise BusyDomainError(
+                    f'ROS_DOMAIN_ID={self.env["ROS_DOMAIN_ID"]} is in use: {others[0]} '
+                    f'({len(others)} endpoints of the arm topics); stop that system or run '
+                    'the demo in another domain (unset ROS_DOMAIN_ID: a private one is used)')
+
     def start(self, bag: Path) -> None:
         """Start the recorder, mpc_node and sim_node in that order, each once it is ready."""
         env, logs, children = self.env, self.logs, self.children
         rec = _start('record', [script('arm2dof'), 'record', '--out', str(bag)], env, logs,
                      READY_LINE, RECORDER_START, children)
         self.say(f'demo: recorder ready, writing {bag}')
-        self.monitor = _Monitor(int(env['ROS_DOMAIN_ID']))
         mpc = _start('mpc_node', [script('mpc_node'), *self.ros_params], env, logs, MPC_READY,
                      MPC_START, children)
         self.say('demo: ' + _tail(mpc.output(), 1).split(']: ')[-1])
@@ -245,6 +299,7 @@ class _DemoRun:
             t = monitor.elapsed()
             if t is not None and t >= next_line - half_period:
                 self.say(monitor.line())
+                monitor.note_publishers()
                 next_line = math.floor(t + half_period) + 1.0
             if t is not None and t >= duration + half_period:
                 return
@@ -258,6 +313,9 @@ class _DemoRun:
         previous_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
+            if self.monitor is not None:
+                self.monitor.note_publishers()
+                self.foreign = self.monitor.foreign_publishers()
             for child in reversed(self.children):  # sim_node, mpc_node, then the recorder
                 self.codes[child.name] = child.stop(signal.SIGINT, STOP_TIMEOUT)
             if self.monitor is not None:
@@ -283,7 +341,8 @@ def _write_run(run: _DemoRun, out: Path, bag: Path, domain: int, config_path: st
     if plots:
         from arm2dof_mpc.runs.plotting import plot_run
         figures = plot_run(columns, settings, out, f'ROS 2 demo ({settings.solver}, '
-                                                   f'estimator {settings.estimator})')
+                                                   f'estimator {settings.estimator})',
+                           failed=None if summary['success'] else 'target not reached')
     summary.update({'config': config_path, 'exit_codes': run.codes, 'recorded': recorded,
                     'bag': str(bag), 'figures': [p.name for p in figures],
                     'ros_domain_id': domain})

@@ -31,7 +31,7 @@ DDS_ENV = {
     'FASTDDS_BUILTIN_TRANSPORTS': 'SHM',
     'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
 }
-DOMAIN_ID_RANGE = (100, 200)  # private domains are picked from here (Fast DDS allows 0..232)
+DOMAIN_ID_RANGE = (1, 101)  # private domains: ROS 2's safe range on Linux, 0 left out
 
 
 def script(name: str) -> str:
@@ -169,44 +169,69 @@ def stop_all(children: Sequence[ChildProcess], sig: int = signal.SIGINT,
 # environment of the processes the package starts itself
 # ---------------------------------------------------------------------------
 
-_DOMAIN_LOCKS: dict[tuple[str, int], Any] = {}  # open lock files, held until process end
+_DOMAIN_LOCKS: dict[tuple[str, int], tuple[Any, str]] = {}  # (folder, id) -> (lock, path)
+
+
+def _lock_dir(lock_dir: str | None) -> str:
+    import tempfile
+
+    folder = lock_dir or os.path.join(tempfile.gettempdir(), 'arm2dof_mpc-domains')
+    os.makedirs(folder, exist_ok=True)
+    return folder
 
 
 def reserve_domain(lock_dir: str | None = None) -> int:
     """
     Pick a random private domain id that no other run of this package on the machine holds.
 
-    Each id is claimed with an exclusive lock on `<tmp>/arm2dof_mpc-domain-<id>.lock`, held
-    while this process lives (the kernel drops it when the process ends, even on SIGKILL), so
-    concurrent demos, tests and benchmarks never share a domain.
+    Each id is claimed with an exclusive lock on `<tmp>/arm2dof_mpc-domains/<id>.lock`,
+    held while this process lives (the kernel drops it when the process ends, even on
+    SIGKILL), so concurrent demos, tests and benchmarks never share a domain. The file is
+    removed again when the id is released (release_domain, or at exit). Ids come from 1..101,
+    the range ROS 2 documents as safe on Linux (0 is everyone's default).
     """
+    import atexit
     import fcntl
-    import tempfile
 
-    folder = lock_dir or tempfile.gettempdir()
+    folder = _lock_dir(lock_dir)
     ids = list(range(DOMAIN_ID_RANGE[0], DOMAIN_ID_RANGE[1] + 1))
     random.SystemRandom().shuffle(ids)  # independent of any seeding of the global generator
+    if not _DOMAIN_LOCKS:
+        atexit.register(_release_all)
     for domain in ids:
         if (folder, domain) in _DOMAIN_LOCKS:
             continue
-        fh = open(os.path.join(folder, f'arm2dof_mpc-domain-{domain}.lock'), 'a')
+        path = os.path.join(folder, f'{domain}.lock')
+        fh = open(path, 'a')
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            # the holder may have removed the file between our open and our lock: then this
+            # lock is on a file nobody else can see any more; try again
+            if os.fstat(fh.fileno()).st_ino != os.stat(path).st_ino:
+                raise OSError('lock file replaced')
         except OSError:
             fh.close()
             continue
-        _DOMAIN_LOCKS[(folder, domain)] = fh
+        _DOMAIN_LOCKS[(folder, domain)] = (fh, path)
         return domain
     raise RuntimeError(f'no free ROS domain id in {DOMAIN_ID_RANGE}')
 
 
 def release_domain(domain: int, lock_dir: str | None = None) -> None:
     """Give a domain id from reserve_domain back (its processes have ended)."""
-    import tempfile
-
-    fh = _DOMAIN_LOCKS.pop((lock_dir or tempfile.gettempdir(), domain), None)
-    if fh is not None:
+    held = _DOMAIN_LOCKS.pop((_lock_dir(lock_dir), domain), None)
+    if held is not None:
+        fh, path = held
+        try:
+            os.unlink(path)  # while still locked: nobody can have taken it meanwhile
+        except OSError:
+            pass
         fh.close()
+
+
+def _release_all() -> None:
+    for folder, domain in list(_DOMAIN_LOCKS):
+        release_domain(domain, folder)
 
 
 def child_env(base: Mapping[str, str] | None = None, domain_id: int | None = None

@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 from arm2dof_mpc.errors import BagError, ConfigError
 from arm2dof_mpc.ros.node_common import spin_node
 from arm2dof_mpc.ros.stop_flag import install_stop_handlers
-from arm2dof_mpc.runs.bag import BagSink
+from arm2dof_mpc.runs.bag import BagSink, rosbag_qos
 from arm2dof_mpc.topics import GROUND_TRUTH, JOINT_STATES, RECORDED_TOPICS, SIM_MARKERS
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
@@ -99,8 +99,11 @@ class RecorderNode(Node):
             qos, raw=True, event_callbacks=events)
 
     def message_callback(self, topic: str, data: bytes) -> None:
-        """Store the CDR bytes as received, with the receive time."""
-        self.sink.write(topic, self.get_clock().now().nanoseconds, data)
+        """Store the CDR bytes as received, with the receive time (and the offered QoS)."""
+        qos = None
+        if topic not in self.sink.connections:  # the first message: record the publishers' QoS
+            qos = [rosbag_qos(i.qos_profile) for i in self.get_publishers_info_by_topic(topic)]
+        self.sink.write(topic, self.get_clock().now().nanoseconds, data, qos)
 
     def matched_callback(self, topic: str, info: Any) -> None:
         """Say when a topic gains a publisher (the demo waits for these lines)."""

@@ -25,7 +25,8 @@ from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STAT
                                 SIM_DIAG_NAME, SIM_MARKERS)
 import numpy as np
 
-__all__ = ['BagSink', 'BAG_VERSION', 'read_run', 'topic_counts', 'read_messages',
+__all__ = ['BagSink', 'BAG_VERSION', 'replace_bag', 'rosbag_qos', 'read_run', 'topic_counts',
+           'read_messages',
            'objects_per_sample', 'read_overlays', 'markers_to_objects']
 
 BAG_VERSION = 9  # rosbag2 metadata version written by ROS 2 Jazzy
@@ -58,32 +59,77 @@ class BagSink:
             raise BagError(f'cannot create bag {self.path}: {exc}') from None
         except OSError as exc:
             raise BagError(f'cannot create bag {self.path}: {exc.strerror or exc}') from None
-        self.connections: dict[str, Any] = {}
+        self.types: dict[str, str] = {}         # topic -> message type
+        self.connections: dict[str, Any] = {}   # topic -> rosbags connection (1st message)
         self.counts: dict[str, int] = {}
         self.closed = False
 
     def add_topic(self, topic: str, msgtype: str) -> None:
         """Register a topic and its type (e.g. 'sensor_msgs/msg/JointState')."""
-        if topic in self.connections:
+        if topic in self.types:
             return
         if msgtype not in self.typestore.types:
             raise BagError(f'{topic}: message type {msgtype} is not in the ROS 2 Jazzy '
                            'typestore of rosbags')
-        self.connections[topic] = self.writer.add_connection(topic, msgtype,
-                                                             typestore=self.typestore)
+        self.types[topic] = msgtype
         self.counts[topic] = 0
 
-    def write(self, topic: str, t_ns: int, data: bytes) -> None:
-        """Store one serialised message received at t_ns [ns since the epoch]."""
+    def write(self, topic: str, t_ns: int, data: bytes,
+              offered_qos: Sequence[Any] | None = None) -> None:
+        """
+        Store one serialised message received at t_ns [ns since the epoch].
+
+        The topic's connection is made with its first message, carrying `offered_qos` (the
+        publishers' QoS as rosbags Qos, see `rosbag_qos`), as `ros2 bag record` records
+        them: `ros2 bag play` then offers each topic as its publishers did.
+        """
+        if topic not in self.connections:
+            self._connect(topic, offered_qos or ())
         self.writer.write(self.connections[topic], t_ns, data)
         self.counts[topic] += 1
+
+    def _connect(self, topic: str, offered_qos: Sequence[Any]) -> None:
+        self.connections[topic] = self.writer.add_connection(
+            topic, self.types[topic], typestore=self.typestore,
+            offered_qos_profiles=list(offered_qos))
 
     def close(self) -> dict[str, int]:
         """Finish the bag (mcap summary and metadata.yaml); topic -> message count."""
         if not self.closed:
             self.closed = True
+            for topic in self.types:  # topics without a message are listed all the same
+                if topic not in self.connections:
+                    self._connect(topic, ())
             self.writer.close()
         return dict(self.counts)
+
+
+def rosbag_qos(profile: Any) -> Any:
+    """Return an rclpy QoSProfile (e.g. of a publisher) as the rosbags Qos of bag metadata."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    def time(duration: Any) -> QosTime:
+        sec, nsec = divmod(int(duration.nanoseconds), 1_000_000_000)
+        return QosTime(sec, nsec)
+
+    return Qos(QosHistory(int(profile.history)), int(profile.depth),
+               QosReliability(int(profile.reliability)), QosDurability(int(profile.durability)),
+               time(profile.deadline), time(profile.lifespan),
+               QosLiveliness(int(profile.liveliness)), time(profile.liveliness_lease_duration),
+               bool(profile.avoid_ros_namespace_conventions))
+
+
+def replace_bag(path: Path) -> None:
+    """Remove a bag (a folder holding metadata.yaml) or an empty folder; refuse anything else."""
+    import shutil
+
+    if not path.exists():
+        return
+    if path.is_dir() and ((path / 'metadata.yaml').is_file() or not any(path.iterdir())):
+        shutil.rmtree(path)
+        return
+    raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml); --force replaces only a bag')
 
 
 def _open(bag_path: str | Path) -> Any:

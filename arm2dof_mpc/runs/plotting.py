@@ -50,15 +50,24 @@ def _col(columns: Mapping[str, Any], name: str) -> np.ndarray | None:
         return None
 
 
+def _around(values: np.ndarray | None, centre: float | None) -> np.ndarray | None:
+    """Angles shown within centre +- pi (whole turns of a spinning arm taken off)."""
+    if values is None or centre is None:
+        return values
+    return centre + model.wrap_angle(values - centre)
+
+
 def _state_figure(plt, columns, t, names, ylabels, title, limit=None, target=None):
     fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.6 * len(names)), sharex=True,
                              squeeze=False)
     for ax, name, ylabel, j in zip(axes[:, 0], names, ylabels, range(len(names))):
-        meas = _col(columns, f'meas_{name}')
-        est = _col(columns, f'est_{name}')
+        centre = None if target is None else target[j]  # angles: within target +- pi
+        meas = _around(_col(columns, f'meas_{name}'), centre)
+        est = _around(_col(columns, f'est_{name}'), centre)
         if meas is not None:
             ax.plot(t, meas, '.', color='0.6', markersize=3, label='measured')
-        ax.plot(t, _col(columns, name), color='tab:blue', linewidth=1.6, label='true')
+        ax.plot(t, _around(_col(columns, name), centre), color='tab:blue', linewidth=1.6,
+                label='true')
         if est is not None:
             ax.plot(t, est, color='tab:orange', linewidth=1.0, linestyle='-.',
                     label='estimate')
@@ -101,47 +110,102 @@ def _draw_objects(ax, settings: Settings) -> None:
 
 
 def _snapshot_figure(plt, t, X, settings: Settings, title: str):
+    """
+    Draw the motion in the plane as the paper's Fig. 3 does, axes in metres.
+
+    The objects (with the controller's margin dotted), the target, the tip's path and eight
+    arm poses, both coloured by time.
+    """
+    from matplotlib.patches import Circle
+
     arm = settings.arm()
-    picks = snapshot_times(t, X, settings)
+    picks = snapshot_times(t, X, settings, n=SNAPSHOTS)
+    ok = np.flatnonzero(np.all(np.isfinite(X[:, :2]), axis=1))
+    end = picks[-1] if len(picks) else (ok[-1] if ok.size else 0)
+    ok = ok[ok <= end]
     reach = arm.l1 + arm.l2
     lim = max(reach, *(np.hypot(o[0], o[1]) + o[2] for o in settings.obstacles)) + 0.2
-    n = max(len(picks), 1)
-    fig, axes = plt.subplots(1, n, figsize=(2.3 * n, 2.9), squeeze=False)
-    ok = np.all(np.isfinite(X[:, :2]), axis=1)
-    tip_path = np.array([model.tip(x[0], x[1], arm) for x in X[ok]]).reshape(-1, 2)
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    for cx, cy, r in settings.obstacles:
+        ax.add_patch(Circle((cx, cy), r, facecolor='0.8', edgecolor='0.3'))
+        ax.add_patch(Circle((cx, cy), r + settings.obstacle_margin, fill=False, color='0.4',
+                            linestyle=':', linewidth=1.0))
+    cmap = plt.get_cmap('viridis')
+    t_end = float(t[end]) if len(t) else 1.0
+    norm = plt.Normalize(vmin=float(t[0]) if len(t) else 0.0, vmax=max(t_end, 1e-9))
+    if ok.size > 1:
+        tips = np.array([model.tip(x[0], x[1], arm) for x in X[ok]])
+        ax.scatter(tips[:, 0], tips[:, 1], c=t[ok], cmap=cmap, norm=norm, s=4, zorder=2)
+    for i in picks:
+        _draw_arm(ax, X[i], arm, settings.link_points, color=cmap(norm(t[i])))
+        tx, ty = model.tip(X[i][0], X[i][1], arm)
+        ax.annotate(f'{t[i]:.1f} s', (tx, ty), textcoords='offset points', xytext=(4, 4),
+                    fontsize=7, color=cmap(norm(t[i])))
     goal = model.tip(settings.xf[0], settings.xf[1], arm)
-    for ax, i in zip(axes[0], picks):
-        _draw_objects(ax, settings)
-        if len(tip_path):
-            ax.plot(tip_path[:, 0], tip_path[:, 1], color='tab:blue', alpha=0.2, linewidth=0.8)
-        for j in picks[picks < i]:  # earlier poses, faint
-            _draw_arm(ax, X[j], arm, settings.link_points, alpha=0.15)
-        _draw_arm(ax, X[i], arm, settings.link_points, alpha=1.0)
-        ax.plot(*goal, marker='*', color='tab:green', markersize=8)
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
-        ax.set_aspect('equal')
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_title(f't = {t[i]:.1f} s', fontsize=9)
-    fig.suptitle(title, fontsize=10)
+    ax.plot(*goal, marker='*', color='tab:red', markersize=12, linestyle='none',
+            label='target tip')
+    ax.plot(0, 0, 'ko', markersize=4)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=norm)
+    fig.colorbar(sm, ax=ax, label='t [s]')
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect('equal')
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('y [m]')
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc='lower left', fontsize=8)
+    ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
 
 
-def _draw_arm(ax, x, arm, n_points: int, alpha: float) -> None:
+def _draw_arm(ax, x, arm, n_points: int, color: Any) -> None:
     ex, ey = model.elbow(x[0], arm)
     pts = np.array(model.link2_points(x[0], x[1], arm, n_points))
-    ax.plot([0, ex], [0, ey], color='k', linewidth=2.0, alpha=alpha)
-    ax.plot(pts[:, 0], pts[:, 1], color='tab:blue', linewidth=2.0, alpha=alpha)
-    if alpha >= 1.0:
-        ax.plot(pts[:, 0], pts[:, 1], '.', color='tab:blue', markersize=4)
-        ax.plot(0, 0, 'ko', markersize=3)
+    ax.plot([0, ex], [0, ey], color=color, linewidth=2.5, zorder=3)
+    ax.plot(pts[:, 0], pts[:, 1], color=color, linewidth=2.5, zorder=3)
+    ax.plot(pts[:, 0], pts[:, 1], '.', color='k', markersize=3, zorder=4)
+
+
+def _solve_figure(plt, t, solve_ms, slack, settings: Settings, prefix: str):
+    """Solve time per step against the deadline; the largest slack below when there is one."""
+    rows = 2 if slack is not None and np.any(np.isfinite(slack)) else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 2.8 * rows), sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    ax.plot(t, solve_ms, '.-', color='tab:blue', markersize=3, linewidth=0.8,
+            label='solve time')
+    ax.axhline(settings.deadline * 1e3, label=f'deadline {settings.deadline * 1e3:g} ms',
+               **LIMIT_STYLE)
+    fin = solve_ms[np.isfinite(solve_ms)]
+    if fin.min() > 0:  # log scale: milliseconds against a 100 ms deadline stay readable
+        ax.set_yscale('log')
+        ax.set_ylim(fin.min() / 2, max(settings.deadline * 1e3, float(fin.max())) * 2)
+    else:
+        ax.set_ylim(0, max(settings.deadline * 1e3, float(fin.max())) * 1.1)
+    ax.set_ylabel('solve [ms]')
+    ax.set_title(prefix + f'solve time per step (median {np.median(fin):.1f} ms, '
+                 f'max {fin.max():.1f} ms)')
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc='best', fontsize=8)
+    if rows == 2:
+        axes[1, 0].plot(t, slack, color='tab:purple')
+        axes[1, 0].set_ylabel('slack [m | rad/s]')
+        axes[1, 0].set_title('largest slack of the softened constraints (clearance [m], '
+                             'speed [rad/s])', fontsize=9)
+        axes[1, 0].grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel('t [s]')
+    fig.tight_layout()
+    return fig
 
 
 def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path,
-             title: str = '') -> list[Path]:
-    """Write every figure the columns allow into out_dir; returns their paths."""
+             title: str = '', failed: str | None = None) -> list[Path]:
+    """
+    Write every figure the columns allow into out_dir; returns their paths.
+
+    `failed`: why the run failed (e.g. the solver status); every title then starts with
+    FAILED, so no figure of a failed run looks like a valid one.
+    """
     plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -152,16 +216,20 @@ def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path
         if _col(columns, name) is None:
             raise ConfigError(f'trajectory has no numeric column {name}')
     X = np.stack([_col(columns, n) for n in STATE], axis=1)
+    if failed:
+        title = f'FAILED ({failed}): {title}' if title else f'FAILED ({failed})'
     prefix = f'{title}: ' if title else ''
     paths: list[Path] = []
 
     def save(fig, name):
         path = out / name
-        fig.savefig(path, dpi=110)
+        # the run's title (FAILED ... for a failed run) also in the PNG's Title text chunk
+        fig.savefig(path, dpi=110, metadata={'Title': title or name})
         plt.close(fig)
         paths.append(path)
 
-    save(_state_figure(plt, columns, t, STATE[:2], ['theta1 [rad]', 'theta2 [rad]'],
+    save(_state_figure(plt, columns, t, STATE[:2], ['theta1 [rad]\n(target +- pi)',
+                                                    'theta2 [rad]\n(target +- pi)'],
                        prefix + 'joint angles', target=settings.xf[:2]), 'angles.png')
     save(_state_figure(plt, columns, t, STATE[2:], ['omega1 [rad/s]', 'omega2 [rad/s]'],
                        prefix + 'joint speeds', limit=settings.omega_max), 'speeds.png')
@@ -181,32 +249,8 @@ def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path
 
     solve_ms = _col(columns, 'solve_ms')
     if solve_ms is not None and np.any(np.isfinite(solve_ms)):
-        slack = _col(columns, 'slack')
-        rows = 2 if slack is not None and np.any(np.isfinite(slack)) else 1
-        fig, axes = plt.subplots(rows, 1, figsize=(8, 2.8 * rows), sharex=True, squeeze=False)
-        ax = axes[0, 0]
-        ax.plot(t, solve_ms, '.-', color='tab:blue', markersize=3, linewidth=0.8,
-                label='solve time')
-        ax.axhline(settings.deadline * 1e3, label=f'deadline {settings.deadline * 1e3:g} ms',
-                   **LIMIT_STYLE)
-        fin = solve_ms[np.isfinite(solve_ms)]
-        if fin.min() > 0:  # log scale: milliseconds against a 100 ms deadline stay readable
-            ax.set_yscale('log')
-            ax.set_ylim(fin.min() / 2, max(settings.deadline * 1e3, float(fin.max())) * 2)
-        else:
-            ax.set_ylim(0, max(settings.deadline * 1e3, float(fin.max())) * 1.1)
-        ax.set_ylabel('solve [ms]')
-        ax.set_title(prefix + f'solve time per step (median {np.median(fin):.1f} ms, '
-                     f'max {fin.max():.1f} ms)')
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc='best', fontsize=8)
-        if rows == 2:
-            axes[1, 0].plot(t, slack, color='tab:purple')
-            axes[1, 0].set_ylabel('slack')
-            axes[1, 0].grid(True, alpha=0.3)
-        axes[-1, 0].set_xlabel('t [s]')
-        fig.tight_layout()
-        save(fig, 'solve_time.png')
+        save(_solve_figure(plt, t, solve_ms, _col(columns, 'slack'), settings, prefix),
+             'solve_time.png')
 
     save(_snapshot_figure(plt, t, X, settings, prefix + 'arm snapshots'), 'snapshots.png')
     return paths
@@ -218,17 +262,18 @@ def plot_replay(columns: Mapping[str, Any], reference: Mapping[str, Any], settin
     plt = pyplot()
     t = _col(columns, 't')
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
-    for ax, name in zip(axes, STATE[:2]):
-        ax.plot(_col(reference, 't'), _col(reference, name), color='tab:blue', linewidth=2.0,
-                label='optimised (RK4 at dt)')
-        ax.plot(t, _col(columns, f'nominal_{name}'), color='tab:orange', linestyle='--',
-                label=f'plant (RK4 at {settings.plant_dt:g} s)')
-        noisy = _col(columns, f'noisy_{name}')
+    for j, (ax, name) in enumerate(zip(axes, STATE[:2])):
+        centre = settings.xf[j]
+        ax.plot(_col(reference, 't'), _around(_col(reference, name), centre), color='tab:blue',
+                linewidth=2.0, label='optimised (RK4 at dt)')
+        ax.plot(t, _around(_col(columns, f'nominal_{name}'), centre), color='tab:orange',
+                linestyle='--', label=f'plant (RK4 at {settings.plant_dt:g} s)')
+        noisy = _around(_col(columns, f'noisy_{name}'), centre)
         if noisy is not None:
             ax.plot(t, noisy, color='tab:red', linewidth=1.0,
                     label=f'plant, noisy x0 (std {settings.noise_std[0]:g})')
         ax.axhline(settings.xf[STATE.index(name)], color='tab:green', linestyle=':')
-        ax.set_ylabel(f'{name} [rad]')
+        ax.set_ylabel(f'{name} [rad]\n(target +- pi)')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
     axes[0].set_title((f'{title}: ' if title else '') + 'open-loop torques replayed on the plant')

@@ -15,7 +15,7 @@ from arm2dof_mpc.control import model
 import numpy as np
 
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
-           'holding_keys', 'FALL_TOL', 'BOX_TOL',
+           'holding_keys', 'outcome', 'FALL_TOL', 'BOX_TOL',
            'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
            'REACH_TOL']
 
@@ -112,6 +112,21 @@ def holding_keys(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settin
     out.update({'held': falls == 0, 'falls': falls,
                 'time_in_box': float(np.mean(np.all(err < BOX_TOL, axis=1)))})
     return out
+
+
+def outcome(summary: Mapping[str, Any]) -> str:
+    """One line on a run: reached when, then held or how often it fell, holding RMS."""
+    reach = summary.get('reach_time_s')
+    if reach is None:
+        return 'did NOT reach the target'
+    line = f'reached the target at {reach:.1f} s'
+    falls, rms = summary.get('falls'), summary.get('rms_error_after_reach_rad')
+    if falls is not None:
+        line += (', held it' if falls == 0 else
+                 f', then FELL {falls} time{"s" if falls != 1 else ""} (error > {FALL_TOL:g} rad)')
+    if rms is not None:
+        line += f' (holding RMS {rms:.3f} rad)'
+    return line
 
 
 def _finite_or_none(v: float) -> float | None:

@@ -125,7 +125,8 @@ def run_simulation(settings: Settings, out: Path, seed: int, duration: float,
         from arm2dof_mpc.runs.plotting import plot_run
         title = (f'closed loop, seed {res.summary["seed"]}, {settings.solver}, '
                  f'estimator {settings.estimator}')
-        figures = plot_run(res.columns, settings, out, title)
+        figures = plot_run(res.columns, settings, out, title,
+                           failed=None if res.summary['success'] else 'target not reached')
     summary = dict(res.summary, config=config_path, figures=[p.name for p in figures])
     results.write_summary(out / 'summary.json', summary)
     return summary
