@@ -60,7 +60,8 @@ def _finish(system: fh.FaultSystem, results: list[fh.CaseResult], crashes: list[
                 losses = fh.bag_losses(system, *res.window)
                 res.lost = sum(losses.values())
                 if res.lost:
-                    res.notes.append(f'lost per topic: { {k: v for k, v in losses.items() if v} }')
+                    lost = {k: v for k, v in losses.items() if v}
+                    res.notes.append(f'lost per topic: {lost}')
             if not readable:
                 res.lost, res.ok = None, False
                 res.notes.append(found)

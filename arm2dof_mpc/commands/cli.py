@@ -23,11 +23,11 @@ from dataclasses import dataclass
 import importlib
 import os
 import sys
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from arm2dof_mpc.errors import Arm2dofError
 
-__all__ = ['Command', 'REGISTRY', 'main', 'build_parser', 'EXIT_USAGE']
+__all__ = ['Command', 'REGISTRY', 'main', 'build_parser', 'load_config', 'EXIT_USAGE']
 
 PROG = 'arm2dof'
 EXIT_USAGE = 2                      # user error (bad input), as argparse does
@@ -126,6 +126,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                      and not isinstance(exc, Arm2dofError) else str(exc))
     except KeyboardInterrupt:
         return _fail('interrupted', 130)
+
+
+def load_config(path: str | os.PathLike) -> Any:
+    """Settings of a parameter file; says once on stderr when the file sets no parameter."""
+    from arm2dof_mpc.config import load_parameter_file, Settings
+
+    values = load_parameter_file(path)
+    if not values:
+        print(f'{PROG}: note: {path} sets no parameter: every parameter has its default',
+              file=sys.stderr)
+    return Settings.from_dict(values, source=str(path))
 
 
 def _fail(message: str, status: int = EXIT_USAGE) -> int:

@@ -7,8 +7,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from arm2dof_mpc.commands.cli import Command
-from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.commands.cli import Command, load_config
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.ros.demo import run_demo
 from arm2dof_mpc.runs.results import outcome
@@ -38,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the demo: 0 when every process ended cleanly and the target was reached."""
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f'--duration = {args.duration}: must be a number > 0 [s]')
-    settings = load_settings(args.config)
+    settings = load_config(args.config)
     out = prepare_out_dir(args.out, args.force)
     res = run_demo(settings, args.duration, out, config_path=str(args.config), progress=_say,
                    plots=not args.no_plots)
@@ -58,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
     if res.figures:
         _say(f'demo: figures  {", ".join(str(p) for p in res.figures)}')
     _say(f'demo: logs     {res.out / "logs"}')
+    _say(f'demo: the animated run: arm2dof plot {res.out} --out {res.out} --animate '
+         '(about 1 s per simulated second)')
     if res.interrupted:
         return 130
     return 0 if res.clean and s.get('success') else 1

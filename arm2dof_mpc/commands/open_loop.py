@@ -7,8 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from arm2dof_mpc.commands.cli import Command
-from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.commands.cli import Command, load_config
 from arm2dof_mpc.control.open_loop import DEFAULT_MAX_ITER, GUESS_NAMES
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.open_loop_run import run_open_loop
@@ -39,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     """Solve and write the run folder: 0 solved, 1 no valid solution (summary still written)."""
     if args.max_iter < 1:
         raise ConfigError(f'--max-iter = {args.max_iter}: must be >= 1')
-    settings = load_settings(args.config)
+    settings = load_config(args.config)
     out = prepare_out_dir(args.out, args.force)
     summary = run_open_loop(settings, out, do_replay=args.replay, guesses=args.guess,
                             max_iter=args.max_iter, plots=not args.no_plots,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+import sys
 
 from arm2dof_mpc.commands.cli import Command
 from arm2dof_mpc.runs.plotting import load_source, plot_run
@@ -36,8 +37,11 @@ def run(args: argparse.Namespace) -> int:
     for path in plot_run(columns, settings, out, title, failed=run_failure(args.source)):
         print(path)
     if args.animate:
-        from arm2dof_mpc.runs.animation import animate_source
+        from arm2dof_mpc.runs.animation import animate_source, frame_indices
 
+        frames = len(frame_indices(len(columns['t'])))
+        print(f'plot: writing animation.gif ({frames} frames, about {0.1 * frames:.0f} s)...',
+              file=sys.stderr, flush=True)
         print(animate_source(args.source, columns, settings, out, title)['path'])
     return 0
 

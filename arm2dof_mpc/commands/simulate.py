@@ -8,8 +8,7 @@ import argparse
 import math
 import sys
 
-from arm2dof_mpc.commands.cli import Command
-from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.commands.cli import Command, load_config
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.results import outcome
 from arm2dof_mpc.runs.run_folder import prepare_out_dir
@@ -42,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f'--duration = {args.duration}: must be a number > 0 [s]')
     if args.seed is not None and args.seed < 0:
         raise ConfigError(f'--seed = {args.seed}: must be an integer >= 0')
-    settings = load_settings(args.config)
+    settings = load_config(args.config)
     out = prepare_out_dir(args.out, args.force)
     summary = run_simulation(settings, out, args.seed, args.duration, progress=_progress,
                              plots=not args.no_plots, config_path=str(args.config))
