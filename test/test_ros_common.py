@@ -99,7 +99,7 @@ def test_child_env_defaults_and_keeps_user_values():
     env = child_env({'PATH': '/bin'})
     assert env['FASTDDS_BUILTIN_TRANSPORTS'] == 'SHM'
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
-    assert 100 <= int(env['ROS_DOMAIN_ID']) <= 200 and env['PATH'] == '/bin'
+    assert 1 <= int(env['ROS_DOMAIN_ID']) <= 101 and env['PATH'] == '/bin'
     user = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
             'ROS_DOMAIN_ID': '7'}
     assert child_env(user) == user

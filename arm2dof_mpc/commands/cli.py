@@ -129,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def load_config(path: str | os.PathLike) -> Any:
-    """Settings of a parameter file; says once on stderr when the file sets no parameter."""
+    """Load the settings of a parameter file; say on stderr when it sets no parameter."""
     from arm2dof_mpc.config import load_parameter_file, Settings
 
     values = load_parameter_file(path)
