@@ -1,0 +1,185 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Advanced-step feedback: K against finite differences, QP path, bounds, prototype loop."""
+
+import math
+
+from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.control.advanced_step import FeedbackLaw
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.nlp import NlpSolver
+from conftest import CONFIG
+import numpy as np
+import pytest
+
+NO_BUDGET = {'solve_budget': 10.0, 'deadline': 10.0}
+HOLD = np.array([math.pi + 0.02, -0.01, 0.05, -0.1])
+# noise-free swing-up states (simulate, seed 0) at t = 1.0 s and t = 0
+SWING_FAR = np.array([2.0152, -2.3113, 2.4922, -1.9412])
+SWING_NEAR = np.array([2.0139, -2.2925, 2.4669, -1.5696])
+HANGING = np.zeros(4)   # u_0 = (+10, 1.09): the shoulder torque at its bound
+
+
+class Problem:
+    """A controller's NLP with tight IPOPT solvers and a feedback law."""
+
+    def __init__(self, cfg, **over):
+        self.s = load_settings(cfg, **dict(NO_BUDGET, **over))
+        self.ctrl = MpcController(self.s)
+        self.ocp = self.ctrl.ocp
+        self.cold = NlpSolver(self.ocp, 'ipopt', warm=False, tol=1e-10, max_iter=1000)
+        self.warm = NlpSolver(self.ocp, 'ipopt', warm=True, tol=1e-10, max_iter=1000)
+        self.law = FeedbackLaw(self.ocp)
+
+    def solve(self, x, guess=None):
+        p = self.ctrl.parameters(np.asarray(x, float))
+        if guess is None:
+            res = self.cold.solve(self.ctrl.cold_guess(x), p)
+        else:
+            w0 = guess.w.copy()
+            w0[self.ocp.x_index[0]] = x
+            res = self.warm.solve(w0, p, guess.lam_x, guess.lam_g)
+        assert res.success, res.status
+        return res, p
+
+    def u0(self, res):
+        return self.ocp.unpack(res.w)[1][0]
+
+    def prepared(self, x):
+        res, p = self.solve(x)
+        return res, self.law.prepare(res.w, res.lam_x, res.lam_g, p)
+
+
+@pytest.fixture(scope='module')
+def far():
+    """Build the far-object MPC problem (paper weights)."""
+    return Problem(CONFIG / 'default.yaml')
+
+
+@pytest.fixture(scope='module')
+def near():
+    """Build the near-object MPC problem (paper weights)."""
+    return Problem(CONFIG / 'near_obstacles.yaml')
+
+
+def _fd_gain(prob, x, res, h=1e-5):
+    K = np.zeros((2, 4))
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = h
+        up = prob.u0(prob.solve(x + e, res)[0])
+        um = prob.u0(prob.solve(x - e, res)[0])
+        K[:, j] = (up - um) / (2 * h)
+    return K
+
+
+@pytest.mark.parametrize('case, x', [('far', HOLD), ('far', SWING_FAR), ('near', SWING_NEAR),
+                                     ('far', HANGING)],
+                         ids=['holding', 'swing-far', 'swing-near', 'torque-bound'])
+def test_gain_matches_finite_differences(case, x, request):
+    """K = du0/dx_init from the KKT system equals central differences of tight re-solves."""
+    prob = request.getfixturevalue(case)
+    res, prep = prob.prepared(x)
+    assert prep.ok
+    np.testing.assert_allclose(prep.u0, prob.u0(res), atol=1e-12)
+    K_fd = _fd_gain(prob, x, res)
+    scale = max(1.0, np.abs(K_fd).max())
+    assert np.abs(prep.K - K_fd).max() < 1e-5 * scale, (prep.K, K_fd)
+    if case == 'far' and x is HANGING:
+        # the shoulder torque sits at +tau_max: fixed in the KKT system, its gain row is 0
+        assert prep.u0_at_bound[0] and np.all(prep.K[0] == 0.0)
+
+
+@pytest.mark.parametrize('x', [HOLD, SWING_FAR], ids=['holding', 'swing-far'])
+def test_prediction_error_shrinks_quadratically(far, x):
+    """|u_resolve(x + h d) - (u0* + K h d)| ~ h^2 where the active set does not change."""
+    res, prep = far.prepared(x)
+    d = np.array([0.6, -0.4, 0.5, 0.5])
+    d /= np.linalg.norm(d)
+    hs = np.array([4e-3, 2e-3, 1e-3, 5e-4])
+    err = np.array([np.abs(far.u0(far.solve(x + h * d, res)[0])
+                           - (prep.u0 + prep.K @ (h * d))).max() for h in hs])
+    slope = np.polyfit(np.log(hs), np.log(err), 1)[0]
+    assert 1.7 < slope < 2.3, (err, slope)
+
+
+def test_linear_and_qp_paths_agree_without_active_set_change(far):
+    """With the exact-Hessian QP the QP's du0 is K dx while the active set stays (small dx)."""
+    law = FeedbackLaw(far.ocp, qp_hessian='exact', qp_fallback=False)
+    res, p = far.solve(HOLD)
+    prep = law.prepare(res.w, res.lam_x, res.lam_g, p)
+    dx = 1e-4 * np.array([1.0, -1.0, 2.0, 1.0])
+    u, info = law.feedback(prep, HOLD + dx)
+    assert info['path'] == 'linear'
+    u_qp = law.solve_qp(prep, HOLD + dx)
+    np.testing.assert_allclose(u_qp, u, atol=1e-5)
+    # at dx = 0 both give u0*
+    u0, info0 = law.feedback(prep, HOLD)
+    np.testing.assert_allclose(u0, prep.u0, atol=1e-12)
+    np.testing.assert_allclose(law.solve_qp(prep, HOLD), prep.u0, atol=1e-5)
+
+
+def test_qp_path_follows_the_bound(far):
+    """A large estimate change that drives the linear law beyond the bound runs the QP."""
+    res, prep = far.prepared(HOLD)
+    x_hat = HOLD + np.array([0.03, 0.03, 0.1, 0.2])
+    u, info = far.law.feedback(prep, x_hat)
+    assert info['path'] == 'qp' and info['reason'] == 'linear law reaches a bound'
+    u_ref = far.u0(far.solve(x_hat, res)[0])
+    u_clip = np.clip(info['u_lin'], -10, 10)
+    assert np.abs(u - u_ref).max() < 0.05
+    assert np.abs(u - u_ref).max() < 0.1 * np.abs(u_clip - u_ref).max()
+    assert np.all(np.abs(u) <= far.s.tau_max)
+
+
+def test_bound_at_prediction_runs_the_qp(far):
+    """u_0 at a torque bound at x_pred: the QP decides (the linear law cannot leave it)."""
+    res, prep = far.prepared(HANGING)
+    u, info = far.law.feedback(prep, HANGING + np.array([0.05, -0.05, 0.2, 0.2]))
+    assert info['path'] == 'qp' and info['reason'] == 'bound at x_pred'
+    assert np.all(np.abs(u) <= far.s.tau_max)
+
+
+def test_torque_always_finite_and_bounded(far):
+    """Whatever the estimate (far off, non-finite), the torque is finite and within bounds."""
+    res, prep = far.prepared(HOLD)
+    rng = np.random.default_rng(0)
+    for dx in list(rng.normal(0, [0.5, 0.5, 3, 3], (10, 4))) + [np.array([np.nan, 0, 0, 0])]:
+        u, info = far.law.feedback(prep, HOLD + dx)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= far.s.tau_max), info
+
+
+def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
+    """HPIPM stopped after one iteration: the clipped linear law, flagged as such."""
+    law = FeedbackLaw(far.ocp, qp_options={'iter_max': 1}, qp_fallback=False)
+    res, p = far.solve(HOLD)
+    prep = law.prepare(res.w, res.lam_x, res.lam_g, p)
+    u, info = law.feedback(prep, HOLD + np.array([0.03, 0.03, 0.1, 0.2]))
+    assert info['path'] == 'clip' and 'QP failed' in info['reason']
+    np.testing.assert_allclose(u, np.clip(info['u_lin'], -10, 10))
+
+
+def test_exact_qp_falls_back_to_gauss_newton(far):
+    """An exact-Hessian QP that fails is solved again with the cost Hessian."""
+    law = FeedbackLaw(far.ocp, qp_hessian='exact')
+    res, p = far.solve(HOLD)
+    prep = law.prepare(res.w, res.lam_x, res.lam_g, p)
+    assert prep.h_gn_nz is not None
+    x_hat = HOLD + np.array([0.03, 0.03, 0.1, 0.2])
+    u_exact, info = law.feedback(prep, x_hat)
+    assert info['path'] == 'qp' and info['qp_note'] == ''
+    prep.h_nz = np.full_like(prep.h_nz, np.nan)     # the exact attempt now fails
+    u, info = law.feedback(prep, x_hat)
+    assert info['path'] == 'qp' and info['qp_note'] == 'gauss-newton fallback'
+    gn = FeedbackLaw(far.ocp, qp_hessian='gauss-newton')
+    u_gn, _ = gn.feedback(gn.prepare(res.w, res.lam_x, res.lam_g, p), x_hat)
+    np.testing.assert_allclose(u, u_gn, atol=1e-6)
+    assert np.abs(u - u_exact).max() < 0.1
+
+
+def test_weak_and_active_set_bookkeeping(near):
+    """Near objects mid swing: clearance / speed rows active, sizes consistent."""
+    res, prep = near.prepared(SWING_NEAR)
+    assert prep.n_active_rows > 0
+    assert prep.kkt_size == near.ocp.nw - prep.n_fixed + prep.n_active_rows + int(
+        np.sum(near.ocp.lbg == near.ocp.ubg))
