@@ -19,10 +19,13 @@ from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
-           'nested', 'check_value', 'ARM_NAMES', 'SOLVERS', 'ESTIMATORS', 'HESSIANS',
+           'nested', 'check_value', 'ARM_NAMES', 'SOLVERS', 'SCHEMES', 'ESTIMATORS', 'HESSIANS',
            'GAUSS_NEWTON_MAX_HORIZON']
 
 SOLVERS = ('ipopt', 'fatrop', 'rti')
+SCHEMES = ('advanced-step', 'on-arrival')
+# preparation_budget 0 (auto): this share of the sample period
+PREPARATION_SHARE = 0.6
 HESSIANS = ('gauss-newton', 'exact')
 # hessian: auto = gauss-newton up to this horizon, exact beyond (measured, far objects, no
 # noise: N = 40 GN 3.3 ms against exact 5.0 ms median; N = 80 GN needed up to 30 iterations
@@ -133,6 +136,15 @@ class Settings:
                       "weight on torque changes (u_k - u_k-1); 0 = the paper's cost", length=2,
                       low=0.0, used_by='mpc')
     solver: str = _p('ipopt', 'str', '-', 'optimiser back-end', choices=SOLVERS, used_by='mpc')
+    scheme: str = _p('advanced-step', 'str', '-',
+                     'advanced-step: the plan is solved for the predicted next state between '
+                     'samples, a measurement gets the sensitivity (or QP) correction at once; '
+                     'on-arrival: the solve runs when the measurement arrives',
+                     choices=SCHEMES, used_by='mpc')
+    preparation_budget: float = _p(0.0, 'float', 's',
+                                   'advanced-step: wall-time limit of the preparation solve '
+                                   '(0: 0.6 / rate_hz); beyond it the shifted previous plan',
+                                   low=0.0, used_by='mpc')
     hessian: str = _p('auto', 'str', '-',
                       'IPOPT Hessian of the warm-started MPC solves: gauss-newton (the cost '
                       'Hessian, constant per solve: cheaper iterations, same converged '
@@ -281,6 +293,9 @@ class Settings:
             raise ConfigError(
                 'obstacle_x, obstacle_y and obstacle_r must have the same length '
                 f'(got {len(self.obstacle_x)}, {len(self.obstacle_y)}, {n})')
+        if self.preparation_budget >= 1.0 / self.rate_hz:
+            raise ConfigError(f'preparation_budget = {self.preparation_budget:g} must be < the '
+                              f'sample period 1/rate_hz = {1.0 / self.rate_hz:g} (s; 0: auto)')
         if self.solve_budget > self.deadline:
             raise ConfigError(f'solve_budget = {self.solve_budget:g} must be <= deadline = '
                               f'{self.deadline:g} (s)')
@@ -311,6 +326,11 @@ class Settings:
     @property
     def xf(self) -> np.ndarray:
         return np.array(self.target, float)
+
+    @property
+    def preparation_time(self) -> float:
+        """[s] the advanced-step preparation budget, `0` (auto) resolved from rate_hz."""
+        return self.preparation_budget or PREPARATION_SHARE / self.rate_hz
 
     @property
     def warm_hessian(self) -> str:

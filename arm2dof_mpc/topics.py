@@ -69,6 +69,11 @@ DIAG_KEYS = (
     'measurement_stamp',    # header stamp of the measurement this solve used [ns, integer]
     'slack',                # largest slack of the state constraints in this plan
     'solves',               # running count
+    'feedback_ms',          # measurement arrival to command publication [ms] (= solve_time_ms)
+    'preparation_ms',       # advanced-step: the preparation this command used [ms] (nan: none)
+    'prediction_error',     # advanced-step: |x_hat - x_predicted| of this feedback
+    'preparation_overruns',  # running count of preparations beyond their budget
+    'path',                 # solve (on arrival), linear, qp, clip (feedback), fallback
 )
 
 # the supervisor's own DiagnosticStatus on /diagnostics (next to the controller's)

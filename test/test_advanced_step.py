@@ -12,7 +12,7 @@ from conftest import CONFIG
 import numpy as np
 import pytest
 
-NO_BUDGET = {'solve_budget': 10.0, 'deadline': 10.0}
+NO_BUDGET = {'solve_budget': 10.0, 'deadline': 10.0, 'deterministic': True}
 HOLD = np.array([math.pi + 0.02, -0.01, 0.05, -0.1])
 # noise-free swing-up states (simulate, seed 0) at t = 1.0 s and t = 0
 SWING_FAR = np.array([2.0152, -2.3113, 2.4922, -1.9412])

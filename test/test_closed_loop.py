@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 # a budget that never triggers, so that runs are deterministic on a loaded machine
-NO_BUDGET = {'solve_budget': 5.0, 'deadline': 5.0}
+# no wall-time limits and no measured timing: the runs do not depend on the machine's load
+NO_BUDGET = {'solve_budget': 5.0, 'deadline': 5.0, 'deterministic': True}
 
 
 @pytest.fixture(scope='module')

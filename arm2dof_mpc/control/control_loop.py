@@ -3,6 +3,10 @@
 """
 One controller sample, as `simulate` and `mpc_node` both run it: estimate, predict, solve.
 
+With `scheme: advanced-step` the solve runs in `prepare`, right after a torque was
+published, for the state predicted at the next sample (scheme.AdvancedStep); `sample` then
+only corrects the prepared plan with the measurement. With `on-arrival` `sample` solves.
+
 The torque computed from the measurement taken at t_k reaches the arm only at t_k + d, d the
 computation (and transport) delay; until then the previous torque still acts. With
 `delay_compensation` the loop therefore solves from the estimate predicted to t_k + d_hat
@@ -21,6 +25,7 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimator import StateEstimator
 from arm2dof_mpc.control.model import NU, NX
 from arm2dof_mpc.control.mpc import MpcController, MpcStep
+from arm2dof_mpc.control.scheme import AdvancedStep
 import numpy as np
 
 __all__ = ['ControlLoop', 'LoopSample']
@@ -50,12 +55,16 @@ class ControlLoop:
                           else StateEstimator.from_settings(settings))
         self.compensate = settings.delay_compensation
         self.period = 1.0 / settings.rate_hz
+        self.advanced = (AdvancedStep(self.controller, settings)
+                         if settings.scheme == 'advanced-step' else None)
         self.reset()
 
     def reset(self) -> None:
         """Start over: estimator back to its prior, no warm start, no torque history."""
         self.estimator.reset(*self.estimator.default_prior)
         self.controller.reset()
+        if self.advanced is not None:
+            self.advanced.reset()
         self.u_applied = np.zeros(NU)     # torque acting at t_est (as far as we know)
         self.t_est: float | None = None   # time [s] the estimate refers to
         self.delays: deque[float] = deque(maxlen=DELAY_WINDOW)
@@ -143,8 +152,30 @@ class ControlLoop:
         x_solve = x_hat
         if d > 0:
             x_solve, _ = est.propagate(x_hat, self.u_applied, d)
-        step = self.controller.solve(x_solve)
+        if self.advanced is not None:
+            step = self.advanced.feedback(x_solve, t)
+        else:
+            step = self.controller.solve(x_solve)
         return LoopSample(x_hat, x_solve, d, step)
+
+    def prepare(self, t: float) -> float | None:
+        """
+        Advanced-step: solve now for the sample at time t [s]; the seconds it took.
+
+        The state solved from is the estimate predicted to t under the torques published so
+        far (and on by the expected delay); None when not advanced-step or before a sample.
+        """
+        est = self.estimator
+        if self.advanced is None or self.t_est is None or not est.initialised:
+            return None
+        segs, u = self._segments(t)
+        x = est.x
+        for h, uk in segs:
+            x, _ = est.propagate(x, uk, h)
+        d = self.expected_delay
+        if d > 0:
+            x, _ = est.propagate(x, u, d)
+        return self.advanced.prepare(x, t)
 
     def published(self, sample: LoopSample, t_published: float) -> None:
         """Note that the torque of `sample` acts from t_published [s] (integrated later)."""
@@ -186,7 +217,10 @@ class ControlLoop:
         x_hat = est.x.copy()
         d = self.expected_delay
         x_solve = est.propagate(x_hat, self.u_applied, d)[0] if d > 0 else x_hat
-        step = self.controller.solve(x_solve)
+        if self.advanced is not None:  # the plan prepared for t, if there is one
+            step = self.advanced.feedback(x_solve, t)
+        else:
+            step = self.controller.solve(x_solve)
         return LoopSample(x_hat, x_solve, d, step)
 
     def coast(self, t: float) -> np.ndarray | None:

@@ -45,6 +45,12 @@ class MpcStep:
     cold: bool                    # solved from a cold guess
     X: np.ndarray = field(repr=False)   # (N+1, 4) predicted states of the plan in use
     U: np.ndarray = field(repr=False)   # (N, 2) predicted torques of the plan in use
+    # advanced-step (scheme.py): how the torque was found: 'solve' (on arrival), 'linear',
+    # 'qp', 'clip' (feedback on a prepared plan), 'fallback' (the shifted previous plan)
+    path: str = 'solve'
+    feedback_s: float = math.nan        # [s] the feedback call (nan: the solve was on arrival)
+    preparation_s: float = math.nan     # [s] the preparation this feedback used
+    prediction_error: float = math.nan  # |x - x_predicted| of the feedback
 
 
 class MpcController:
@@ -67,6 +73,8 @@ class MpcController:
         # problem with every point is built too, when different, so that a run-time move of
         # an object within reach of a left-out point only switches problems (set_problem).
         self._variants: dict = {}  # checked points -> (ocp, MpcSolvers)
+        # advanced-step: the FeedbackLaw of each problem variant (built by scheme.AdvancedStep)
+        self.feedback_laws: dict = {}
         # TEST HOOK inject_solver_failures: one count across every solver of every variant
         self.injector = FailureInjector.from_settings(s)
         self._all_points = tuple(tuple(range(s.link_points + 1)) for _ in s.obstacle_r)
@@ -126,6 +134,7 @@ class MpcController:
         self._x_last: np.ndarray | None = None  # state of the last solve (for brake())
         self._turns = np.zeros(2)  # [rad] whole turns taken off the angles (see _centre)
         self.consecutive_failures = 0
+        self.solution: tuple | None = None
         self.u_prev = np.zeros(NU)
         self.fallbacks = 0
         self.failures = 0
@@ -190,6 +199,7 @@ class MpcController:
     def _solve(self, x: np.ndarray) -> MpcStep:
         t0 = time.perf_counter()
         self.solves += 1
+        self.solution = None  # (w, lam_x, lam_g, p) of the last usable solve
         if not np.all(np.isfinite(x)):
             return self._fallback('non-finite state', t0, 0.0, 0)
         self._x_last = x
@@ -207,8 +217,9 @@ class MpcController:
             solver = self.solvers.warm
         w0 = w0.copy()
         w0[self.ocp.x_index[0]] = x
+        p = self.parameters(x)
         try:
-            res: SolveResult = solver.solve(w0, self.parameters(x), lam_x0, lam_g0)
+            res: SolveResult = solver.solve(w0, p, lam_x0, lam_g0)
         except Exception as exc:  # a solver must never take the controller down
             return self._fallback(f'solver error: {exc}', t0, 0.0, 0, cold)
         X, U, S = self.ocp.unpack(res.w)
@@ -220,6 +231,7 @@ class MpcController:
             return self._fallback(res.status, t0, res.wall_s, res.iterations, cold)
         self._resume = None
         self.consecutive_failures = 0
+        self.solution = (res.w, res.lam_x, res.lam_g, p)
         self._plan_U, self._plan_X, self._plan_age = U, X, 0
         self._warm = self.ocp.shift(res.w, res.lam_x, res.lam_g)
         u = np.clip(U[0], -self.tau_max, self.tau_max)
@@ -294,10 +306,46 @@ class MpcController:
     def _warm_up(self, x0: np.ndarray) -> tuple | None:
         """Solve once from x0 without the time budget so that the first real solve is warm."""
         res = setup_solver(self.ocp, self.settings).solve(self.cold_guess(x0), self.parameters(x0))
+        self._initial_status = res.status
         if not res.success:
             return None
         # not shifted: the first measurement arrives at the time the plan starts
         return res.w, res.lam_x, res.lam_g
+
+    def start_plan(self) -> tuple[MpcStep, tuple] | None:
+        """
+        Take the plan solved from initial_state when the controller was built as the first solve.
+
+        Returns (the step of that plan, its solution (w, lam_x, lam_g, p)), the warm start
+        moved on by one sample as after a solve; None without such a plan or after a solve.
+        """
+        x0 = self.settings.x0
+        target = np.asarray(self._values['x_target'], float)[:2]
+        if (self._initial_warm is None or self._warm is not self._initial_warm
+                or np.any(np.abs(x0[:2] - target) > TURN_HYSTERESIS)):  # (solved uncentred)
+            return None
+        w, lam_x, lam_g = self._initial_warm
+        p = self.parameters(x0)
+        X, U, S = self.ocp.unpack(w)
+        self._plan_U, self._plan_X, self._plan_age = U, X, 0
+        self._warm = self.ocp.shift(w, lam_x, lam_g)
+        self._x_last = x0
+        self.solution = (w, lam_x, lam_g, p)
+        u = np.clip(U[0], -self.tau_max, self.tau_max)
+        self.u_prev = u
+        step = MpcStep(u, self._initial_status, True, False, 0, 0.0, 0.0,
+                       float(np.max(S)) if S.size else 0.0, False, X, U)
+        return step, self.solution
+
+    @property
+    def turns(self) -> np.ndarray:
+        """[rad] the whole turns taken off the angles of the state solved from (see _centre)."""
+        return self._turns.copy()
+
+    @property
+    def plan_age(self) -> int:
+        """Samples since the plan in use was computed."""
+        return self._plan_age
 
     @property
     def plan(self) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -48,6 +48,7 @@ class MpcNode(Node):
         self.controller = self.loop.controller
         build_s = time.perf_counter() - t0
         self.deadline_ms = s.deadline * 1e3
+        self.period_ns = int(round(1e9 / s.rate_hz))
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
         self.deadline_misses = 0
         self.throttle = LogThrottle(period=5.0)
@@ -77,7 +78,7 @@ class MpcNode(Node):
             self, 'mpc', lambda old, new: self.controller.set_problem(
                 **problem_changes(old, new))))
         self.get_logger().info(
-            f'{MPC_READY} ({s.solver}, N = {s.horizon}, dt = {s.dt:g} s, estimator '
+            f'{MPC_READY} ({s.solver}, {s.scheme}, N = {s.horizon}, dt = {s.dt:g} s, estimator '
             f'{s.estimator}, deadline {self.deadline_ms:g} ms, built in {build_s:.2f} s)')
 
     # ------------------------------------------------------------------
@@ -157,6 +158,14 @@ class MpcNode(Node):
         self.marker_pub.publish(plan_markers(step.X, self.arm, ns_to_stamp(stamp_ns)))
         self.diag_pub.publish(self._diagnostics(step, solve_ms, missed, stamp_ns, now_ns,
                                                 solved.coasted))
+        # advanced-step: the plan for the next sample, now, off the path sensor -> torque
+        prep_s = self.loop.prepare((stamp_ns + self.period_ns) * 1e-9)
+        if prep_s is not None and prep_s > self.settings.preparation_time \
+                and self.throttle.ready('preparation', now_ns):
+            self.get_logger().warn(
+                f'preparation took {prep_s * 1e3:.1f} ms > its budget '
+                f'{self.settings.preparation_time * 1e3:g} ms '
+                f'({self.loop.advanced.preparation_overruns} overruns)')
 
     def _measurement_status(self, now_ns: int) -> DiagnosticStatus:
         """Return the supervisor's status: rejects per kind, drops, coasting, outages."""
@@ -207,6 +216,12 @@ class MpcNode(Node):
             'slack': step.slack,
             'solves': self.controller.solves,
             'delay_compensation_ms': self.loop.expected_delay * 1e3,
+            'feedback_ms': solve_ms,
+            'preparation_ms': step.preparation_s * 1e3,
+            'prediction_error': step.prediction_error,
+            'preparation_overruns': (self.loop.advanced.preparation_overruns
+                                     if self.loop.advanced is not None else 0),
+            'path': step.path,
         }
         status = DiagnosticStatus(name=DIAG_NAME, hardware_id='arm2dof')
         if step.fallback and self.controller.plan[1] is None:

@@ -18,7 +18,7 @@ from typing import Any, Iterable, Sequence
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.errors import BagError
-from arm2dof_mpc.runs.results import STATE_COLUMNS, summarize
+from arm2dof_mpc.runs.results import STATE_COLUMNS, summarize, time_figures
 from arm2dof_mpc.runs.run_folder import find_run_parameters
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE, GROUND_TRUTH,
                                 JOINT_NAMES, JOINT_STATES, OBJECT_NS, PREDICTED_TRAJECTORY,
@@ -364,19 +364,20 @@ def _sample_columns(run: _Run, msgs: dict) -> dict[str, Any]:
             columns[prefix + name] = rows[:, j]
     # ---- the solve on each sample ----
     if run.solves:
-        solve_col = np.full(n, math.nan)
-        slack_col = np.full(n, math.nan)
-        status_col: list[str] = [''] * n
+        numbers = {c: np.full(n, math.nan) for c in ('solve_ms', 'slack', 'feedback_ms',
+                                                     'preparation_ms', 'prediction_error')}
+        texts: dict[str, list[str]] = {'solver_status': [''] * n, 'path': [''] * n}
+        keys = {'solve_ms': 'solve_time_ms'}
         for stamp, kv in run.solves:
             k = _nearest(stamps, stamp, run.half)
             if k is None:
                 continue
-            solve_col[k] = _float(kv.get('solve_time_ms'))
-            slack_col[k] = _float(kv.get('slack'))
-            status_col[k] = kv.get('solver_status', '')
-        columns['solve_ms'] = solve_col
-        columns['solver_status'] = status_col
-        columns['slack'] = slack_col
+            for c, col in numbers.items():
+                col[k] = _float(kv.get(keys.get(c, c)))
+            for c, col in texts.items():
+                col[k] = kv.get(c, '')
+        columns.update(numbers)
+        columns.update(texts)
     return columns
 
 
@@ -396,6 +397,12 @@ def _summary(run: _Run, msgs: dict, settings: Settings) -> dict[str, Any]:
         if math.isfinite(value):
             extra['command_' + key] = value
     solve_ms_all = np.array([_float(kv.get('solve_time_ms')) for _, kv in solves])
+    extra.update(time_figures(np.array([_float(kv.get('feedback_ms')) for _, kv in solves]),
+                              np.array([_float(kv.get('preparation_ms')) for _, kv in solves]),
+                              settings))
+    overruns = _running_total([_float(kv.get('preparation_overruns')) for _, kv in solves])
+    if overruns is not None:
+        extra['preparation_overruns'] = overruns
     summary = summarize(
         t, run.X, run.tau, settings,
         solve_ms=solve_ms_all if solves else None,

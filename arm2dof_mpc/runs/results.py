@@ -15,7 +15,7 @@ from arm2dof_mpc.control import model
 import numpy as np
 
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
-           'holding_keys', 'outcome', 'FALL_TOL', 'BOX_TOL',
+           'holding_keys', 'time_figures', 'outcome', 'FALL_TOL', 'BOX_TOL',
            'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
            'REACH_TOL']
 
@@ -86,6 +86,25 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
         out['solver_failures'] = int(solver_failures)
     if extra:
         out.update(extra)
+    return out
+
+
+def time_figures(feedback_ms: np.ndarray, preparation_ms: np.ndarray, settings: Settings
+                 ) -> dict[str, Any]:
+    """feedback_ms_* (measurement to torque) and preparation_ms_* of a run's samples."""
+    out: dict[str, Any] = {}
+    fb = np.asarray(feedback_ms, float)
+    fb = fb[np.isfinite(fb)]
+    if fb.size:
+        out.update({'feedback_ms_median': float(np.median(fb)),
+                    'feedback_ms_p99': float(np.percentile(fb, 99)),
+                    'feedback_ms_max': float(fb.max())})
+    prep = np.asarray(preparation_ms, float)
+    prep = prep[np.isfinite(prep)]
+    if prep.size:
+        out.update({'preparation_ms_median': float(np.median(prep)),
+                    'preparation_ms_p95': float(np.percentile(prep, 95)),
+                    'preparation_ms_max': float(prep.max())})
     return out
 
 

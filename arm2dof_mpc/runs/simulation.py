@@ -11,7 +11,7 @@ from typing import Callable
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.control_loop import ControlLoop
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.mpc import MpcController, MpcStep
 from arm2dof_mpc.control.plant import Plant
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.run_folder import write_run_parameters
@@ -28,6 +28,10 @@ class SimulationResult:
     summary: dict
 
 
+SAMPLE_COLUMNS = ('solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fallback',
+                  'slack', 'feedback_ms', 'preparation_ms', 'prediction_error', 'path')
+
+
 def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0,
              progress: Callable[[str], None] | None = None,
              controller: MpcController | None = None,
@@ -36,75 +40,102 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
 
     At each sample t_k = k / rate_hz: measure (true state + noise), update the estimator with
-    the torque applied since t_{k-1}, solve the MPC, apply its torque until t_{k+1}.
+    the torque applied since t_{k-1}, compute the torque and apply it until t_{k+1}.
+    On-arrival: the torque is the solve's, acting from t_k + compute_delay. Advanced-step:
+    the torque is the feedback on the plan prepared for t_k, acting from t_k + the measured
+    feedback time + compute_delay (with `deterministic`: t_k + compute_delay); then the plan
+    for t_{k+1} is prepared, which delays nothing.
     """
     s = settings
     plant = Plant.from_settings(s, seed)
     loop = ControlLoop(s, controller)
-    mpc = loop.controller
     T = 1.0 / s.rate_hz
     n = int(round(duration * s.rate_hz))
     cols: dict[str, list] = {c: [] for c in (
         *results.TRUE_COLUMNS, *results.columns_of('meas_'), *results.columns_of('est_'),
-        'solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fallback', 'slack')}
-    failures = 0
+        *SAMPLE_COLUMNS)}
     next_report = 1.0
     for k in range(n + 1):
         t = k * T
         z = plant.measure()
-        x_true = plant.x.copy()
-        for name, v in zip(results.STATE_COLUMNS, x_true):
-            cols[name].append(v)
-        for name, v in zip(results.columns_of('meas_'), z):
-            cols[name].append(v)
-        cols['t'].append(t)
+        _record_state(cols, t, plant.x, z)
         if k == n:  # the last sample only closes the record
             xhat = loop.coast(t) if loop.t_est is not None else z
-            for name, v in zip(results.columns_of('est_'), xhat):
-                cols[name].append(v)
-            for c in ('tau1', 'tau2', 'solve_ms', 'optimizer_ms', 'iterations', 'slack',
-                      'fallback'):
-                cols[c].append(math.nan)
-            cols['solver_status'].append('')
+            _record_sample(cols, xhat, None, None)
             break
         sample = loop.sample(z, t, plant.u)
         step = sample.step
-        for name, v in zip(results.columns_of('est_'), sample.x_hat):
-            cols[name].append(v)
-        failures += 0 if step.success else 1
-        d = min(max(compute_delay, 0.0), T)
+        feedback = step.solve_s if step.path == 'solve' else step.feedback_s
+        d = compute_delay if s.deterministic or step.path == 'solve' else compute_delay + feedback
+        d = min(max(d, 0.0), T)
         if d > 0:
-            plant.advance(d)  # the previous torque acts while the solve runs
+            plant.advance(d)  # the previous torque acts while the solve or feedback runs
         u = plant.set_torque(step.u)
         loop.published(sample, t + d)
-        cols['tau1'].append(u[0])
-        cols['tau2'].append(u[1])
-        cols['solve_ms'].append(step.solve_s * 1e3)
-        cols['optimizer_ms'].append(step.optimizer_s * 1e3)
-        cols['iterations'].append(step.iterations)
-        cols['solver_status'].append(step.status)
-        cols['fallback'].append(int(step.fallback))
-        cols['slack'].append(step.slack)
+        loop.prepare(t + T)   # advanced-step: the plan for the next sample (no delay)
+        _record_sample(cols, sample.x_hat, step, u, feedback)
         plant.advance(T - d)
         if progress is not None and t + T >= next_report - 1e-9:
             progress(f'simulate: t = {t + T:4.1f} s  theta = ({plant.x[0]:+.2f}, '
-                     f'{plant.x[1]:+.2f}) rad  solve {step.solve_s * 1e3:5.1f} ms  '
+                     f'{plant.x[1]:+.2f}) rad  feedback {feedback * 1e3:5.2f} ms  '
                      f'{step.status}')
             next_report += 1.0
-    arr = {c: np.array(v, dtype=object if c == 'solver_status' else float)
+    return SimulationResult(*_result(cols, s, loop, plant.seed, n * T))
+
+
+def _record_state(cols: dict, t: float, x_true: np.ndarray, z: np.ndarray) -> None:
+    cols['t'].append(t)
+    for name, v in zip(results.STATE_COLUMNS, x_true):
+        cols[name].append(v)
+    for name, v in zip(results.columns_of('meas_'), z):
+        cols[name].append(v)
+
+
+def _record_sample(cols: dict, x_hat: np.ndarray, step: MpcStep | None, u: np.ndarray | None,
+                   feedback: float = math.nan) -> None:
+    """Record the estimate and what the controller did (empty for the closing sample)."""
+    for name, v in zip(results.columns_of('est_'), x_hat):
+        cols[name].append(v)
+    if step is None:
+        for c in ('tau1', 'tau2', *SAMPLE_COLUMNS):
+            cols[c].append('' if c in ('solver_status', 'path') else math.nan)
+        return
+    values = {'tau1': u[0], 'tau2': u[1], 'solve_ms': step.solve_s * 1e3,
+              'optimizer_ms': step.optimizer_s * 1e3, 'iterations': step.iterations,
+              'solver_status': step.status, 'fallback': int(step.fallback),
+              'slack': step.slack, 'feedback_ms': feedback * 1e3,
+              'preparation_ms': step.preparation_s * 1e3,
+              'prediction_error': step.prediction_error, 'path': step.path}
+    for c, v in values.items():
+        cols[c].append(v)
+
+
+def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: float
+            ) -> tuple[dict, dict]:
+    """Return the column arrays and the summary of a finished run."""
+    arr = {c: np.array(v, dtype=object if c in ('solver_status', 'path') else float)
            for c, v in cols.items()}
-    X = np.column_stack([arr['theta1'], arr['theta2'], arr['omega1'], arr['omega2']])
+    X = np.column_stack([arr[c] for c in results.STATE_COLUMNS])
     tau = np.column_stack([arr['tau1'], arr['tau2']])
+    fb = arr['feedback_ms'][:-1]
+    fallback = arr['fallback'][:-1]
+    extra = {'fallbacks': loop.controller.fallbacks, 'seed': seed, 'duration_s': duration,
+             'solver': s.solver, 'estimator': s.estimator, 'scheme': s.scheme,
+             'max_slack': (float(np.nanmax(arr['slack']))
+                           if np.any(np.isfinite(arr['slack'])) else None),
+             'est_rms_error': _rms(arr, 'est_'), 'meas_rms_error': _rms(arr, 'meas_')}
+    extra.update(results.time_figures(fb, arr['preparation_ms'][:-1], s))
+    if loop.advanced is not None:
+        adv = loop.advanced
+        extra.update({'preparation_overruns': adv.preparation_overruns,
+                      'preparation_failures': adv.preparation_failures,
+                      'arrival_solves': adv.arrival_solves,
+                      'qp_share': adv.paths.get('qp', 0) / max(len(fb), 1)})
     summary = results.summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
-                                solver_failures=failures,
-                                extra={'fallbacks': mpc.fallbacks, 'seed': plant.seed,
-                                       'duration_s': n * T, 'solver': s.solver,
-                                       'estimator': s.estimator,
-                                       'max_slack': float(np.nanmax(arr['slack']))
-                                       if np.any(np.isfinite(arr['slack'])) else None,
-                                       'est_rms_error': _rms(arr, 'est_'),
-                                       'meas_rms_error': _rms(arr, 'meas_')})
-    return SimulationResult(arr, summary)
+                                solver_failures=int(np.sum(fallback)),
+                                deadline_misses=int(np.sum(fb > s.deadline * 1e3)),
+                                extra=extra)
+    return arr, summary
 
 
 def _rms(arr: dict, prefix: str) -> list[float]:

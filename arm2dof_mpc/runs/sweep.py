@@ -39,7 +39,8 @@ REACH_LIMIT = 3.0    # [s] a "fast" swing-up reaches the target within this
 # wall-time figures: the only columns of a row that depend on the machine
 TIMING_COLUMNS = ('solve_ms_median', 'solve_ms_p95', 'solve_ms_max', 'deadline_misses',
                   'feedback_ms_median', 'feedback_ms_p99', 'feedback_ms_max',
-                  'preparation_ms_median', 'preparation_ms_p95', 'preparation_ms_max')
+                  'preparation_ms_median', 'preparation_ms_p95', 'preparation_ms_max',
+                  'preparation_overruns')
 _CONTROLLERS: dict[str, Any] = {}  # per worker process: the controller of the last cases
 
 
