@@ -344,7 +344,7 @@ class MpcController:
 
     @property
     def plan_age(self) -> int:
-        """Samples since the plan in use was computed."""
+        """Return the number of samples since the plan in use was computed."""
         return self._plan_age
 
     @property
