@@ -128,10 +128,30 @@ class Settings:
     horizon: int = _p(20, 'int', 'steps', 'MPC horizon N', low=1, high=1000, used_by='mpc')
     dt: float = _p(0.1, 'float', 's', 'control sample time and RK4 step',
                    low=0.0, low_open=True, high=10.0)
-    q_diag: list = _p([1e3, 1e2, 1e-1, 1e-1], 'floats', '-', 'diagonal of the state weight Q',
+    q_diag: list = _p([1e3, 1e2, 1e-1, 1e-1], 'floats', '-',
+                      'diagonal of the state weight Q (the swing-up weight with a schedule)',
                       length=4, low=0.0, used_by='mpc')
-    r_diag: list = _p([1e-2, 1e-2], 'floats', '-', 'diagonal of the torque weight R',
+    r_diag: list = _p([1e-1, 1e-1], 'floats', '-',
+                      'diagonal of the torque weight R (the swing-up weight with a schedule)',
                       length=2, low=0.0, low_open=True, used_by='mpc')
+    # ---- weight schedule: swing-up weights (q_diag, r_diag) far from the target, holding
+    # weights near it (hysteresis on the state solved from); hold_enter = 0: off ----
+    hold_q_diag: list = _p([1e3, 1e3, 1.0, 1.0], 'floats', '-',
+                           'state weight Q while holding (weight schedule)', length=4, low=0.0,
+                           used_by='mpc')
+    hold_r_diag: list = _p([0.2, 0.2], 'floats', '-',
+                           'torque weight R while holding (weight schedule)', length=2,
+                           low=0.0, low_open=True, used_by='mpc')
+    hold_enter: float = _p(0.3, 'float', 'rad',
+                           'holding weights from when both angle errors are below this; 0 = no '
+                           'schedule, q_diag and r_diag always', low=0.0, used_by='mpc')
+    hold_exit: float = _p(0.6, 'float', 'rad',
+                          'weight schedule: back to the swing-up weights when an angle error '
+                          'exceeds this (>= hold_enter)', low=0.0, used_by='mpc')
+    hold_ramp: float = _p(1.0, 'float', 's',
+                          'weight schedule: the weights move geometrically from swing-up to '
+                          'holding over this time after entering (0: at once)', low=0.0,
+                          used_by='mpc')
     r_rate: list = _p([0.0, 0.0], 'floats', '-',
                       "weight on torque changes (u_k - u_k-1); 0 = the paper's cost", length=2,
                       low=0.0, used_by='mpc')
@@ -190,7 +210,7 @@ class Settings:
     slack_weight: float = _p(1e4, 'float', '-',
                              'L1 penalty on softened state constraints (speed, objects)',
                              low=0.0, low_open=True, used_by='mpc')
-    ekf_process_std: list = _p([0.002, 0.002, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
+    ekf_process_std: list = _p([5e-4, 5e-4, 5e-3, 5e-3], 'floats', 'rad, rad, rad/s, rad/s',
                                'EKF process noise std per sample', length=4, low=0.0,
                                low_open=True, used_by='mpc')
     ekf_prior_std: list = _p([0.02, 0.02, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
@@ -299,6 +319,9 @@ class Settings:
         if self.solve_budget > self.deadline:
             raise ConfigError(f'solve_budget = {self.solve_budget:g} must be <= deadline = '
                               f'{self.deadline:g} (s)')
+        if self.hold_enter > 0 and self.hold_exit < self.hold_enter:
+            raise ConfigError(f'hold_exit = {self.hold_exit:g} must be >= hold_enter = '
+                              f'{self.hold_enter:g} (rad)')
         if self.terminal_nodes > self.open_loop_steps:
             raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= '
                               f'open_loop_steps = {self.open_loop_steps}')

@@ -53,13 +53,13 @@ class Problem:
 @pytest.fixture(scope='module')
 def far():
     """Build the far-object MPC problem (paper weights)."""
-    return Problem(CONFIG / 'default.yaml')
+    return Problem(CONFIG / 'paper.yaml')
 
 
 @pytest.fixture(scope='module')
 def near():
     """Build the near-object MPC problem (paper weights)."""
-    return Problem(CONFIG / 'near_obstacles.yaml')
+    return Problem(CONFIG / 'paper_near_obstacles.yaml')
 
 
 def _fd_gain(prob, x, res, h=1e-5):

@@ -41,3 +41,10 @@ def test_check_fails_on_a_stale_readme(tmp_path, capsys):
     assert docs.main(['--readme', str(readme), '--check']) == 0
     with pytest.raises(ValueError, match='markers'):
         docs.update_readme('no table here')
+
+
+def test_config_files_are_up_to_date():
+    """config/*.yaml are what `python -m arm2dof_tools.configs` makes of Settings."""
+    from arm2dof_tools import configs
+
+    assert configs.main(['--check']) == 0, 'run python -m arm2dof_tools.configs'

@@ -73,7 +73,7 @@ def test_apply_changes_validates():
 def test_problem_changes_map_onto_set_problem():
     """Only what differs, under MpcController.set_problem's names."""
     s = Settings()
-    new = s.replace(obstacle_y=[1.5, -1.75], target=[math.pi, 0.1, 0, 0], r_diag=[0.1, 0.1])
+    new = s.replace(obstacle_y=[1.5, -1.75], target=[math.pi, 0.1, 0, 0], r_diag=[0.5, 0.5])
     kw = live_params.problem_changes(s, new)
     assert set(kw) == {'obstacles', 'x_target', 'R'}
     assert np.allclose(kw['obstacles'], [[1.75, 1.5, 0.5], [1.75, -1.75, 0.5]])

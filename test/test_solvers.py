@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
-NEAR = CONFIG / 'near_obstacles.yaml'
-FAR = CONFIG / 'default.yaml'
+# the solver checks run on the paper's weights (no weight schedule: one NLP per run)
+NEAR = CONFIG / 'paper_near_obstacles.yaml'
+FAR = CONFIG / 'paper.yaml'
 NOISE_FREE = {'noise_std': [0.0] * 4}
 
 

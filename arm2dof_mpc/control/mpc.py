@@ -87,7 +87,12 @@ class MpcController:
             'R': np.asarray(s.r_diag, float), 'obstacle_margin': s.obstacle_margin,
             'omega_limit': s.omega_max - s.omega_margin, 'slack_weight': s.slack_weight,
             'r_rate': np.asarray(s.r_rate, float),
+            'hold_Q': np.asarray(s.hold_q_diag, float), 'hold_R': np.asarray(s.hold_r_diag, float),
         }
+        # weight schedule (swing-up weights far from the target, holding weights near it)
+        self.schedule = s.hold_enter > 0
+        self._ramp_steps = max(0, int(round(s.hold_ramp * s.rate_hz)))
+        self.phase: str | None = None
         self.u_prev = np.zeros(NU)
         self.set_problem()
         self._initial_warm = None
@@ -133,6 +138,10 @@ class MpcController:
         self._resume: np.ndarray | None = None
         self._x_last: np.ndarray | None = None  # state of the last solve (for brake())
         self._turns = np.zeros(2)  # [rad] whole turns taken off the angles (see _centre)
+        self.phase = None        # weight schedule: 'swing' or 'hold', decided by the next solve
+        self._hold_age = 0       # solves since the holding weights were entered
+        if hasattr(self, '_templates'):  # (built by set_problem)
+            self._p_template = self._template(0.0)
         self.consecutive_failures = 0
         self.solution: tuple | None = None
         self.u_prev = np.zeros(NU)
@@ -152,20 +161,63 @@ class MpcController:
             raise ConfigError(f'unknown MPC setting {sorted(unknown)[0]!r}')
         values = dict(self._values)
         values.update(changes)
-        if 'Q' in changes:
-            weight_matrix(values['Q'], NX, 'Q')
-        if 'R' in changes:
-            r = weight_matrix(values['R'], NU, 'R')
-            if np.linalg.eigvalsh(r).min() <= 0:
-                raise ConfigError('R must be positive definite')
+        for key in ('Q', 'hold_Q'):
+            if key in changes:
+                weight_matrix(values[key], NX, key)
+        for key in ('R', 'hold_R'):
+            if key in changes:
+                r = weight_matrix(values[key], NU, key)
+                if np.linalg.eigvalsh(r).min() <= 0:
+                    raise ConfigError(f'{key} must be positive definite')
         # validated by building the parameter vector once; kept as the template that
-        # parameters() fills with the state and the previous torque (the rest is constant)
-        self._p_template = self.ocp.parameters(np.zeros(NX), **values)
+        # parameters() fills with the state and the previous torque (the rest is constant),
+        # one per blend of the weight schedule
+        self._templates: dict = {}
         self._values = values
+        self._p_template = self._template(self._blend_now())
         need = reachable_points(self.settings.arm(), values['obstacles'],
                                 values['obstacle_margin'], self.settings.link_points)
         covered = all(set(n) <= set(k) for n, k in zip(need, self._pruned))
         self._use(self._pruned if covered else self._all_points)
+
+    def _template(self, w: float) -> np.ndarray:
+        """
+        Return the parameter vector (state and u_prev zero) with the weights at blend w.
+
+        w = 0: the swing-up weights (Q, R), 1: the holding ones (hold_Q, hold_R), between:
+        the geometric mean exp((1 - w) log a + w log b) of each entry.
+        """
+        key = round(float(w), 9)
+        if key not in self._templates:
+            v = dict(self._values)
+            hq, hr = v.pop('hold_Q'), v.pop('hold_R')
+            v['Q'] = _blend(weight_matrix(v['Q'], NX, 'Q'), weight_matrix(hq, NX, 'hold_Q'), w)
+            v['R'] = _blend(weight_matrix(v['R'], NU, 'R'), weight_matrix(hr, NU, 'hold_R'), w)
+            self._templates[key] = self.ocp.parameters(np.zeros(NX), **v)
+        return self._templates[key]
+
+    def _blend_now(self) -> float:
+        """Return the schedule's blend of the weights in force (0 swing-up .. 1 holding)."""
+        if self.phase != 'hold':
+            return 0.0
+        return 1.0 if self._ramp_steps == 0 else min(1.0, self._hold_age / self._ramp_steps)
+
+    def _schedule(self, x: np.ndarray) -> None:
+        """Pick the swing-up or holding weights for the state x (hysteresis on the errors)."""
+        if not self.schedule:
+            return
+        s = self.settings
+        target = np.asarray(self._values['x_target'], float)
+        err = np.abs((x[:2] - target[:2] + np.pi) % (2 * np.pi) - np.pi).max()
+        if self.phase != 'hold' and err < s.hold_enter:
+            self.phase, self._hold_age = 'hold', 0
+        elif self.phase == 'hold' and err > s.hold_exit:
+            self.phase = 'swing'
+        elif self.phase is None:
+            self.phase = 'swing'
+        if self.phase == 'hold':
+            self._hold_age += 1
+        self._p_template = self._template(self._blend_now())
 
     def parameters(self, x: np.ndarray) -> np.ndarray:
         """Return the NLP parameter vector for the initial state x."""
@@ -203,6 +255,7 @@ class MpcController:
         if not np.all(np.isfinite(x)):
             return self._fallback('non-finite state', t0, 0.0, 0)
         self._x_last = x
+        self._schedule(x)
         cold = (self._warm is None
                 or self.consecutive_failures >= self.settings.fallback_cold_start
                 or self._jumped(x))
@@ -351,3 +404,15 @@ class MpcController:
     def plan(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(X, U) of the last good plan."""
         return self._plan_X, self._plan_U
+
+
+def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """Interpolate entry-wise geometrically from a (w = 0) to b (w = 1); linearly where 0."""
+    if w <= 0:
+        return a
+    if w >= 1:
+        return b
+    pos = (a > 0) & (b > 0)
+    out = (1 - w) * a + w * b
+    out[pos] = np.exp((1 - w) * np.log(a[pos]) + w * np.log(b[pos]))
+    return out

@@ -26,7 +26,7 @@ OBJECTS = ('obstacle_x', 'obstacle_y', 'obstacle_r')
 # role -> the parameters that node accepts at run time
 RUNTIME_PARAMETERS: dict[str, tuple[str, ...]] = {
     'mpc': OBJECTS + ('target', 'q_diag', 'r_diag', 'r_rate', 'obstacle_margin',
-                      'slack_weight'),
+                      'slack_weight', 'hold_q_diag', 'hold_r_diag'),
     'sim': OBJECTS,
 }
 
@@ -36,6 +36,8 @@ _PROBLEM_KEYS = {
     'q_diag': ('Q', lambda s: np.asarray(s.q_diag, float)),
     'r_diag': ('R', lambda s: np.asarray(s.r_diag, float)),
     'r_rate': ('r_rate', lambda s: np.asarray(s.r_rate, float)),
+    'hold_q_diag': ('hold_Q', lambda s: np.asarray(s.hold_q_diag, float)),
+    'hold_r_diag': ('hold_R', lambda s: np.asarray(s.hold_r_diag, float)),
     'obstacle_margin': ('obstacle_margin', lambda s: s.obstacle_margin),
     'slack_weight': ('slack_weight', lambda s: s.slack_weight),
 }
