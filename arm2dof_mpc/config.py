@@ -190,6 +190,11 @@ class Settings:
                                 low=0.0, low_open=True, used_by='sim')
     plant_dt: float = _p(0.001, 'float', 's', 'integration step of the simulated plant',
                          low=0.0, low_open=True, high=1.0, used_by='sim')
+    transport_delay: float = _p(0.0, 'float', 's',
+                                'simulate only: each torque reaches the plant this long after '
+                                'the controller computed it (emulates a ROS system; the '
+                                'controller knows it, as its own delay)', low=0.0, high=1.0,
+                                used_by='none')
     # ---- controller details (beyond the paper) ----
     solve_budget: float = _p(0.06, 'float', 's',
                              'wall-time limit of one solve (<= deadline); then fall back',

@@ -39,6 +39,7 @@
     initial_state: [0.0, 0.0, 0.0, 0.0]  # [rad, rad, rad/s, rad/s] initial state x0 (sim start; the EKF prior)
     command_timeout: 0.5  # [s] sim: zero torque after this long without a valid command
     plant_dt: 0.001  # [s] integration step of the simulated plant
+    transport_delay: 0.0  # [s] simulate only: each torque reaches the plant this long after the controller computed it (emulates a ROS system; the controller knows it, as its own delay)
     solve_budget: 0.06  # [s] wall-time limit of one solve (<= deadline); then fall back
     max_iter: 100  # [-] iteration limit of one MPC solve
     deterministic: false  # [-] solves limited by iterations (max_iter) only, not by wall time, and simulate takes the feedback time as 0: results independent of the machine and its load (arm2dof sweep sets it)

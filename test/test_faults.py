@@ -219,7 +219,10 @@ def test_injected_solver_failures_then_recovery(tmp_path):
         t0, end = _run(system, 9.0)
         st = system.witness.statuses(DIAG_NAME, t0, end)
         injected = [(t, s) for t, s in st if 'Injected_Failure' in s.message]
-        assert len(injected) == 10, [s.message for _, s in st]
+        # ten failed solves; with advanced-step a failed preparation's fallback can give way
+        # to a solve on arrival (itself failed) when the arm moved too far from the plan
+        failures = [int(kv.value) for _, s in st for kv in s.values if kv.key == 'solver_failures']
+        assert failures[-1] - failures[0] == 10 and injected, [s.message for _, s in st]
         assert all(s.level == WARN for _, s in injected)
         last = injected[-1][0]
         after = [s for t, s in st if t > last]

@@ -62,9 +62,10 @@ def mpc_solvers(ocp: MultipleShooting, settings: Settings,
     solver (and every problem variant) of the controller.
     """
     s = settings
-    # [s] wall time (advanced-step: the preparation's), or iterations only
+    # [s] wall time (advanced-step: also within the preparation's), or iterations only
     budget = None if s.deterministic else (
-        s.preparation_time if s.scheme == 'advanced-step' else s.solve_budget)
+        min(s.solve_budget, s.preparation_time) if s.scheme == 'advanced-step'
+        else s.solve_budget)
     kw = {'max_iter': s.max_iter, 'max_wall_time': budget, 'jit': s.jit, 'tol': MPC_TOL}
     if s.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
         fast = make_solver(ocp, 'ipopt', warm=True, hessian='gauss-newton', **dict(

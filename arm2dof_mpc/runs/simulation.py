@@ -35,7 +35,7 @@ SAMPLE_COLUMNS = ('solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fa
 def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0,
              progress: Callable[[str], None] | None = None,
              controller: MpcController | None = None,
-             compute_delay: float = 0.0) -> SimulationResult:
+             compute_delay: float | None = None) -> SimulationResult:
     """
     Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
 
@@ -44,9 +44,11 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     On-arrival: the torque is the solve's, acting from t_k + compute_delay. Advanced-step:
     the torque is the feedback on the plan prepared for t_k, acting from t_k + the measured
     feedback time + compute_delay (with `deterministic`: t_k + compute_delay); then the plan
-    for t_{k+1} is prepared, which delays nothing.
+    for t_{k+1} is prepared, which delays nothing. compute_delay [s]: default the settings'
+    transport_delay.
     """
     s = settings
+    compute_delay = s.transport_delay if compute_delay is None else compute_delay
     plant = Plant.from_settings(s, seed)
     loop = ControlLoop(s, controller)
     T = 1.0 / s.rate_hz
