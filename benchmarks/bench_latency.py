@@ -1,17 +1,21 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
 """
-Control latency of the ROS 2 system: measurement stamp to command arrival at the sim.
+Control latency of the ROS 2 system against a bare relay, measured in the same run.
 
-Runs sim_node, mpc_node and the recorder as real processes (the `arm2dof demo` machinery,
-private DDS domain) for 10 s and prints the figures against the targets of issue 4
-(median <= 10 ms, p99 <= 30 ms, zero deadline misses). Figures, not a test: exit 1 only when
-the run itself fails.
+Per round: the bare reference (two minimal rclpy processes, arm2dof_tools.bare_relay: a
+JointState at 10 Hz answered by a Float64MultiArray with no computation, the same QoS and
+transport), then sim_node, mpc_node and the recorder as real processes (the `arm2dof demo`
+machinery, private DDS domain) for 10 s. Both report the measurement stamp -> command
+arrival at the sim. Targets (issue 13): median <= bare median + 1 ms, p99 <= bare p99 + 3 ms.
+Figures, not a test: exit 1 only when a run itself fails.
+Usage: python benchmarks/bench_latency.py [--rounds 3] [--config FILE] [--duration 10]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 import shutil
 import sys
@@ -20,13 +24,12 @@ import tempfile
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.ros.demo import run_demo
 from arm2dof_mpc.runs.bag import read_messages
-from arm2dof_mpc.topics import COMMANDS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH
+from arm2dof_mpc.topics import COMMANDS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH, SIM_DIAG_NAME
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-TARGET_MEDIAN_MS = 10.0
-TARGET_P99_MS = 30.0
-SIM_DIAG_NAME = 'arm2dof_sim: plant'
+MEDIAN_MARGIN_MS = 1.0   # the system's median may exceed the bare relay's by this
+P99_MARGIN_MS = 3.0
 
 
 def _stamp_ns(msg) -> int:
@@ -70,62 +73,165 @@ def recorder_latency(bag: Path) -> np.ndarray:
     return np.array(out)
 
 
-def _mark(ok: bool) -> str:
-    return 'ok' if ok else 'MISSED'
+def bare_relay(seconds: float) -> np.ndarray:
+    """Latencies [ms] of the bare reference: relay and sim processes on a private domain."""
+    import json
+    import os
+    import signal
+
+    from arm2dof_mpc.ros.processes import ChildProcess, child_env, release_domain, reserve_domain
+
+    domain = reserve_domain()
+    env = child_env(domain_id=domain)
+    env['PYTHONPATH'] = os.pathsep.join(filter(None, [str(ROOT), env.get('PYTHONPATH')]))
+    log = Path(tempfile.mkdtemp(prefix='arm2dof_bare_'))
+    cmd = [sys.executable, '-m', 'arm2dof_tools.bare_relay']
+    relay = ChildProcess('relay', cmd + ['relay'], env, log / 'relay.log')
+    try:
+        assert relay.wait_for_output('bare relay ready', 60.0), relay.output()
+        sim = ChildProcess('sim', cmd + ['sim', str(seconds)], env, log / 'sim.log')
+        sim.wait(seconds + 60.0)
+        sim.close()
+        lines = [ln for ln in sim.output().splitlines() if ln.startswith('{')]
+        return np.array(json.loads(lines[-1])['latency_ms']) if lines else np.array([])
+    finally:
+        relay.stop(signal.SIGINT, 20.0)
+        release_domain(domain)
+        shutil.rmtree(log, ignore_errors=True)
+
+
+def system_run(settings, duration: float, config: str, record: bool) -> dict:
+    """
+    One run of the real system: the sim's latency figures and the controller's.
+
+    record: as `arm2dof demo` (with the recorder, figures from the bag); else sim_node and
+    mpc_node alone, as the bare pair runs, the figures from their /diagnostics.
+    """
+    out = Path(tempfile.mkdtemp(prefix='arm2dof_bench_latency_'))
+    try:
+        if record:
+            res = run_demo(settings, duration, out, config_path=config, progress=None,
+                           plots=False)
+            return {'sim': sim_latency(res.bag), 'summary': res.summary, 'clean': res.clean}
+        return _pair_run(config, duration, out)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def _pair_run(config: str, duration: float, out: Path) -> dict:
+    """sim_node and mpc_node on a private domain; their statuses through a light probe."""
+    import signal
+    import time
+
+    from arm2dof_mpc.ros.processes import (ChildProcess, child_env, release_domain,
+                                           reserve_domain, script)
+    from arm2dof_mpc.topics import MPC_READY, SIM_READY
+    from diagnostic_msgs.msg import DiagnosticArray
+    import rclpy
+    from rclpy.node import Node
+
+    domain = reserve_domain()
+    env = child_env(domain_id=domain)
+    ros = ['--ros-args', '--params-file', config]
+    mpc = ChildProcess('mpc_node', [script('mpc_node'), *ros], env, out / 'mpc.log')
+    sim = None
+    ctx = rclpy.Context()
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    rclpy.init(context=ctx, domain_id=domain)
+    node = Node('latency_probe', context=ctx)
+    statuses: dict[str, list] = {SIM_DIAG_NAME: [], DIAG_NAME: []}
+
+    def diag(msg):
+        for st in msg.status:
+            if st.name in statuses:
+                statuses[st.name].append({kv.key: kv.value for kv in st.values})
+
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS, diag, 100)
+    try:
+        assert mpc.wait_for_output(MPC_READY, 180.0), mpc.output()
+        sim = ChildProcess('sim_node', [script('sim_node'), *ros], env, out / 'sim.log')
+        assert sim.wait_for_output(SIM_READY, 60.0), sim.output()
+        end = time.monotonic() + duration + 1.0
+        while time.monotonic() < end:
+            _spin(node, ctx, 0.05)
+        codes = [c.stop(signal.SIGINT, 20.0) for c in (sim, mpc)]
+    finally:
+        for c in (sim, mpc):
+            if c is not None and c.alive():
+                c.stop(signal.SIGKILL, 5.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        release_domain(domain)
+    last = statuses[SIM_DIAG_NAME][-1] if statuses[SIM_DIAG_NAME] else {}
+    keys = ('latency_count', 'latency_median_ms', 'latency_p99_ms', 'latency_max_ms')
+    ctl = statuses[DIAG_NAME]
+    fb = np.array([float(s['feedback_ms']) for s in ctl if 'feedback_ms' in s])
+    summary = {'feedback_ms_median': float(np.median(fb)) if fb.size else float('nan'),
+               'feedback_ms_max': float(fb.max()) if fb.size else float('nan'),
+               'deadline_misses': int(ctl[-1]['deadline_misses']) if ctl else None}
+    return {'sim': {k: float(last[k]) for k in keys if last.get(k)}, 'summary': summary,
+            'clean': codes == [0, 0]}
+
+
+def _spin(node, ctx, seconds: float) -> None:
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = getattr(_spin, 'ex', None)
+    if ex is None or ex.context is not ctx:
+        ex = _spin.ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+    ex.spin_once(timeout_sec=seconds)
 
 
 def main(argv=None) -> int:
-    """Run once, print one line per figure."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    """Alternate bare and system runs; one row each, then the comparison."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument('--config', default=str(ROOT / 'config' / 'default.yaml'))
     ap.add_argument('--duration', type=float, default=10.0, help='seconds of control')
-    ap.add_argument('--keep', action='store_true', help='keep the run folder and print it')
+    ap.add_argument('--rounds', type=int, default=3)
+    ap.add_argument('--record', action='store_true',
+                    help='run the system as `arm2dof demo` does (with the recorder)')
     args = ap.parse_args(argv)
     settings = load_settings(args.config)
-    out = Path(tempfile.mkdtemp(prefix='arm2dof_bench_latency_'))
-    try:
-        res = run_demo(settings, args.duration, out, config_path=args.config, progress=None,
-                       plots=False)
-        s = res.summary
-        sim = sim_latency(res.bag)
-        rec = recorder_latency(res.bag)
-        print(f'latency: {args.duration:g} s of control, {Path(args.config).name}, '
-              f'{settings.solver}, N = {settings.horizon}, rate {settings.rate_hz:g} Hz; '
-              f'exit codes {res.exit_codes}')
+    print(f'# latency: stamp -> command at the sim [ms]; {args.rounds} rounds of a bare relay '
+          f'and the system ({Path(args.config).name}, {settings.solver}, {settings.scheme}, '
+          f'{args.duration:g} s)')
+    print('| round | run | median | p99 | max | commands | feedback ms median / max | '
+          'deadline misses | reach s | min clearance m |')
+    print('|---|---|---|---|---|---|---|---|---|---|')
+    bare_all, sys_med, sys_p99, ok = [], [], [], True
+    for k in range(args.rounds):
+        lat = bare_relay(args.duration)
+        bare_all.append(lat)
+        print(f'| {k + 1} | bare relay | {np.median(lat):.2f} | {np.percentile(lat, 99):.2f} | '
+              f'{lat.max():.2f} | {lat.size} | - | - | - | - |', flush=True)
+        r = system_run(settings, args.duration, args.config, args.record)
+        s, sim = r['summary'], r['sim']
+        ok &= r['clean']
         if sim:
-            med, p99 = sim['latency_median_ms'], sim['latency_p99_ms']
-            print(f'  measurement stamp -> command at sim_node: median {med:6.2f} ms  '
-                  f'[{_mark(med <= TARGET_MEDIAN_MS)} target <= {TARGET_MEDIAN_MS:g}]  '
-                  f'p99 {p99:6.2f} ms  [{_mark(p99 <= TARGET_P99_MS)} target <= '
-                  f'{TARGET_P99_MS:g}]  max {sim["latency_max_ms"]:6.2f} ms  '
-                  f'({int(sim["latency_count"])} commands)')
-        else:
-            print('  measurement stamp -> command at sim_node: no figures from the sim')
-        age = measurement_age(res.bag)
-        if sim and age.size and 'solve_ms_median' in s:
-            rest = sim['latency_median_ms'] - np.median(age) - s['solve_ms_median']
-            print(f'  of which (medians): sample stamp -> mpc_node callback {np.median(age):.2f} '
-                  f'ms, callback -> command published {s["solve_ms_median"]:.2f} ms, '
-                  f'publish -> sim_node callback ~{rest:.2f} ms')
-        if rec.size:
-            print(f'  (cross-check at the recorder: median {np.median(rec):6.2f} ms, p99 '
-                  f'{np.percentile(rec, 99):6.2f} ms, {rec.size} commands)')
-        misses = s.get('deadline_misses')
-        print(f'  deadline misses: {misses} of {s.get("solves")} solves '
-              f'(deadline {settings.deadline * 1e3:g} ms)  [{_mark(misses == 0)} target 0]')
-        print(f'  solve time (measurement arrival -> command published): median '
-              f'{s.get("solve_ms_median", float("nan")):.2f} ms, p95 '
-              f'{s.get("solve_ms_p95", float("nan")):.2f} ms, max '
-              f'{s.get("solve_ms_max", float("nan")):.2f} ms')
-        print(f'  control: reach {s.get("reach_time_s")} s, min clearance '
-              f'{s.get("min_clearance_m")} m, controller joined '
-              f'{s.get("control_start_s", 0.0):.1f} s after the first sample')
-        if args.keep:
-            print(f'  run folder: {out}')
-        return 0 if res.clean else 1
-    finally:
-        if not args.keep:
-            shutil.rmtree(out, ignore_errors=True)
+            sys_med.append(sim['latency_median_ms'])
+            sys_p99.append(sim['latency_p99_ms'])
+        print(f'| {k + 1} | system | {sim.get("latency_median_ms", float("nan")):.2f} | '
+              f'{sim.get("latency_p99_ms", float("nan")):.2f} | '
+              f'{sim.get("latency_max_ms", float("nan")):.2f} | '
+              f'{int(sim.get("latency_count", 0))} | '
+              f'{s.get("feedback_ms_median", float("nan")):.2f} / '
+              f'{s.get("feedback_ms_max", float("nan")):.2f} | {s.get("deadline_misses")} | '
+              f'{s.get("reach_time_s")} | {s.get("min_clearance_m")} |', flush=True)
+    bare = np.concatenate(bare_all)
+    b_med, b_p99 = float(np.median(bare)), float(np.percentile(bare, 99))
+    m_med, m_p99 = float(np.median(sys_med)), float(np.median(sys_p99))
+    print(f'\nbare relay (all rounds): median {b_med:.2f} ms, p99 {b_p99:.2f} ms')
+    print(f'system (median of the rounds): median {m_med:.2f} ms ({m_med / b_med:.2f} x, '
+          f'+{m_med - b_med:.2f} ms, target <= +{MEDIAN_MARGIN_MS:g}), p99 {m_p99:.2f} ms '
+          f'(+{m_p99 - b_p99:.2f} ms, target <= +{P99_MARGIN_MS:g})')
+    return 0 if ok else 1
 
 
 if __name__ == '__main__':

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings
@@ -32,6 +33,9 @@ __all__ = ['ControlLoop', 'LoopSample']
 
 DELAY_WINDOW = 20     # samples in the running median of the delay
 MAX_DELAY_FRACTION = 0.5  # never predict further ahead than this part of a sample period
+# advanced-step: a sample this close (part of a period) to its prepared time reuses the
+# prepared prediction (moved by the time offset) instead of integrating the model again
+AHEAD_TOL = 0.25
 
 
 @dataclass
@@ -68,11 +72,15 @@ class ControlLoop:
         self.u_applied = np.zeros(NU)     # torque acting at t_est (as far as we know)
         self.t_est: float | None = None   # time [s] the estimate refers to
         self.delays: deque[float] = deque(maxlen=DELAY_WINDOW)
+        self._expected_delay: float | None = None
         # torques published but not yet integrated into the estimate: (acting from [s], u).
         # A solve that overruns the sample period publishes after the next measurement was
         # taken; that measurement must be fused at its own time, before the switch.
         self.pending: list[tuple[float, np.ndarray]] = []
         self._prediction: tuple | None = None  # (key, x, P) of the last _predicted
+        # advanced-step: the prediction made by prepare (x, P, rate at t; x, Jacobian, rate
+        # at t + d), which the measurement at t reuses
+        self._ahead: dict | None = None
 
     def _segments(self, t: float, u_at_t=None) -> tuple[list[tuple[float, np.ndarray]], Any]:
         """Return [(duration, torque)] from t_est to t, and the torque acting at t."""
@@ -95,21 +103,44 @@ class ControlLoop:
         """
         Return the EKF estimate and covariance predicted to t under the torques in force.
 
-        Cached: the measurement check (innovation_nis) and the update that follows it
-        (_advance) need the same prediction; computing it once saves two model calls.
+        Cached by what decides it (the estimate and the torque segments): the measurement check
+        (innovation_nis) and the update that follows it (_advance) need the same prediction,
+        and advanced-step's `prepare` computes it before the measurement arrives.
         """
         est = self.estimator
-        key = (t, None if u_at_t is None else tuple(np.asarray(u_at_t, float).ravel()),
-               self.t_est, tuple((ts, tuple(u)) for ts, u in self.pending),
-               tuple(self.u_applied), est.x.tobytes(), est.P.tobytes())
+        segs, u_t = self._segments(t, u_at_t)
+        key = (t, tuple((h, tuple(np.asarray(u, float).ravel())) for h, u in segs),
+               est.x.tobytes(), est.P.tobytes())
         if self._prediction is not None and self._prediction[0] == key:
             return self._prediction[1], self._prediction[2]
+        near = self._near_prepared(t, u_t)
+        if near is not None:
+            self._prediction = (key, *near)
+            return near
         x, P = est.x, est.P
-        for h, u in self._segments(t, u_at_t)[0]:
+        for h, u in segs:
             x, A = est.propagate(x, u, h)
             P = A @ P @ A.T + est.Qw * (h / est.dt)
         self._prediction = (key, x, P)
         return x, P
+
+    def _near_prepared(self, t: float, u_t) -> tuple[np.ndarray, np.ndarray] | None:
+        """
+        Advanced-step: the prediction prepared for t_p, moved to the actual sample time t.
+
+        The sample comes a little off the time it was prepared for (the timer's jitter):
+        x(t) = x(t_p) + f(x(t_p), u) (t - t_p), second-order accurate for |t - t_p| of a few
+        ms, instead of integrating the model again in the feedback path. None unless the
+        estimate and the torque are those of the preparation.
+        """
+        ah = self._ahead
+        est = self.estimator
+        if (ah is None or ah['state'] != (est.x.tobytes(), est.P.tobytes(), self.t_est)
+                or abs(t - ah['t']) > AHEAD_TOL * self.period
+                or not np.array_equal(np.asarray(u_t, float).ravel(), ah['u'])):
+            return None
+        eps = t - ah['t']
+        return ah['x'] + ah['f'] * eps, ah['P'] + est.Qw * (max(eps, 0.0) / est.dt)
 
     def _advance(self, t: float, u_at_t=None) -> None:
         """Predict the estimate to t under the torques in force (pending switches applied)."""
@@ -127,9 +158,11 @@ class ControlLoop:
     @property
     def expected_delay(self) -> float:
         """[s] median of the recent measurement-to-command delays (0 without compensation)."""
-        if not self.compensate or not self.delays:
-            return 0.0
-        return min(float(np.median(self.delays)), MAX_DELAY_FRACTION * self.period)
+        if self._expected_delay is None:  # (recomputed when a delay is added: np.median is slow)
+            self._expected_delay = (
+                min(float(np.median(self.delays)), MAX_DELAY_FRACTION * self.period)
+                if self.compensate and self.delays else 0.0)
+        return self._expected_delay
 
     def sample(self, z, t: float, u_applied=None) -> LoopSample:
         """
@@ -150,7 +183,14 @@ class ControlLoop:
         x_hat = est.correct(z).copy()
         d = self.expected_delay
         x_solve = x_hat
-        if d > 0:
+        ah = self._ahead
+        if (d > 0 and ah is not None and ah['d'] == d and abs(t - ah['t']) <= AHEAD_TOL *
+                self.period and np.array_equal(self.u_applied, ah['u'])):
+            # the prepared delay prediction moved by its Jacobian and the time offset: x at
+            # t + d without a model call in the feedback path (second-order accurate)
+            eps = t - ah['t']
+            x_solve = ah['x_d'] + ah['A_d'] @ (x_hat - ah['x'] - ah['f'] * eps) + ah['f_d'] * eps
+        elif d > 0:
             x_solve, _ = est.propagate(x_hat, self.u_applied, d)
         if self.advanced is not None:
             step = self.advanced.feedback(x_solve, t)
@@ -168,20 +208,27 @@ class ControlLoop:
         est = self.estimator
         if self.advanced is None or self.t_est is None or not est.initialised:
             return None
-        segs, u = self._segments(t)
-        x = est.x
-        for h, uk in segs:
-            x, _ = est.propagate(x, uk, h)
+        t0 = time.perf_counter()
+        self._ahead = None
+        x_t, P_t = self._predicted(t)
+        u = np.asarray(self._segments(t)[1], float).ravel()
         d = self.expected_delay
+        ah = {'t': t, 'x': x_t, 'P': P_t, 'u': u.copy(), 'f': est.rate(x_t, u), 'd': d,
+              'state': (est.x.tobytes(), est.P.tobytes(), self.t_est)}
+        x = x_t
         if d > 0:
-            x, _ = est.propagate(x, u, d)
-        return self.advanced.prepare(x, t)
+            x, ah['A_d'] = est.propagate(x_t, u, d)
+            ah['x_d'], ah['f_d'] = x, est.rate(x, u)
+        self._ahead = ah  # the measurement at (about) t reuses this (_near_prepared)
+        self.advanced.prepare(x, t)
+        return time.perf_counter() - t0
 
     def published(self, sample: LoopSample, t_published: float) -> None:
         """Note that the torque of `sample` acts from t_published [s] (integrated later)."""
         if self.t_est is None:
             return
         self.delays.append(max(t_published - self.t_est, 0.0))
+        self._expected_delay = None
         self.pending.append((max(t_published, self.t_est),
                              np.asarray(sample.step.u, float).copy()))
 

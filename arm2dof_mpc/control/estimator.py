@@ -42,6 +42,7 @@ class StateEstimator:
         h = ca.SX.sym('h')
         xn = model.rk4_expr(x, u, h, arm, rk4_steps)
         self._predict = ca.Function('ekf_predict', [x, u, h], [xn, ca.jacobian(xn, x)])
+        self._rate = ca.Function('ekf_rate', [x, u], [model.dynamics_expr(x, u, arm)])
         self.default_prior: tuple = (None, None)
         self.reset()
 
@@ -78,6 +79,11 @@ class StateEstimator:
         xn, A = self._predict(np.asarray(x, float).reshape(NX),
                               np.asarray(u, float).reshape(NU), float(dt))
         return xn.full().ravel(), A.full()
+
+    def rate(self, x, u) -> np.ndarray:
+        """Return dx/dt of the model at x under torque u."""
+        return np.asarray(self._rate(np.asarray(x, float).reshape(NX),
+                                     np.asarray(u, float).reshape(NU)), float).ravel()
 
     def predict(self, u, dt: float | None = None) -> np.ndarray | None:
         """Propagate the estimate over dt [s] under the applied torque u (no measurement)."""

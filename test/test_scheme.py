@@ -1,0 +1,103 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""The advanced-step scheme in the loop: on-arrival is today's, jumps and overruns handled."""
+
+from __future__ import annotations
+
+import math
+
+from arm2dof_mpc.config import load_settings
+from arm2dof_mpc.control.control_loop import ControlLoop
+from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.runs import results
+from arm2dof_mpc.runs.simulation import simulate
+from conftest import CONFIG, ROOT
+import numpy as np
+import pytest
+
+DETERMINISTIC = {'deterministic': True}
+
+
+@pytest.mark.parametrize('cfg, seed', [('default', 3), ('near_obstacles', 5)])
+def test_on_arrival_reproduces_the_trajectory_of_before(cfg, seed):
+    """The on-arrival scheme gives exactly the states and torques recorded before the scheme."""
+    ref = results.read_trajectory(ROOT / 'test' / 'data' / f'on_arrival_{cfg}_seed{seed}.csv')
+    # the reference was made with the weights of its time: the paper's (no schedule)
+    paper = 'paper.yaml' if cfg == 'default' else 'paper_near_obstacles.yaml'
+    s = load_settings(CONFIG / paper, scheme='on-arrival',
+                      ekf_process_std=[0.002, 0.002, 0.02, 0.02], **DETERMINISTIC)
+    cols = simulate(s, seed, 3.0).columns
+    for c in results.TRUE_COLUMNS:
+        np.testing.assert_array_equal(np.asarray(cols[c], float), ref[c], err_msg=c)
+
+
+def test_advanced_step_holds_like_on_arrival():
+    """Same seed, same noise: the advanced-step loop reaches and holds as the on-arrival one."""
+    s = load_settings(CONFIG / 'default.yaml', **DETERMINISTIC)
+    a = simulate(s, 2, 4.0)
+    b = simulate(s.replace(scheme='on-arrival'), 2, 4.0)
+    assert a.summary['reach_time_s'] == b.summary['reach_time_s']
+    assert abs(a.summary['rms_error_after_reach_rad']
+               - b.summary['rms_error_after_reach_rad']) < 0.01
+    paths = set(a.columns['path'][:-1])
+    assert paths <= {'linear', 'qp', 'clip', 'fallback', 'solve'} and 'linear' in paths
+    assert a.summary['arrival_solves'] == 0  # the first sample had the controller's own plan
+    fb = np.asarray(a.columns['feedback_ms'][:-1], float)
+    assert np.all(np.isfinite(fb)) and a.summary['preparation_failures'] == 0
+
+
+def _loop():
+    s = load_settings(CONFIG / 'default.yaml', initial_state=[math.pi, 0.0, 0.0, 0.0],
+                      noise_std=[0.0] * 4, **DETERMINISTIC)
+    return s, ControlLoop(s)
+
+
+def test_a_jump_is_solved_on_arrival():
+    """A measurement far from the prediction (the arm was reset) is solved on arrival."""
+    s, loop = _loop()
+    x = s.xf.copy()
+    step = loop.sample(x, 0.0).step
+    assert step.path in ('linear', 'qp')
+    loop.published(_sample(step), 0.001)
+    loop.prepare(0.1)
+    before = loop.advanced.arrival_solves
+    jumped = loop.sample(np.array([math.pi - 1.0, 0.4, 0.0, 0.0]), 0.1).step
+    assert jumped.path == 'solve' and loop.advanced.arrival_solves == before + 1
+    assert np.all(np.isfinite(jumped.u)) and np.all(np.abs(jumped.u) <= s.tau_max)
+
+
+def _sample(step):
+    from arm2dof_mpc.control.control_loop import LoopSample
+
+    return LoopSample(np.zeros(4), np.zeros(4), 0.0, step)
+
+
+def test_failed_preparation_falls_back_to_the_shifted_plan():
+    """A preparation that fails is counted; the next sample gets the shifted plan, corrected."""
+    s = load_settings(CONFIG / 'default.yaml', initial_state=[math.pi, 0.0, 0.0, 0.0],
+                      noise_std=[0.0] * 4, inject_solver_failures=1, inject_failures_after=2,
+                      **DETERMINISTIC)
+    loop = ControlLoop(s)
+    x, t = s.xf.copy(), 0.0
+    paths = []
+    for k in range(6):
+        step = loop.sample(x, t).step
+        paths.append(step.path)
+        assert np.all(np.isfinite(step.u)) and np.all(np.abs(step.u) <= s.tau_max)
+        loop.published(_sample(step), t + 0.001)
+        loop.prepare(t + 0.1)
+        t += 0.1
+    assert loop.advanced.preparation_failures == 1
+    assert 'fallback' in paths and paths.count('fallback') == 1
+
+
+def test_overrunning_preparation_is_counted():
+    """A preparation beyond its budget (0.1 ms): counted, the shifted plan, never no torque."""
+    s = load_settings(CONFIG / 'default.yaml', preparation_budget=1e-4, deadline=1.0,
+                      solve_budget=1.0, noise_std=[0.0] * 4)
+    res = simulate(s, 0, 1.0, controller=MpcController(s))
+    assert res.summary['preparation_overruns'] >= 5
+    assert res.summary['preparation_failures'] >= 5  # the solve ran out of its budget
+    assert 'fallback' in set(res.columns['path'][:-1])
+    tau = np.column_stack([res.columns['tau1'], res.columns['tau2']])[:-1].astype(float)
+    assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= s.tau_max)
