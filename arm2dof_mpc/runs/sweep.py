@@ -352,6 +352,7 @@ def case_table(plan: SweepPlan, rows: Iterable[Mapping[str, str]]) -> list[dict[
             'omega_median': _stat(omega, 50), 'omega_p95': _stat(omega, 95),
             'omega_max': _stat(omega, 100),
             'omega_excess': _mean(rs, 'omega_excess_share'),
+            'box_mean': _mean(rs, 'time_in_box'),
             'tau_max': _stat(tau, 100), 'saturation': _mean(rs, 'torque_saturation'),
             'solve_median': _stat(np.array([_num(r.get('solve_ms_median')) for r in rs]), 50),
             'solve_p95': _stat(np.array([_num(r.get('solve_ms_p95')) for r in rs]), 50),

@@ -1,0 +1,61 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Holding quality on held-out seeds (issue 12): 10 s runs that start at the target.
+
+`arm2dof sweep --start target` of the default (noise-aware) and the paper configurations,
+seeds 1000..1199 (never used in tuning): falls (an angle error beyond 0.5 rad after the
+reach), holding RMS > 0.15 rad, both with binomial 95 % intervals, the share of samples at
+the torque limit. The default sweep runs with 1 and with 2 workers: the wall times, and
+whether the rows are identical (they must be).
+Usage: python benchmarks/bench_holding.py [--seeds 1000..1199] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import tempfile
+
+from arm2dof_mpc.runs.sweep import read_results, TIMING_COLUMNS
+from sweeps import f, pct, sweep
+
+
+def _rows(out: Path) -> list:
+    return sorted(({k: v for k, v in r.items() if k not in TIMING_COLUMNS}
+                   for r in read_results(out)), key=lambda r: (int(r['case']), int(r['seed'])))
+
+
+def main() -> int:
+    """Print the table."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument('--seeds', default='1000..1199')
+    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
+    args = ap.parse_args()
+    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_holding_'))
+    print(f'# holding, 10 s from the target, seeds {args.seeds}, noise std 0.25, 10 Hz '
+          f'(sweeps in {out})')
+    print('| config | runs | falls | RMS > 0.15 rad | RMS median / p95 | at torque limit | '
+          'max true omega median / p95 | time in box |')
+    print('|---|---|---|---|---|---|---|---|')
+    walls = {}
+    for cfg, workers in (('default.yaml', 2), ('default.yaml', 1), ('paper.yaml', 2)):
+        name = f'{cfg[:-5]}-w{workers}'
+        table, wall = sweep(out / name, cfg, args.seeds, 'target', workers=workers)
+        walls[name] = wall
+        if workers == 1:
+            continue
+        r = table[0]
+        print(f'| {cfg} | {r["n"]} | {pct(r["falls"])} | {pct(r["rms_high"])} | '
+              f'{f(r["rms_median"])} / {f(r["rms_p95"])} | {f(100 * r["saturation"], ".1f")} % | '
+              f'{f(r["omega_median"], ".2f")} / {f(r["omega_p95"], ".2f")} | '
+              f'{f(r["box_mean"], ".2f")} |', flush=True)
+    same = _rows(out / 'default-w1') == _rows(out / 'default-w2')
+    print(f'\nwall time of the default sweep: 1 worker {walls["default-w1"]:.0f} s, 2 workers '
+          f'{walls["default-w2"]:.0f} s; rows identical (outside the wall-time columns): '
+          f'{"yes" if same else "NO"}')
+    return 0 if same else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

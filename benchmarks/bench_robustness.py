@@ -1,0 +1,63 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Robustness (issue 12): holding and swing-up rates when the plant or the sensors differ.
+
+One `arm2dof sweep` per row group, on config/default.yaml (held-out seeds): the plant's m2
+and l2 x0.8 / x1.2 (plant.*: the controller keeps its model), a plant-only torque limit of
+8 N m, an input delay of 0 / 10 / 25 ms the controller does not know of, the noise std 0.1 ..
+0.3 (the EKF told the same), and the sample rate 10 / 20 / 50 Hz with the horizon kept at
+2 s. Every figure comes from the sweep files (kept in --out, resumable).
+Usage: python benchmarks/bench_robustness.py [--hold-seeds 1000..1099]
+       [--swing-seeds 1000..1049] [--only NAME,...] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import tempfile
+
+from sweeps import f, pct, sweep
+
+NOISE = ','.join(f'[{v},{v},{v},{v}]' for v in (0.1, 0.2, 0.25, 0.3))
+GROUPS = {
+    'mass': 'plant.m2=0.8,1.2',
+    'length': 'plant.l2=0.8,1.2',
+    'torque': 'plant.tau_max=8.0',
+    'delay': 'plant.input_delay=0.0,0.01,0.025',
+    'noise': f'noise_std={NOISE}',
+    'rate': 'rate_hz+dt+horizon=[10,0.1,20],[20,0.05,40],[50,0.02,100]',
+}
+
+
+def main() -> int:
+    """Print the table."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument('--hold-seeds', default='1000..1099')
+    ap.add_argument('--swing-seeds', default='1000..1049')
+    ap.add_argument('--only', default=','.join(GROUPS))
+    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
+    args = ap.parse_args()
+    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_robustness_'))
+    print(f'# robustness, config/default.yaml (far objects): holding seeds {args.hold_seeds}, '
+          f'swing-up seeds {args.swing_seeds}, 10 s runs (sweeps in {out})')
+    print('| change | holding: falls | RMS > 0.15 | swing-up: success | reach <= 3 s | falls | '
+          'min clearance m (runs < 0) | max true omega p95 |')
+    print('|---|---|---|---|---|---|---|---|')
+    for name in args.only.split(','):
+        spec = GROUPS[name]
+        hold = sweep(out / f'{name}-hold', 'default.yaml', args.hold_seeds, 'target', [spec])[0]
+        swing = sweep(out / f'{name}-swing', 'default.yaml', args.swing_seeds, 'hanging',
+                      [spec])[0]
+        for h, s in zip(hold, swing):
+            label = ', '.join(f'{k} = {v}' for k, v in h['values'].items())
+            print(f'| {label} | {pct(h["falls"])} | {pct(h["rms_high"])} | '
+                  f'{pct(s["success"])} | {pct(s["reach_fast"])} | {pct(s["falls"])} | '
+                  f'{f(s["clearance_min"])} ({s["clearance_negative"]}) | '
+                  f'{f(s["omega_p95"], ".2f")} |', flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,54 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Swing-up quality on held-out seeds (issue 12): far and near objects, 10 s from hanging.
+
+`arm2dof sweep --start hanging` of config/default.yaml (far) and near_obstacles.yaml,
+seeds 1000..1099: success, reach <= 3 s, holding RMS <= 0.15 rad, falls, all with 95 %
+intervals; the smallest TRUE clearance and how many runs went below 0; the true speed and
+torque maxima as distributions; the share of samples with a true speed above omega_max.
+Usage: python benchmarks/bench_swingup.py [--seeds 1000..1099] [--configs default,paper]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import tempfile
+
+from sweeps import f, pct, sweep
+
+PAIRS = {'default': ('default.yaml', 'near_obstacles.yaml'),
+         'paper': ('paper.yaml', 'paper_near_obstacles.yaml')}
+
+
+def main() -> int:
+    """Print the table."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument('--seeds', default='1000..1099')
+    ap.add_argument('--configs', default='default', help='default and/or paper')
+    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
+    args = ap.parse_args()
+    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_swingup_'))
+    print(f'# swing-up, 10 s from hanging, seeds {args.seeds}, noise std 0.25 (sweeps in {out})')
+    print('| config | runs | success | reach <= 3 s | RMS <= 0.15 | falls | min clearance m '
+          '(runs < 0) | max true omega median / p95 / max | omega > omega_max | '
+          'max tau | reach median / max s |')
+    print('|---|---|---|---|---|---|---|---|---|---|---|')
+    for which in args.configs.split(','):
+        for cfg in PAIRS[which]:
+            r = sweep(out / cfg[:-5], cfg, args.seeds, 'hanging')[0][0]
+            k, p, lo, hi = r['rms_high']
+            good = (r['n'] - k, 1 - p, 1 - hi, 1 - lo)
+            print(f'| {cfg} | {r["n"]} | {pct(r["success"])} | {pct(r["reach_fast"])} | '
+                  f'{pct(good)} | {pct(r["falls"])} | {f(r["clearance_min"])} '
+                  f'({r["clearance_negative"]}) | {f(r["omega_median"], ".2f")} / '
+                  f'{f(r["omega_p95"], ".2f")} / {f(r["omega_max"], ".2f")} | '
+                  f'{f(100 * r["omega_excess"], ".1f")} % of samples | {f(r["tau_max"], ".2f")}'
+                  f' | {f(r["reach_median"], ".1f")} / {f(r["reach_max"], ".1f")} |',
+                  flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,47 @@
+# Copyright 2026 The arm2dof_mpc authors
+# SPDX-License-Identifier: Apache-2.0
+"""Shared by the sweep benchmarks: run `arm2dof sweep`, read its cases back, print rates."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+import subprocess
+import sys
+import time
+
+from arm2dof_mpc.config import load_parameter_file
+from arm2dof_mpc.ros.processes import script
+from arm2dof_mpc.runs.sweep import case_table, plan_sweep, read_results
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config'
+
+
+def sweep(out: Path, config: str, seeds: str, start: str, sets: list[str] = (),
+          workers: int = 2, duration: float = 10.0) -> tuple[list[dict], float]:
+    """Run (or resume) one sweep through the command line; (its case table, wall seconds)."""
+    cmd = [script('arm2dof'), 'sweep', '--config', str(CONFIG / config), '--seeds', seeds,
+           '--start', start, '--duration', str(duration), '--workers', str(workers),
+           '--out', str(out)]
+    for s in sets:
+        cmd += ['--set', s]
+    t0 = time.monotonic()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=sys.stderr)
+    wall = time.monotonic() - t0
+    plan = plan_sweep(load_parameter_file(CONFIG / config), list(sets), seeds, start, duration,
+                      config=str(CONFIG / config))
+    return case_table(plan, read_results(out)), wall
+
+
+def pct(rate: tuple) -> str:
+    """Format a rate with its 95 % interval: 'p % [lo, hi]'."""
+    k, p, lo, hi = rate
+    if not math.isfinite(p):
+        return '-'
+    return f'{100 * p:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]'
+
+
+def f(v: float, fmt: str = '.3f') -> str:
+    """Format a number, or '-' when there is none."""
+    return format(v, fmt) if math.isfinite(v) else '-'
