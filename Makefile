@@ -38,11 +38,13 @@ test: venv
 	  --event-handlers console_direct+ console_stderr- console_start_end- summary-; \
 	rc=$$?; rm -rf $$ws; exit $$rc
 
-# The README's parameter reference (generated from arm2dof_mpc/config.py) and the figures in
+# The README's parameter reference and config/*.yaml (generated from arm2dof_mpc/config.py),
+# and the figures in
 # doc/ (angles, speeds, torques, solve time, snapshots, animation.gif) from a fresh 8 s ROS 2
 # demo run; figures are never placed there by hand.
 docs: venv
 	$(PY) -m arm2dof_tools.readme
+	$(PY) -m arm2dof_tools.configs
 	$(VENV)/bin/arm2dof demo --config config/default.yaml --duration 8 --no-plots --out $(RUN)-docs
 	$(VENV)/bin/arm2dof plot $(RUN)-docs --out doc --animate --title 'ROS 2 demo, far objects'
 

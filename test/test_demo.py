@@ -90,7 +90,7 @@ def test_rate_and_one_command_per_measurement(demo_run):
 
 
 def test_diagnostics_keys(demo_run):
-    """Every controller status in /diagnostics carries the keys of DESIGN.md section 2."""
+    """Every controller status in /diagnostics carries the documented diagnostics keys."""
     _, _, out = demo_run
     statuses = [st for _, arr in read_messages(out / 'bag', [DIAGNOSTICS])[DIAGNOSTICS]
                 for st in arr.status if st.name == DIAG_NAME]

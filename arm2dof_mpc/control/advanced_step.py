@@ -44,7 +44,7 @@ the active multipliers' sensitivities give, for the linear prediction w + S dx, 
 "inactive bounds and rows stay feasible, active multipliers keep their sign" as one matrix
 test chk_A dx <= chk_b (one 4-column product per sample). check='u0' looks at u_0's torque
 bounds only, as the brief's rule; measured, it misses active-set changes further down the
-horizon (linear-path p99 error 0.63 against 0.04 N m, AS_NOTES.md).
+horizon (linear-path p99 error 0.63 against 0.04 N m, measured when the check was chosen).
 
 QP. The stage-wise layout of rti._StageQp linearised at the prepared solution:
 

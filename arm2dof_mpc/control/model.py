@@ -3,7 +3,7 @@
 """
 The two-link arm: Lagrangian dynamics, RK4, kinematics, energy and clearance to circles.
 
-Conventions (DESIGN.md section 1): x = [theta1, theta2, omega1, omega2], u = [tau1, tau2];
+Conventions (doc/design.md): x = [theta1, theta2, omega1, omega2], u = [tau1, tau2];
 theta1 from the negative y axis counter-clockwise (0 = hanging), theta2 relative to link 1.
 
 The equations of motion are written once, symbolically in CasADi; numeric evaluation goes

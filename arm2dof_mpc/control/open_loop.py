@@ -391,7 +391,7 @@ def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> n
     """
     States at the sample times when the torques U (N, 2) drive the plant open loop.
 
-    The plant integrates the true model with RK4 at `plant_dt` (DESIGN: finer than the
+    The plant integrates the true model with RK4 at `plant_dt` (finer than the
     controller's one step of `dt`), holding each torque for `dt`.
     """
     from arm2dof_mpc.control.plant import Plant

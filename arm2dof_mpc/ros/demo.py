@@ -3,12 +3,12 @@
 """
 `arm2dof demo`: sim_node, mpc_node and the recorder as real ROS 2 processes, then the run.
 
-The three children run with the DDS settings of DESIGN.md section 2 (shared memory,
-localhost discovery, a private domain unless the environment sets one), each in its own
-process group. Start order: recorder, mpc_node (until its solver is built and the recorder
-has matched its topics), sim_node (t = 0 is its first sample; the recorder receives every
-sample thanks to the sim's TRANSIENT_LOCAL history). After T seconds of samples: SIGINT to
-sim_node, mpc_node, recorder in that order, exit codes checked, then summary.json,
+The three children run with the DDS settings the package sets for its own processes (shared
+memory, localhost discovery, a private domain unless the environment sets one), each in its
+own process group. Start order: recorder, mpc_node (until its solver is built and the
+recorder has matched its topics), sim_node (t = 0 is its first sample; the recorder receives
+every sample thanks to the sim's TRANSIENT_LOCAL history). After T seconds of samples:
+SIGINT to sim_node, mpc_node, recorder in that order, exit codes checked, then summary.json,
 trajectory.csv and the figures are computed from the bag alone.
 """
 

@@ -26,7 +26,7 @@ from typing import Any, IO, Mapping, Sequence
 __all__ = ['ChildProcess', 'script', 'stop_all', 'child_env', 'reserve_domain',
            'release_domain', 'DDS_ENV']
 
-# DESIGN.md section 2: what the package sets for the processes it starts itself
+# what the package sets for the processes it starts itself
 DDS_ENV = {
     'FASTDDS_BUILTIN_TRANSPORTS': 'SHM',
     'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',

@@ -4,7 +4,7 @@
 rosbag2 bags with the rosbags library: writing (BagSink) and a run from a bag alone.
 
 Decoded with the rosbags typestore for ROS 2 Jazzy; needs neither rclpy nor a ROS graph.
-`read_run` gives the trajectory columns and the summary (DESIGN.md section 3): one row per
+`read_run` gives the trajectory columns and the summary (README, Outputs): one row per
 ground-truth sample (`/ground_truth/joint_states`), t = 0 at the controller's first solve.
 """
 
@@ -283,7 +283,7 @@ def read_run(bag_path: str | Path, settings: Settings | None = None,
     command, held until then); empty in the last row, as in `simulate`. meas_* is the
     /joint_states sample with the same stamp, est_* the estimate of that measurement,
     solve_ms / solver_status / slack the controller's solve on it (from /diagnostics).
-    The summary has the DESIGN.md keys, solve times and deadline misses from /diagnostics.
+    The summary has the README's keys, solve times and deadline misses from /diagnostics.
     Settings default to the run folder's parameters.yaml next to the bag, else the defaults.
     t_max [s] keeps the samples up to then (and the solves on them), e.g. the run's duration.
     """
@@ -382,7 +382,7 @@ def _sample_columns(run: _Run, msgs: dict) -> dict[str, Any]:
 
 
 def _summary(run: _Run, msgs: dict, settings: Settings) -> dict[str, Any]:
-    """Return the DESIGN.md summary keys, the solve figures and the sim's command latency."""
+    """Return the summary keys, the solve figures and the sim's command latency."""
     stamps, t, half, solves = run.stamps, run.t, run.half, run.solves
     sim = _sim_status(run.diag)
     extra: dict[str, Any] = {

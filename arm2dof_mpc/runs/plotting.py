@@ -10,7 +10,7 @@ folder or a bag gets the same figures:
     angles.png      theta1, theta2 against time, with the target (and measurement/estimate)
     speeds.png      omega1, omega2 with the +-omega_max limits (and measurement/estimate)
     torques.png     tau1, tau2 (zero-order hold) with the +-tau_max limits
-    solve_time.png  solve time per step against the deadline (when `solve_ms` exists)
+    solve_time.png  feedback and preparation (or solve) time per sample against the deadline
     snapshots.png   a strip of arm poses with the circles (the paper's Fig. 2a / Fig. 3)
 """
 
@@ -167,24 +167,34 @@ def _draw_arm(ax, x, arm, n_points: int, color: Any) -> None:
     ax.plot(pts[:, 0], pts[:, 1], '.', color='k', markersize=3, zorder=4)
 
 
-def _solve_figure(plt, t, solve_ms, slack, settings: Settings, prefix: str):
-    """Solve time per step against the deadline; the largest slack below when there is one."""
+def _solve_figure(plt, t, times: dict, slack, settings: Settings, prefix: str):
+    """
+    Compute time per sample against the deadline; the largest slack below when there is one.
+
+    `times` maps a label to its per-sample milliseconds: the solve time, or with the
+    advanced-step scheme the feedback time (measurement to torque) and the preparation.
+    """
     rows = 2 if slack is not None and np.any(np.isfinite(slack)) else 1
     fig, axes = plt.subplots(rows, 1, figsize=(8, 2.8 * rows), sharex=True, squeeze=False)
     ax = axes[0, 0]
-    ax.plot(t, solve_ms, '.-', color='tab:blue', markersize=3, linewidth=0.8,
-            label='solve time')
     ax.axhline(settings.deadline * 1e3, label=f'deadline {settings.deadline * 1e3:g} ms',
                **LIMIT_STYLE)
-    fin = solve_ms[np.isfinite(solve_ms)]
-    if fin.min() > 0:  # log scale: milliseconds against a 100 ms deadline stay readable
+    finite = np.concatenate([v[np.isfinite(v)] for v in times.values()])
+    parts = []
+    for (label, ms), color in zip(times.items(), ('tab:blue', 'tab:orange')):
+        ax.plot(t, ms, '.-', color=color, markersize=3, linewidth=0.8, label=label)
+        fin = ms[np.isfinite(ms)]
+        parts.append(f'{label.split(" (")[0]} median {np.median(fin):.2f}, '
+                     f'max {fin.max():.1f} ms')
+    top = max(settings.deadline * 1e3, float(finite.max()))
+    positive = finite[finite > 0]
+    if positive.size:  # log scale: 0.1 ms against a 100 ms deadline stays readable
         ax.set_yscale('log')
-        ax.set_ylim(fin.min() / 2, max(settings.deadline * 1e3, float(fin.max())) * 2)
+        ax.set_ylim(positive.min() / 2, top * 2)
     else:
-        ax.set_ylim(0, max(settings.deadline * 1e3, float(fin.max())) * 1.1)
-    ax.set_ylabel('solve [ms]')
-    ax.set_title(prefix + f'solve time per step (median {np.median(fin):.1f} ms, '
-                 f'max {fin.max():.1f} ms)')
+        ax.set_ylim(0, top * 1.1)
+    ax.set_ylabel('time [ms]')
+    ax.set_title(prefix + 'compute time per sample\n' + '; '.join(parts), fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(loc='best', fontsize=8)
     if rows == 2:
@@ -196,6 +206,22 @@ def _solve_figure(plt, t, solve_ms, slack, settings: Settings, prefix: str):
     axes[-1, 0].set_xlabel('t [s]')
     fig.tight_layout()
     return fig
+
+
+def _compute_times(columns: Mapping[str, Any]) -> dict:
+    """The per-sample times to plot: feedback + preparation (advanced-step) or the solve."""
+    def finite(name):
+        v = _col(columns, name)
+        return v if v is not None and np.any(np.isfinite(v)) else None
+
+    feedback, preparation = finite('feedback_ms'), finite('preparation_ms')
+    if feedback is not None and preparation is not None:
+        # 0: the plan solved when the controller was built (no preparation of its own)
+        preparation = np.where(preparation > 0, preparation, np.nan)
+        return {'feedback (measurement to torque)': feedback,
+                'preparation (between samples)': preparation}
+    solve = finite('solve_ms')
+    return {} if solve is None else {'solve time': solve}
 
 
 def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path,
@@ -247,9 +273,9 @@ def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path
     fig.tight_layout()
     save(fig, 'torques.png')
 
-    solve_ms = _col(columns, 'solve_ms')
-    if solve_ms is not None and np.any(np.isfinite(solve_ms)):
-        save(_solve_figure(plt, t, solve_ms, _col(columns, 'slack'), settings, prefix),
+    times = _compute_times(columns)
+    if times:
+        save(_solve_figure(plt, t, times, _col(columns, 'slack'), settings, prefix),
              'solve_time.png')
 
     save(_snapshot_figure(plt, t, X, settings, prefix + 'arm snapshots'), 'snapshots.png')

@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Run folders: trajectory.csv and summary.json (DESIGN.md section 3), and the metrics in them."""
+"""Run folders: trajectory.csv and summary.json (doc/design.md, Conventions; keys in the README), and the metrics in them."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
               solve_ms: np.ndarray | None = None, solver_failures: int | None = None,
               deadline_misses: int | None = None, extra: Mapping[str, Any] | None = None
               ) -> dict[str, Any]:
-    """Compute the summary.json keys of DESIGN.md section 3 from the TRUE X and tau."""
+    """Compute the summary.json keys (README, Outputs) from the TRUE X and tau."""
     t = np.asarray(t, float)
     X = np.asarray(X, float)
     tau = np.asarray(tau, float)
