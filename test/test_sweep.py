@@ -128,3 +128,8 @@ def test_parse_set_linked_keys_and_wilson():
     lo, hi = wilson(7, 100)
     assert lo < 0.07 < hi and 0.02 < lo and hi < 0.15
     assert wilson(0, 200)[0] == 0.0 and wilson(0, 200)[1] < 0.02
+    # 0 % and 100 % rates: the interval holds the rate exactly (rates.png draws p - lo >= 0)
+    for n in range(1, 300):
+        for k in (0, n):
+            lo, hi = wilson(k, n)
+            assert lo <= k / n <= hi, (k, n, lo, hi)

@@ -304,7 +304,8 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     den = 1 + z * z / n
     mid = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
+    # the interval holds p itself (at k = 0 or n rounding can put a bound a hair beyond it)
+    return min(p, max(0.0, mid - half)), max(p, min(1.0, mid + half))
 
 
 def _num(v: Any) -> float:
@@ -439,7 +440,8 @@ def plot_rates(plan: SweepPlan, table: Sequence[Mapping[str, Any]], path: Path) 
                 n_tot[j] += r['n']
             p = np.where(n_tot > 0, k_tot / np.maximum(n_tot, 1), np.nan)
             ci = np.array([wilson(int(k), int(n)) for k, n in zip(k_tot, n_tot)])
-            ax.errorbar(x, 100 * p, yerr=[100 * (p - ci[:, 0]), 100 * (ci[:, 1] - p)],
+            ax.errorbar(x, 100 * p, yerr=[100 * np.clip(p - ci[:, 0], 0, None),
+                                         100 * np.clip(ci[:, 1] - p, 0, None)],
                         marker='o', capsize=3, label=what)
         ax.set_xticks(x, [json.loads(s) if not s.startswith('[') else s for s in labels],
                       rotation=20)
