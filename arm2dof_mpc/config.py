@@ -98,7 +98,7 @@ def _plant(name: str, unit: str, doc: str, **kw: Any) -> Any:
 
 @dataclass
 class Settings:
-    """All parameters, flat, with the names of the ROS 2 parameter file (doc/design.md, Conventions)."""
+    """All parameters, flat, with the names of the ROS 2 parameter file (doc/design.md)."""
 
     # ---- arm (paper Table I) ----
     m1: float = _p(1.0, 'float', 'kg', 'mass of link 1', low=0.0, low_open=True)

@@ -209,7 +209,7 @@ def _solve_figure(plt, t, times: dict, slack, settings: Settings, prefix: str):
 
 
 def _compute_times(columns: Mapping[str, Any]) -> dict:
-    """The per-sample times to plot: feedback + preparation (advanced-step) or the solve."""
+    """Return the per-sample times to plot: feedback + preparation (advanced-step) or solve."""
     def finite(name):
         v = _col(columns, name)
         return v if v is not None and np.any(np.isfinite(v)) else None

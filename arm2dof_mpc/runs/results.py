@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Run folders: trajectory.csv and summary.json (doc/design.md, Conventions; keys in the README), and the metrics in them."""
+"""Run folders: trajectory.csv and summary.json (keys in the README), and their metrics."""
 
 from __future__ import annotations
 

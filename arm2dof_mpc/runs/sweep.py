@@ -440,8 +440,8 @@ def plot_rates(plan: SweepPlan, table: Sequence[Mapping[str, Any]], path: Path) 
                 n_tot[j] += r['n']
             p = np.where(n_tot > 0, k_tot / np.maximum(n_tot, 1), np.nan)
             ci = np.array([wilson(int(k), int(n)) for k, n in zip(k_tot, n_tot)])
-            ax.errorbar(x, 100 * p, yerr=[100 * np.clip(p - ci[:, 0], 0, None),
-                                         100 * np.clip(ci[:, 1] - p, 0, None)],
+            yerr = [100 * np.clip(p - ci[:, 0], 0, None), 100 * np.clip(ci[:, 1] - p, 0, None)]
+            ax.errorbar(x, 100 * p, yerr=yerr,
                         marker='o', capsize=3, label=what)
         ax.set_xticks(x, [json.loads(s) if not s.startswith('[') else s for s in labels],
                       rotation=20)
