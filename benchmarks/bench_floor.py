@@ -120,9 +120,10 @@ def main(argv=None) -> int:
         over = float(np.mean(np.any(np.abs(U) > s.tau_max, axis=1)))
         print(f'   {factor:8g}  {rms:13.3f}  {np.round(U.std(0), 2).tolist()!s:16s}  '
               f'{over:6.1%} of samples')
-    print("\n   The paper's weights (factor 1) already need torques beyond the limit in a "
-          'large share of the\n   samples just to hold the arm against the estimation error; '
-          'lower gains hold it less still.')
+    print(f'\n   Weights of {Path(args.config).name}: q_diag {list(s.q_diag)}, r_diag '
+          f'{list(s.r_diag)}. Higher gains (smaller R) hold the\n   angles closer only with '
+          'torques beyond the limit in more samples; lower gains need the limit less often but '
+          'hold\n   the arm less still.')
     return 0
 
 
