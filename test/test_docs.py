@@ -48,3 +48,32 @@ def test_config_files_are_up_to_date():
     from arm2dof_tools import configs
 
     assert configs.main(['--check']) == 0, 'run python -m arm2dof_tools.configs'
+
+
+def test_readme_speaks_to_users():
+    """First screen: what, prerequisites, the two commands; no development history."""
+    text = docs.README.read_text()
+    first = '\n'.join(text.splitlines()[:40])
+    for needed in ('Prerequisites', 'Python 3.11 or 3.12', 'make demo', 'make test',
+                   '.venv/bin/activate'):
+        assert needed in first, needed
+    for history in ('this session', 'previous session', 'last session', 'before RescuedSolver',
+                    'DESIGN.md'):
+        assert history not in text, history
+
+
+def test_readme_commands_and_links_exist():
+    """Every benchmark script, config file and doc/ page the README names exists."""
+    import re
+
+    root = docs.README.parent
+    text = docs.README.read_text()
+    named = set(re.findall(r'(benchmarks/\w+\.py|config/\w+\.yaml|doc/[\w.]+)', text))
+    assert any(n.startswith('benchmarks/') for n in named)
+    missing = sorted(n for n in named if not (root / n).exists())
+    assert not missing, missing
+    for page in ('doc/design.md', 'doc/performance.md'):
+        assert page in named
+        assert not re.search(r'DESIGN\.md|this session', (root / page).read_text()), page
+    cited = [str(p) for p in (root / 'arm2dof_mpc').rglob('*.py') if 'DESIGN.md' in p.read_text()]
+    assert not cited, f'the code cites an absent DESIGN.md (doc/design.md is the design): {cited}'
