@@ -10,7 +10,7 @@ import math
 from arm2dof_mpc.commands.cli import Command, load_config
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.ros.demo import run_demo
-from arm2dof_mpc.runs.results import outcome
+from arm2dof_mpc.runs.results import outcome, timing
 from arm2dof_mpc.runs.run_folder import prepare_out_dir
 
 __all__ = ['COMMAND']
@@ -45,9 +45,7 @@ def run(args: argparse.Namespace) -> int:
     clearance = s.get('min_clearance_m')
     _say(f'demo: {outcome(s)}, min clearance '
          f'{clearance if clearance is None else round(clearance, 3)} m, max |omega| '
-         f'{s.get("max_abs_omega", math.nan):.2f} rad/s, solve median '
-         f'{s.get("solve_ms_median", math.nan):.1f} ms, max {s.get("solve_ms_max", math.nan):.1f}'
-         f' ms, {s.get("deadline_misses", "?")} deadline misses')
+         f'{s.get("max_abs_omega", math.nan):.2f} rad/s; {timing(s)}')
     _say('demo: exit codes ' + ', '.join(f'{k} {v}' for k, v in res.exit_codes.items()))
     match = 'match' if res.recorded == res.bag_counts else 'DO NOT match'
     _say(f'demo: bag      {res.bag} ({sum(res.bag_counts.values())} messages; counts {match} '

@@ -10,7 +10,7 @@ import sys
 
 from arm2dof_mpc.commands.cli import Command, load_config
 from arm2dof_mpc.errors import ConfigError
-from arm2dof_mpc.runs.results import outcome
+from arm2dof_mpc.runs.results import outcome, timing
 from arm2dof_mpc.runs.run_folder import prepare_out_dir
 from arm2dof_mpc.runs.simulation import run_simulation
 
@@ -45,10 +45,8 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_out_dir(args.out, args.force)
     summary = run_simulation(settings, out, args.seed, args.duration, progress=_progress,
                              plots=not args.no_plots, config_path=str(args.config))
-    print(f'simulate: {outcome(summary)}, min clearance {summary["min_clearance_m"]:.3f} m, '
-          f'solve median {summary.get("solve_ms_median", math.nan):.1f} ms, max '
-          f'{summary.get("solve_ms_max", math.nan):.1f} ms, {summary["deadline_misses"]} deadline '
-          f'misses, {summary["fallbacks"]} fallbacks')
+    print(f'simulate: {outcome(summary)}, min clearance {summary["min_clearance_m"]:.3f} m; '
+          f'{timing(summary)}, {summary["fallbacks"]} fallbacks')
     print(f'wrote {out}: ' + ', '.join(['summary.json', 'trajectory.csv'] + summary['figures']))
     return 0 if summary['success'] else 1
 

@@ -15,7 +15,7 @@ from arm2dof_mpc.control import model
 import numpy as np
 
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
-           'holding_keys', 'time_figures', 'outcome', 'FALL_TOL', 'BOX_TOL',
+           'holding_keys', 'time_figures', 'outcome', 'timing', 'FALL_TOL', 'BOX_TOL',
            'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
            'REACH_TOL']
 
@@ -146,6 +146,22 @@ def outcome(summary: Mapping[str, Any]) -> str:
     if rms is not None:
         line += f' (holding RMS {rms:.3f} rad)'
     return line
+
+
+def timing(summary: Mapping[str, Any]) -> str:
+    """One line on the compute times: feedback and preparation (advanced-step), or solves."""
+    def ms(key):
+        v = summary.get(key)
+        return '?' if v is None or not math.isfinite(float(v)) else f'{float(v):.2f}'
+
+    if summary.get('feedback_ms_median') is not None and \
+            summary.get('preparation_ms_median') is not None:
+        line = (f'feedback median {ms("feedback_ms_median")} ms, max {ms("feedback_ms_max")} '
+                f'ms; preparation median {ms("preparation_ms_median")} ms, '
+                f'{summary.get("preparation_overruns", "?")} overruns')
+    else:
+        line = f'solve median {ms("solve_ms_median")} ms, max {ms("solve_ms_max")} ms'
+    return line + f'; {summary.get("deadline_misses", "?")} deadline misses'
 
 
 def _finite_or_none(v: float) -> float | None:
