@@ -46,7 +46,7 @@
     obstacle_margin: 0.1  # [m] MPC keeps link 2 this far outside the circles (estimation error)
     omega_margin: 0.0  # [rad/s] MPC keeps the planned speeds this far below omega_max
     slack_weight: 10000.0  # [-] L1 penalty on softened state constraints (speed, objects)
-    ekf_process_std: [0.0005, 0.0005, 0.005, 0.005]  # [rad, rad, rad/s, rad/s] EKF process noise std per sample
+    ekf_process_std: [0.01, 0.01, 0.1, 0.1]  # [rad, rad, rad/s, rad/s] EKF process noise std per sample (also covers the model's error: a plant that differs from the model)
     ekf_prior_std: [0.02, 0.02, 0.02, 0.02]  # [rad, rad, rad/s, rad/s] EKF: std of the prior initial_state, fused with a consistent first measurement
     delay_compensation: true  # [-] solve from the estimate predicted by the measured computation delay
     fallback_cold_start: 3  # [-] cold-start the solver after this many failures in a row

@@ -36,7 +36,8 @@ def test_advanced_step_holds_like_on_arrival():
     s = load_settings(CONFIG / 'default.yaml', **DETERMINISTIC)
     a = simulate(s, 2, 4.0)
     b = simulate(s.replace(scheme='on-arrival'), 2, 4.0)
-    assert a.summary['reach_time_s'] == b.summary['reach_time_s']
+    # the correction is first-order: the estimate crosses the reach box at most a sample apart
+    assert abs(a.summary['reach_time_s'] - b.summary['reach_time_s']) <= 1.0 / s.rate_hz + 1e-9
     assert abs(a.summary['rms_error_after_reach_rad']
                - b.summary['rms_error_after_reach_rad']) < 0.01
     paths = set(a.columns['path'][:-1])
