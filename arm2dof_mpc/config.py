@@ -215,10 +215,15 @@ class Settings:
     slack_weight: float = _p(1e4, 'float', '-',
                              'L1 penalty on softened state constraints (speed, objects)',
                              low=0.0, low_open=True, used_by='mpc')
-    ekf_process_std: list = _p([0.01, 0.01, 0.1, 0.1], 'floats', 'rad, rad, rad/s, rad/s',
-                               'EKF process noise std per sample (also covers the model\'s '
-                               'error: a plant that differs from the model)', length=4,
-                               low=0.0, low_open=True, used_by='mpc')
+    ekf_process_std: list = _p([5e-4, 5e-4, 5e-3, 5e-3], 'floats', 'rad, rad, rad/s, rad/s',
+                               'EKF process noise std per sample', length=4, low=0.0,
+                               low_open=True, used_by='mpc')
+    ekf_model_error: float = _p(0.0, 'float', '-',
+                                "EKF: relative error of the model's accelerations, for an arm "
+                                'whose masses or lengths may differ from these: process noise '
+                                'of this share of |acceleration| per joint (0.4 measured for '
+                                '20 % off; slower reaches on an exact model); 0 = off',
+                                low=0.0, high=10.0, used_by='mpc')
     ekf_prior_std: list = _p([0.02, 0.02, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
                              'EKF: std of the prior initial_state, fused with a consistent '
                              'first measurement', length=4, low=0.0, low_open=True,

@@ -7,7 +7,8 @@ One `arm2dof sweep` per row group, on config/default.yaml (held-out seeds): the 
 and l2 x0.8 / x1.2 (plant.*: the controller keeps its model), a plant-only torque limit of
 8 N m, an input delay of 0 / 10 / 25 ms the controller does not know of, the noise std 0.1 ..
 0.3 (the EKF told the same), and the sample rate 10 / 20 / 50 Hz with the horizon kept at
-2 s. Every figure comes from the sweep files (kept in --out, resumable).
+2 s. The mass and length rows also with `ekf_model_error: 0.4` (the EKF told that the model
+may be off). Every figure comes from the sweep files (kept in --out, resumable).
 Usage: python benchmarks/bench_robustness.py [--hold-seeds 1000..1099]
        [--swing-seeds 1000..1049] [--only NAME,...] [--out DIR]
 """
@@ -22,12 +23,14 @@ from sweeps import f, pct, sweep
 
 NOISE = ','.join(f'[{v},{v},{v},{v}]' for v in (0.1, 0.2, 0.25, 0.3))
 GROUPS = {
-    'mass': 'plant.m2=0.8,1.2',
-    'length': 'plant.l2=0.8,1.2',
-    'torque': 'plant.tau_max=8.0',
-    'delay': 'plant.input_delay=0.0,0.01,0.025',
-    'noise': f'noise_std={NOISE}',
-    'rate': 'rate_hz+dt+horizon=[10,0.1,20],[20,0.05,40],[50,0.02,100]',
+    'mass': ['plant.m2=0.8,1.2'],
+    'mass-aware': ['plant.m2=0.8,1.2', 'ekf_model_error=0.4'],
+    'length': ['plant.l2=0.8,1.2'],
+    'length-aware': ['plant.l2=0.8,1.2', 'ekf_model_error=0.4'],
+    'torque': ['plant.tau_max=8.0'],
+    'delay': ['plant.input_delay=0.0,0.01,0.025'],
+    'noise': [f'noise_std={NOISE}'],
+    'rate': ['rate_hz+dt+horizon=[10,0.1,20],[20,0.05,40],[50,0.02,100]'],
 }
 
 
@@ -46,10 +49,10 @@ def main() -> int:
           'min clearance m (runs < 0) | max true omega p95 |')
     print('|---|---|---|---|---|---|---|---|')
     for name in args.only.split(','):
-        spec = GROUPS[name]
-        hold = sweep(out / f'{name}-hold', 'default.yaml', args.hold_seeds, 'target', [spec])[0]
+        sets = GROUPS[name]
+        hold = sweep(out / f'{name}-hold', 'default.yaml', args.hold_seeds, 'target', sets)[0]
         swing = sweep(out / f'{name}-swing', 'default.yaml', args.swing_seeds, 'hanging',
-                      [spec])[0]
+                      sets)[0]
         for h, s in zip(hold, swing):
             label = ', '.join(f'{k} = {v}' for k, v in h['values'].items())
             print(f'| {label} | {pct(h["falls"])} | {pct(h["rms_high"])} | '

@@ -46,7 +46,8 @@
     obstacle_margin: 0.1  # [m] MPC keeps link 2 this far outside the circles (estimation error)
     omega_margin: 0.0  # [rad/s] MPC keeps the planned speeds this far below omega_max
     slack_weight: 10000.0  # [-] L1 penalty on softened state constraints (speed, objects)
-    ekf_process_std: [0.01, 0.01, 0.1, 0.1]  # [rad, rad, rad/s, rad/s] EKF process noise std per sample (also covers the model's error: a plant that differs from the model)
+    ekf_process_std: [0.0005, 0.0005, 0.005, 0.005]  # [rad, rad, rad/s, rad/s] EKF process noise std per sample
+    ekf_model_error: 0.0  # [-] EKF: relative error of the model's accelerations, for an arm whose masses or lengths may differ from these: process noise of this share of |acceleration| per joint (0.4 measured for 20 % off; slower reaches on an exact model); 0 = off
     ekf_prior_std: [0.02, 0.02, 0.02, 0.02]  # [rad, rad, rad/s, rad/s] EKF: std of the prior initial_state, fused with a consistent first measurement
     delay_compensation: true  # [-] solve from the estimate predicted by the measured computation delay
     fallback_cold_start: 3  # [-] cold-start the solver after this many failures in a row

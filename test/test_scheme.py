@@ -25,7 +25,8 @@ def test_on_arrival_reproduces_the_trajectory_of_before(cfg, seed):
     # the reference was made with the weights of its time: the paper's (no schedule)
     paper = 'paper.yaml' if cfg == 'default' else 'paper_near_obstacles.yaml'
     s = load_settings(CONFIG / paper, scheme='on-arrival',
-                      ekf_process_std=[0.002, 0.002, 0.02, 0.02], **DETERMINISTIC)
+                      ekf_process_std=[0.002, 0.002, 0.02, 0.02], ekf_model_error=0.0,
+                      **DETERMINISTIC)
     cols = simulate(s, seed, 3.0).columns
     for c in results.TRUE_COLUMNS:
         np.testing.assert_array_equal(np.asarray(cols[c], float), ref[c], err_msg=c)

@@ -119,8 +119,10 @@ class ControlLoop:
             return near
         x, P = est.x, est.P
         for h, u in segs:
+            Q = est.process_noise(est.rate(x, u), h) if est.model_error else \
+                est.Qw * (h / est.dt)
             x, A = est.propagate(x, u, h)
-            P = A @ P @ A.T + est.Qw * (h / est.dt)
+            P = A @ P @ A.T + Q
         self._prediction = (key, x, P)
         return x, P
 
@@ -140,7 +142,7 @@ class ControlLoop:
                 or not np.array_equal(np.asarray(u_t, float).ravel(), ah['u'])):
             return None
         eps = t - ah['t']
-        return ah['x'] + ah['f'] * eps, ah['P'] + est.Qw * (max(eps, 0.0) / est.dt)
+        return ah['x'] + ah['f'] * eps, ah['P'] + est.process_noise(ah['f'], max(eps, 0.0))
 
     def _advance(self, t: float, u_at_t=None) -> None:
         """Predict the estimate to t under the torques in force (pending switches applied)."""

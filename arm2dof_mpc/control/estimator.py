@@ -22,10 +22,17 @@ class StateEstimator:
 
     EKF model: x_{k+1} = F(x_k, u_k) + w_k (F = one RK4 step over the sample time), w_k with
     std `process_std`; z_k = x_k + v_k with std `measurement_std` (the sensor noise).
+
+    `model_error` (relative, 0 = off) adds the error of a model whose masses or lengths are a
+    little off: an acceleration error of model_error * |qdd| per joint, held over the step
+    (angle and speed errors h^2/2 and h times it, correlated). Where the arm accelerates hard
+    (the swing-up) the filter then trusts the measurements more; near rest, where the model is
+    good, it keeps the small process noise and a smooth estimate.
     """
 
     def __init__(self, arm: ArmParams, dt: float, mode: str = 'ekf', measurement_std=0.25,
-                 process_std=(0.002, 0.002, 0.02, 0.02), rk4_steps: int = 10) -> None:
+                 process_std=(0.002, 0.002, 0.02, 0.02), rk4_steps: int = 10,
+                 model_error: float = 0.0) -> None:
         if mode not in ESTIMATORS:
             raise ConfigError(f'estimator = {mode!r}: unknown; allowed: {", ".join(ESTIMATORS)}')
         self.mode = mode
@@ -37,6 +44,9 @@ class StateEstimator:
         # a zero measurement std would make the filter singular; floor it
         self.R = np.diag(np.maximum(r, 1e-6) ** 2)
         self.Qw = np.diag(q ** 2)
+        if not model_error >= 0:
+            raise ConfigError('estimator model error must be >= 0')
+        self.model_error = float(model_error)
         x = ca.SX.sym('x', NX)
         u = ca.SX.sym('u', NU)
         h = ca.SX.sym('h')
@@ -49,7 +59,8 @@ class StateEstimator:
     @classmethod
     def from_settings(cls, s: Settings) -> StateEstimator:
         """Build the estimator a parameter file describes (sample time 1 / rate_hz)."""
-        est = cls(s.arm(), 1.0 / s.rate_hz, s.estimator, s.noise_std, s.ekf_process_std)
+        est = cls(s.arm(), 1.0 / s.rate_hz, s.estimator, s.noise_std, s.ekf_process_std,
+                  model_error=s.ekf_model_error)
         est.default_prior = (s.x0, s.ekf_prior_std)
         est.reset(*est.default_prior)
         return est
@@ -85,6 +96,17 @@ class StateEstimator:
         return np.asarray(self._rate(np.asarray(x, float).reshape(NX),
                                      np.asarray(u, float).reshape(NU)), float).ravel()
 
+    def process_noise(self, f, h: float) -> np.ndarray:
+        """Process noise covariance over h [s] from a state whose rate dx/dt is f."""
+        Q = self.Qw * (h / self.dt)
+        if self.model_error > 0 and h > 0:
+            da = self.model_error * np.abs(np.asarray(f, float)[2:])   # [rad/s^2] per joint
+            g = np.array([0.5 * h * h, h])                            # angle, speed
+            for j in range(NX // 2):
+                idx = np.array([j, j + NX // 2])
+                Q[np.ix_(idx, idx)] += da[j] ** 2 * np.outer(g, g)
+        return Q
+
     def predict(self, u, dt: float | None = None) -> np.ndarray | None:
         """Propagate the estimate over dt [s] under the applied torque u (no measurement)."""
         if self.x is None:
@@ -92,8 +114,10 @@ class StateEstimator:
         h = self.dt if dt is None else float(dt)
         if self.mode == 'none' or h <= 0:
             return self.x
+        Q = self.process_noise(self.rate(self.x, u), h) if self.model_error else \
+            self.Qw * (h / self.dt)
         self.x, A = self.propagate(self.x, u, h)
-        self.P = A @ self.P @ A.T + self.Qw * (h / self.dt)
+        self.P = A @ self.P @ A.T + Q
         return self.x
 
     def correct(self, z) -> np.ndarray:
