@@ -27,6 +27,7 @@ import time
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.runs.results import FALL_TOL
 from arm2dof_mpc.runs.run_folder import write_run_parameters
 from arm2dof_mpc.topics import DIAG_NAME, GROUND_TRUTH, JOINT_STATES
 import numpy as np
@@ -242,12 +243,17 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
         held = bool(truth) and bool(upright.all())
         fallen = np.any(err > 1.0, axis=1)  # [rad] a fall, not a wobble
         falls = int(np.sum(fallen[1:] & ~fallen[:-1]) + (fallen[0] if len(fallen) else 0))
+        # as the holding sweep counts them (the error leaves FALL_TOL = 0.5 rad), per minute
+        out_ = err.max(axis=1) > FALL_TOL if len(err) else np.zeros(0, bool)
+        sweep_falls = int(np.sum(out_[1:] & ~out_[:-1]) + (out_[0] if out_.size else 0))
+        held_min = len(truth) / settings.rate_hz / 60.0
         lines.append(f'soak: {minutes:g} min at {settings.rate_hz:g} Hz, reached after '
                      f'{(reach - t0) if reach else math.nan:.1f} s; after that '
                      f'{len(truth)} samples, {upright.mean() * 100 if truth else 0:.2f} % upright '
                      f'(max angle error {err.max(axis=0).round(3).tolist() if truth else "-"} '
                      f'rad, held throughout: {"yes" if held else "NO"}, falls beyond 1 rad: '
-                     f'{falls}), nodes alive: '
+                     f'{falls}; beyond {FALL_TOL:g} rad: {sweep_falls} = '
+                     f'{sweep_falls / max(held_min, 1e-9):.2f} per minute), nodes alive: '
                      f'{"yes" if alive else "NO"}, bad commands {system.bad_commands()}')
         mem_ok = True
         for name, series in rss.items():

@@ -18,7 +18,7 @@ from pathlib import Path
 import tempfile
 
 from arm2dof_mpc.runs.sweep import read_results, TIMING_COLUMNS
-from sweeps import f, pct, sweep
+from sweeps import f, falls_per_minute, pct, sweep
 
 
 def _rows(out: Path) -> list:
@@ -54,6 +54,9 @@ def main() -> int:
     print(f'\nwall time of the default sweep: 1 worker {walls["default-w1"]:.0f} s, 2 workers '
           f'{walls["default-w2"]:.0f} s; rows identical (outside the wall-time columns): '
           f'{"yes" if same else "NO"}')
+    k, minutes, rate = falls_per_minute(out / 'default-w2')
+    print(f'default sweep: {k} falls in {minutes:.1f} min after the reach = {rate:.2f} per minute '
+          '(the rate the soak of bench_faults.py is compared with)')
     return 0 if same else 1
 
 

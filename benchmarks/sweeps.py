@@ -45,3 +45,15 @@ def pct(rate: tuple) -> str:
 def f(v: float, fmt: str = '.3f') -> str:
     """Format a number, or '-' when there is none."""
     return format(v, fmt) if math.isfinite(v) else '-'
+
+
+def falls_per_minute(out: Path) -> tuple[int, float, float]:
+    """(falls, minutes after the reach, falls per minute) over the runs of a sweep folder."""
+    falls, minutes = 0, 0.0
+    for r in read_results(out):
+        reach = r.get('reach_time_s')
+        if reach in (None, ''):
+            continue
+        falls += int(float(r['falls']))
+        minutes += (float(r['duration_s']) - float(reach)) / 60.0
+    return falls, minutes, falls / minutes if minutes else math.nan

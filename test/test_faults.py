@@ -219,10 +219,13 @@ def test_injected_solver_failures_then_recovery(tmp_path):
         t0, end = _run(system, 9.0)
         st = system.witness.statuses(DIAG_NAME, t0, end)
         injected = [(t, s) for t, s in st if 'Injected_Failure' in s.message]
-        # ten failed solves; with advanced-step a failed preparation's fallback can give way
-        # to a solve on arrival (itself failed) when the arm moved too far from the plan
-        failures = [int(kv.value) for _, s in st for kv in s.values if kv.key == 'solver_failures']
-        assert failures[-1] - failures[0] == 10 and injected, [s.message for _, s in st]
+        # exactly ten injected failures; the arm the fallbacks disturbed may make a real solve
+        # fail too (a cold solve over the budget on a loaded machine), counted on top
+        values = [{kv.key: kv.value for kv in s.values} for _, s in st]
+        made = [int(v['injected_failures']) for v in values]
+        failures = [int(v['solver_failures']) for v in values]
+        assert made[0] == 0 and made[-1] == 10 and injected, [s.message for _, s in st]
+        assert failures[-1] - failures[0] >= 10, [s.message for _, s in st]
         assert all(s.level == WARN for _, s in injected)
         last = injected[-1][0]
         after = [s for t, s in st if t > last]

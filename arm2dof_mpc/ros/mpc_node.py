@@ -223,6 +223,8 @@ class MpcNode(Node):
                                      if self.loop.advanced is not None else 0),
             'path': step.path,
         }
+        if self.controller.injector.active:  # TEST HOOK: the failures it made (of solver_failures)
+            values['injected_failures'] = self.controller.injector.injected
         status = DiagnosticStatus(name=DIAG_NAME, hardware_id='arm2dof')
         if step.fallback and self.controller.plan[1] is None:
             status.level = DiagnosticStatus.ERROR
