@@ -81,8 +81,10 @@ def test_bad_measurements_rejected_per_kind(upright):
     after = system.mpc_values(end + 0.5)
     got = {k: int(after[f'rejected_{k}']) - int(before[f'rejected_{k}']) for k in REJECT_KINDS}
     dropped = int(after['measurements_dropped']) - int(before['measurements_dropped'])
+    log = [ln for ln in system.node('mpc_node').output().splitlines()
+           if 'outlier' in ln or 'far outside' in ln or 'dropped' in ln or 'jump' in ln]
     # real measurements of an arm the faults disturbed may be outliers too
-    assert got['outlier'] >= want['outlier'], (got, want)
+    assert got['outlier'] >= want['outlier'], (got, want, dropped, log[-12:])
     got['outlier'] = want['outlier']
     # a bad message replaced in the depth-1 queue by a newer one (the node was busy) never
     # reaches the check: it shows as a dropped sample instead

@@ -245,6 +245,9 @@ class MpcNode(Node):
         status.values.append(KeyValue(key='delay_compensation_ms',
                                       value=_fmt(values['delay_compensation_ms'])))
         status.values.append(KeyValue(key='coasted', value=str(coasted).lower()))
+        if 'injected_failures' in values:
+            status.values.append(KeyValue(key='injected_failures',
+                                          value=_fmt(values['injected_failures'])))
         msg = DiagnosticArray()
         msg.header.stamp = ns_to_stamp(now_ns)
         msg.status = [status, self._measurement_status(now_ns)]
