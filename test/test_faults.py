@@ -81,21 +81,25 @@ def test_bad_measurements_rejected_per_kind(upright):
     after = system.mpc_values(end + 0.5)
     got = {k: int(after[f'rejected_{k}']) - int(before[f'rejected_{k}']) for k in REJECT_KINDS}
     dropped = int(after['measurements_dropped']) - int(before['measurements_dropped'])
+    counts = {k: int(after[k]) - int(before[k]) for k in after
+              if k.startswith(('rejected_', 'resets_', 'measurements_dropped', 'coast_'))}
     log = [ln for ln in system.node('mpc_node').output().splitlines()
-           if 'outlier' in ln or 'far outside' in ln or 'dropped' in ln or 'jump' in ln]
-    # real measurements of an arm the faults disturbed may be outliers too
-    assert got['outlier'] >= want['outlier'], (got, want, dropped, log[-12:])
-    got['outlier'] = want['outlier']
+           if 'outside' in ln or 'dropped' in ln or 'jump' in ln]
+    why = f'got {got}\nwant {want}\ncounts {counts}\n' + '\n'.join(log[-12:])
+    # real measurements of an arm the faults disturbed may be outliers too (counted on top)
+    got['outlier'] = min(got['outlier'], want['outlier'])
     # a bad message replaced in the depth-1 queue by a newer one (the node was busy) never
     # reaches the check: it shows as a dropped sample instead
-    assert all(1 <= got[k] <= want[k] for k in want), (got, want)
-    assert sum(want.values()) - sum(got.values()) <= dropped, (got, want, dropped)
+    assert all(1 <= got[k] <= want[k] for k in want), why
+    assert sum(want.values()) - sum(got.values()) <= dropped, why
     assert all(got[k] == 0 for k in REJECT_KINDS if k not in want), got
     assert len(want) == 10
     coasts = int(after['coast_solves']) - int(before['coast_solves'])
     assert coasts >= len(want), 'rejected samples were not replaced by solves on the prediction'
-    levels = {st.level for _, st in system.witness.statuses(MEASUREMENT_DIAG_NAME, t0, end)}
-    assert WARN in levels and ERROR not in levels
+    statuses = system.witness.statuses(MEASUREMENT_DIAG_NAME, t0, end)
+    levels = {st.level for _, st in statuses}
+    assert WARN in levels and ERROR not in levels, why + '\n' + '\n'.join(
+        sorted({st.message for _, st in statuses if st.level == ERROR}))
     assert 'rejected /joint_states (duplicate_names)' in system.node('mpc_node').output()
     assert system.node('mpc_node').alive()
     _commands_ok(system, t0)

@@ -197,7 +197,7 @@ def test_values_have_every_kind(sup):
 def test_failure_injector():
     """Solves 3..5 report failure (fallback, finite bounded torque), then the solver recovers."""
     # no wall-time failure on a loaded machine
-    s = Settings(deadline=5.0, solve_budget=5.0, inject_solver_failures=3,
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, inject_solver_failures=3,
                  inject_failures_after=2)
     mpc = MpcController(s)
     inj = mpc.injector
@@ -211,7 +211,7 @@ def test_failure_injector():
 
 def test_injected_failures_survive_a_live_problem_change():
     """An object moved within reach at run time switches problems; injection goes on."""
-    s = Settings(deadline=5.0, solve_budget=5.0, inject_solver_failures=3,
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, inject_solver_failures=3,
                  inject_failures_after=2)
     mpc = MpcController(s)
     first = [mpc.solve(np.zeros(4)) for _ in range(2)]
@@ -227,7 +227,7 @@ def test_injected_failures_survive_a_live_problem_change():
 
 def test_used_up_plan_gives_zero_torque():
     """Failing for longer than the horizon: the plan's torques, then zero (not its last one)."""
-    s = Settings(deadline=5.0, solve_budget=5.0, fallback_cold_start=1000,
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, fallback_cold_start=1000,
                  inject_solver_failures=20 + 3, inject_failures_after=1)
     mpc = MpcController(s)
     first = mpc.solve(np.zeros(4))
@@ -244,7 +244,7 @@ def test_cold_start_resumes_from_the_failed_iterate():
     from arm2dof_mpc.runs.simulation import simulate
 
     s = Settings(initial_state=[-2.0, 1.0, -9.0, 5.0], max_iter=15, deadline=5.0,
-                 solve_budget=5.0)
+                 solve_budget=5.0, deterministic=True)
     summary = simulate(s, 0, 8.0).summary
     # starting every cold solve afresh from the held state failed 72 of 80 solves
     assert summary['solver_failures'] < 30, summary
@@ -273,7 +273,8 @@ def test_without_a_plan_the_fallback_brakes_excess_speed():
     from arm2dof_mpc import model
     from arm2dof_mpc.control.plant import Plant
 
-    s = Settings(deadline=5.0, solve_budget=5.0, initial_state=[-2.0, 1.0, -9.0, 5.0],
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True,
+                 initial_state=[-2.0, 1.0, -9.0, 5.0],
                  noise_std=[0.0] * 4, inject_solver_failures=1000)
     mpc = MpcController(s)
     np.testing.assert_array_equal(mpc.brake(np.array([0.0, 0.0, 2.0, -2.4])), [0.0, 0.0])
@@ -297,7 +298,7 @@ def test_wound_up_angles_are_not_unwound():
 
     turns = -20 * math.pi
     s = Settings(initial_state=[math.pi, turns, 0.0, 0.0], noise_std=[0.0] * 4, deadline=5.0,
-                 solve_budget=5.0)
+                 solve_budget=5.0, deterministic=True)
     mpc = MpcController(s)
     step = mpc.solve(np.array([math.pi, turns + 0.05, 0.0, 0.0]))
     assert step.success and abs(step.X[0][1] - (turns + 0.05)) < 1e-9  # the caller's angles
