@@ -7,8 +7,9 @@ One `arm2dof sweep` per row group, on config/default.yaml (held-out seeds): the 
 and l2 x0.8 / x1.2 (plant.*: the controller keeps its model), a plant-only torque limit of
 8 N m, an input delay of 0 / 10 / 25 ms the controller does not know of, the noise std 0.1 ..
 0.3 (the EKF told the same), and the sample rate 10 / 20 / 50 Hz with the horizon kept at
-2 s. The mass and length rows also with `ekf_model_error: 0.4` (the EKF told that the model
-may be off). Every figure comes from the sweep files (kept in --out, resumable).
+2 s (solving on arrival: see GROUPS). The mass and length rows also with
+`ekf_model_error: 0.4` (the EKF told that the model may be off). Every figure comes from
+the sweep files (kept in --out, resumable).
 Usage: python benchmarks/bench_robustness.py [--hold-seeds 1000..1099]
        [--swing-seeds 1000..1049] [--only NAME,...] [--out DIR]
 """
@@ -30,7 +31,10 @@ GROUPS = {
     'torque': ['plant.tau_max=8.0'],
     'delay': ['plant.input_delay=0.0,0.01,0.025'],
     'noise': [f'noise_std={NOISE}'],
-    'rate': ['rate_hz+dt+horizon=[10,0.1,20],[20,0.05,40],[50,0.02,100]'],
+    # on-arrival: at 50 Hz with N = 100 the advanced-step preparation (dense KKT
+    # sensitivity, 40-150 ms) would make this row take over an hour; the two schemes hold
+    # alike (bench_scheme.py), and a deterministic sweep has no real time to miss
+    'rate': ['rate_hz+dt+horizon=[10,0.1,20],[20,0.05,40],[50,0.02,100]', 'scheme=on-arrival'],
 }
 
 
