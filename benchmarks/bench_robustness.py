@@ -5,9 +5,9 @@ Robustness (issue 12): holding and swing-up rates when the plant or the sensors 
 
 One `arm2dof sweep` per row group, on config/default.yaml (held-out seeds): the plant's m2
 and l2 (with lc2) x0.8 / x1.2 (plant.*: the controller keeps its model), a plant-only
-torque limit of 8 N m, an input delay of 0 / 10 / 25 ms the controller does not know of, the noise std 0.1 ..
-0.3 (the EKF told the same), and the sample rate 10 / 20 / 50 Hz with the horizon kept at
-2 s (solving on arrival: see GROUPS). The mass and length rows also with
+torque limit of 8 N m, an input delay of 0 / 10 / 25 ms the controller does not know of,
+the noise std 0.1 .. 0.3 (the EKF told the same), and the sample rate 10 / 20 / 50 Hz with
+the horizon kept at 2 s (solving on arrival: see GROUPS). The mass and length rows also with
 `ekf_model_error: 0.4` (the EKF told that the model may be off). Every figure comes from
 the sweep files (kept in --out, resumable).
 Usage: python benchmarks/bench_robustness.py [--hold-seeds 1000..1099]
