@@ -87,6 +87,7 @@ def test_bad_measurements_rejected_per_kind(upright):
            if 'outside' in ln or 'dropped' in ln or 'jump' in ln]
     why = f'got {got}\nwant {want}\ncounts {counts}\n' + '\n'.join(log[-12:])
     # real measurements of an arm the faults disturbed may be outliers too (counted on top)
+    extra_outliers = max(0, got['outlier'] - want['outlier'])
     got['outlier'] = min(got['outlier'], want['outlier'])
     # a bad message replaced in the depth-1 queue by a newer one (the node was busy) never
     # reaches the check: it shows as a dropped sample instead
@@ -98,7 +99,11 @@ def test_bad_measurements_rejected_per_kind(upright):
     assert coasts >= len(want), 'rejected samples were not replaced by solves on the prediction'
     statuses = system.witness.statuses(MEASUREMENT_DIAG_NAME, t0, end)
     levels = {st.level for _, st in statuses}
-    assert WARN in levels and ERROR not in levels, why + '\n' + '\n'.join(
+    # a burst of 3 bad samples is 0.3 s without a valid one: ERROR (> max_measurement_gap
+    # 0.5 s) only when at least two more went missing around it (dropped under load, or real
+    # outliers of an arm the faults disturbed)
+    assert WARN in levels, why
+    assert ERROR not in levels or dropped + extra_outliers >= 2, why + '\n' + '\n'.join(
         sorted({st.message for _, st in statuses if st.level == ERROR}))
     assert 'rejected /joint_states (duplicate_names)' in system.node('mpc_node').output()
     assert system.node('mpc_node').alive()
