@@ -206,9 +206,9 @@ def test_solver_failures_fall_back_never_crash(tmp_path, args, status):
     """A solver that fails (almost) every time: fallbacks and WARN, finite bounded torques."""
     system = _system(tmp_path, mpc_args=args)
     try:
-        t0, end = _run(system, 6.0)
+        t0, end = _run(system, 9.0)  # 30 statuses of 90 samples: start-up on a loaded machine
         st = system.witness.statuses(DIAG_NAME, t0, end)
-        assert len(st) >= 30
+        assert len(st) >= 30, f'{len(st)} statuses in {end - t0:.1f} s'
         values = [{kv.key: kv.value for kv in s.values} for _, s in st]
         fallbacks = [s for _, s in st if 'fallback' in s.message or 'cannot control' in s.message]
         assert len(fallbacks) >= len(st) // 2
