@@ -52,7 +52,9 @@ def far_ocp():
 @pytest.mark.parametrize('solver', ['ipopt', 'fatrop', 'rti'])
 def test_backend_swings_up_without_noise(solver):
     """Each back-end takes the noise-free arm to the target, clear of the near objects."""
-    s = load_settings(NEAR, solver=solver, **NOISE_FREE)
+    # deterministic: iteration limits only, so a loaded machine cannot cut a solve short
+    # (seen: a rescued IPOPT solve ending at Solved_To_Acceptable_Level on a fresh clone)
+    s = load_settings(NEAR, solver=solver, deterministic=True, **NOISE_FREE)
     res = simulate(s, 0, 4.0)
     m = res.summary
     assert m['success'], m
