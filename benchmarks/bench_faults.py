@@ -210,6 +210,12 @@ def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
     return results, crashes
 
 
+def _entries(mask: np.ndarray) -> int:
+    """How many times a per-sample condition becomes true (a run that starts true counts)."""
+    mask = np.asarray(mask, bool)
+    return int(np.sum(mask[1:] & ~mask[:-1]) + (mask[0] if mask.size else 0))
+
+
 def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]]:
     """Run the plain system (no relay) for `minutes`; upright throughout, memory flat."""
     system = fh.FaultSystem(out, _params(out, settings), relay=False)
@@ -241,11 +247,9 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
         upright = np.all(err < fh.UPRIGHT_TOL, axis=1)
         alive = all(system.node(n).alive() for n in ('sim_node', 'mpc_node'))
         held = bool(truth) and bool(upright.all())
-        fallen = np.any(err > 1.0, axis=1)  # [rad] a fall, not a wobble
-        falls = int(np.sum(fallen[1:] & ~fallen[:-1]) + (fallen[0] if len(fallen) else 0))
+        falls = _entries(np.any(err > 1.0, axis=1))  # [rad] a fall, not a wobble
         # as the holding sweep counts them (the error leaves FALL_TOL = 0.5 rad), per minute
-        out_ = err.max(axis=1) > FALL_TOL if len(err) else np.zeros(0, bool)
-        sweep_falls = int(np.sum(out_[1:] & ~out_[:-1]) + (out_[0] if out_.size else 0))
+        sweep_falls = _entries(np.any(err > FALL_TOL, axis=1))
         held_min = len(truth) / settings.rate_hz / 60.0
         lines.append(f'soak: {minutes:g} min at {settings.rate_hz:g} Hz, reached after '
                      f'{(reach - t0) if reach else math.nan:.1f} s; after that '

@@ -119,8 +119,7 @@ class ControlLoop:
             return near
         x, P = est.x, est.P
         for h, u in segs:
-            Q = est.process_noise(est.rate(x, u), h) if est.model_error else \
-                est.Qw * (h / est.dt)
+            Q = est.step_noise(x, u, h)
             x, A = est.propagate(x, u, h)
             P = A @ P @ A.T + Q
         self._prediction = (key, x, P)

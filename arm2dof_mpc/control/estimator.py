@@ -107,6 +107,12 @@ class StateEstimator:
                 Q[np.ix_(idx, idx)] += da[j] ** 2 * np.outer(g, g)
         return Q
 
+    def step_noise(self, x, u, h: float) -> np.ndarray:
+        """Process noise covariance of a step of h [s] from x under u (no model call when off)."""
+        if not self.model_error:
+            return self.Qw * (h / self.dt)
+        return self.process_noise(self.rate(x, u), h)
+
     def predict(self, u, dt: float | None = None) -> np.ndarray | None:
         """Propagate the estimate over dt [s] under the applied torque u (no measurement)."""
         if self.x is None:
@@ -114,8 +120,7 @@ class StateEstimator:
         h = self.dt if dt is None else float(dt)
         if self.mode == 'none' or h <= 0:
             return self.x
-        Q = self.process_noise(self.rate(self.x, u), h) if self.model_error else \
-            self.Qw * (h / self.dt)
+        Q = self.step_noise(self.x, u, h)
         self.x, A = self.propagate(self.x, u, h)
         self.P = A @ self.P @ A.T + Q
         return self.x

@@ -223,8 +223,6 @@ class MpcNode(Node):
                                      if self.loop.advanced is not None else 0),
             'path': step.path,
         }
-        if self.controller.injector.active:  # TEST HOOK: the failures it made (of solver_failures)
-            values['injected_failures'] = self.controller.injector.injected
         status = DiagnosticStatus(name=DIAG_NAME, hardware_id='arm2dof')
         if step.fallback and self.controller.plan[1] is None:
             status.level = DiagnosticStatus.ERROR
@@ -245,9 +243,9 @@ class MpcNode(Node):
         status.values.append(KeyValue(key='delay_compensation_ms',
                                       value=_fmt(values['delay_compensation_ms'])))
         status.values.append(KeyValue(key='coasted', value=str(coasted).lower()))
-        if 'injected_failures' in values:
-            status.values.append(KeyValue(key='injected_failures',
-                                          value=_fmt(values['injected_failures'])))
+        inj = self.controller.injector
+        if inj.active:  # TEST HOOK: the failures it made (of solver_failures)
+            status.values.append(KeyValue(key='injected_failures', value=str(inj.injected)))
         msg = DiagnosticArray()
         msg.header.stamp = ns_to_stamp(now_ns)
         msg.status = [status, self._measurement_status(now_ns)]
