@@ -487,6 +487,31 @@ class FaultSystem:
             time.sleep(0.1)
         return None
 
+    def describe(self, what: str, seconds: float = 20.0) -> str:
+        """Tell what a failed wait needs to be understood: the arm, the controller, its log."""
+        now = time.monotonic()
+        lines = [what]
+        truth = self.witness.messages(GROUND_TRUTH, now - seconds)
+        if truth:
+            speeds = [float(np.max(np.abs(m.velocity[:2]))) for _, m in truth]
+            last = truth[-1][1]
+            lines.append(f'true arm, last {seconds:g} s: max |omega| {max(speeds):.2f} rad/s, '
+                         f'now q = {np.round(last.position[:2], 2).tolist()}, omega = '
+                         f'{np.round(last.velocity[:2], 2).tolist()}, error from upright '
+                         f'{self.witness.max_error(now - 1.0, now)} rad')
+        else:
+            lines.append(f'no ground truth in the last {seconds:g} s')
+        levels = Counter((st.level[0], st.message[:70])
+                         for _, st in self.witness.statuses(DIAG_NAME, now - seconds))
+        lines.append('controller statuses: ' + '; '.join(
+            f'{n} x level {lv} {msg!r}' for (lv, msg), n in levels.most_common(5)))
+        v = self.controller_values()
+        lines.append('controller counters: ' + ', '.join(f'{k}={v[k]}' for k in sorted(v)))
+        if self.instances.get('mpc_node'):
+            lines.append('mpc_node log (last 15 lines):')
+            lines += self.node('mpc_node').output().splitlines()[-15:]
+        return '\n'.join(lines)
+
     def mpc_values(self, since: float = -math.inf) -> dict[str, str]:
         """Return the newest measurement-supervisor counters of mpc_node."""
         return self.witness.values(MEASUREMENT_DIAG_NAME, since)
@@ -709,7 +734,8 @@ class CaseResult:
         rec = ('' if self.recovered_s is None
                else f' (upright again after {self.recovered_s:.1f} s)')
         lost = '-' if self.lost is None else str(self.lost)
-        flag = '' if self.ok else '  << FAILED: ' + '; '.join(self.notes)
+        flag = ('' if self.ok else '  << FAILED') + (
+            (': ' if self.ok is False else '  << ') + '; '.join(self.notes) if self.notes else '')
         return (f'{self.name:<34} | {self.injected:<38} | x{self.count:<4} | {self.did} | '
                 f'bad commands {self.bad_commands} | upright +3 s: {up}{rec} | '
                 f'lost in bag: {lost}{flag}')
@@ -735,6 +761,8 @@ def _judge(system: FaultSystem, res: CaseResult, end: float, recover: bool = Fal
     if recover:
         t = system.wait_upright(RECOVERY_TIMEOUT, since=end)
         res.recovered_s = None if t is None else t - end
+        if t is None:
+            res.notes.append(system.describe(f'not upright within {RECOVERY_TIMEOUT:g} s'))
     left = end + JUDGE_AFTER + 1.0 - time.monotonic()
     if left > 0:
         time.sleep(left)

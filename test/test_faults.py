@@ -22,11 +22,13 @@ import pytest
 from ros_probe import CONFIG
 
 # the suite asserts the fault handling, not the real-time margin: on a shared 2-core machine a
-# solve budget of the whole deadline keeps the controller's own failures out of the picture
-# (solves limited by iterations only were tried: under load a cold solve then blocked
-# mpc_node for up to 0.9 s and the arm fell at once)
+# solve budget of the whole deadline (and a preparation budget of 85 % of the period instead
+# of 60 %) keeps the controller's own failures out of the picture (solves limited by
+# iterations only were tried: under load a cold solve then blocked mpc_node for up to 0.9 s
+# and the arm fell at once)
 SETTINGS = load_settings(CONFIG)
-SETTINGS = SETTINGS.replace(solve_budget=SETTINGS.deadline)
+SETTINGS = SETTINGS.replace(solve_budget=SETTINGS.deadline,
+                            preparation_budget=0.85 / SETTINGS.rate_hz)
 UPRIGHT_WAIT = 120.0  # [s] swing-up (or a new one after a fall) on a loaded machine
 RUN_TIMEOUT = 120.0   # [s] generous bound of a wait for solves of a freshly started mpc_node
 PAUSE_SAMPLES = 10    # good samples solved on between two faults (about 1 s at 10 Hz)
@@ -55,7 +57,7 @@ def system(tmp_path_factory):
         sys_.start('mpc_node')
         sys_.start('sim_node')
         assert sys_.witness.wait_matched(), 'mpc_node or sim_node not matched'
-        assert sys_.wait_upright(UPRIGHT_WAIT) is not None, 'no swing-up'
+        assert sys_.wait_upright(UPRIGHT_WAIT) is not None, sys_.describe('no swing-up')
         sys_.start_recorder()  # after the nodes: must still lose nothing
         yield sys_
     finally:
@@ -66,7 +68,8 @@ def system(tmp_path_factory):
 @pytest.fixture
 def upright(system):
     """Wait until the arm is up (a previous fault may have dropped it), then hand over."""
-    assert system.wait_upright(UPRIGHT_WAIT) is not None, 'the arm did not get upright'
+    assert system.wait_upright(UPRIGHT_WAIT) is not None, system.describe(
+        'the arm did not get upright')
     return system
 
 
@@ -116,7 +119,7 @@ def test_bad_measurements_rejected_per_kind(upright):
     assert 'rejected /joint_states (duplicate_names)' in system.node('mpc_node').output()
     assert system.node('mpc_node').alive()
     _commands_ok(system, t0)
-    assert system.wait_upright(UPRIGHT_WAIT, since=end) is not None
+    assert system.wait_upright(UPRIGHT_WAIT, since=end) is not None, system.describe('not up')
 
 
 def test_flood_of_bad_measurements(upright):
@@ -148,7 +151,8 @@ def test_bad_commands_to_sim(upright):
     res = fh.command_case(upright)
     assert res.ok, res.line()
     assert res.bad_commands == 0
-    assert upright.wait_upright(UPRIGHT_WAIT, since=res.window[1]) is not None
+    assert upright.wait_upright(UPRIGHT_WAIT, since=res.window[1]) is not None, \
+        upright.describe('not up after the bad commands')
 
 
 def test_sim_reset_detected_as_a_jump(upright):
@@ -277,14 +281,16 @@ def test_injected_solver_failures_then_recovery(tmp_path):
         assert sum(s.level == bytes([0]) for s in after) >= 5, [s.message for s in after]
         assert 'TEST HOOK' in system.node('mpc_node').output()
         _commands_ok(system)
-        assert system.wait_upright(UPRIGHT_WAIT, since=last) is not None
+        assert system.wait_upright(UPRIGHT_WAIT, since=last) is not None, \
+            system.describe('not up')
     finally:
         system.close()
 
 
 def test_load_solves_on_the_newest_measurement_only(tmp_path):
     """50 Hz with N = 100: slower than the sample rate; drops counted, no queue builds up."""
-    s = SETTINGS.replace(rate_hz=50.0, horizon=100, dt=0.02, deadline=0.02, solve_budget=0.02)
+    s = SETTINGS.replace(rate_hz=50.0, horizon=100, dt=0.02, deadline=0.02, solve_budget=0.02,
+                         preparation_budget=0.0)
     system = _system(tmp_path, settings=s)
     try:
         t0 = _start(system)
