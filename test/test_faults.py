@@ -131,8 +131,10 @@ def test_flood_of_bad_measurements(upright):
 
 
 def test_short_gap_coasts_on_the_prediction(upright):
-    """0.3 s without measurements (+ a period < max_measurement_gap): coast, no stop."""
-    res = fh.gap_case(upright, 0.3, SETTINGS.max_measurement_gap)
+    """0.2 s without measurements (+ a period < max_measurement_gap): coast, no stop."""
+    # 0.2 s leaves 0.3 s to max_measurement_gap (0.5 s) for the samples a loaded machine
+    # delays or drops around the gap (0.3 s left 0.2 s: a fresh clone at load 3 saw 0.5 s)
+    res = fh.gap_case(upright, 0.2, SETTINGS.max_measurement_gap)
     assert res.ok, res.line()
     assert res.bad_commands == 0
 
