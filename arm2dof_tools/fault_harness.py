@@ -734,8 +734,9 @@ class CaseResult:
         rec = ('' if self.recovered_s is None
                else f' (upright again after {self.recovered_s:.1f} s)')
         lost = '-' if self.lost is None else str(self.lost)
-        flag = ('' if self.ok else '  << FAILED') + (
-            (': ' if self.ok is False else '  << ') + '; '.join(self.notes) if self.notes else '')
+        flag = '' if self.ok else '  << FAILED'
+        if self.notes:
+            flag += ('  << ' if self.ok else ': ') + '; '.join(self.notes)
         return (f'{self.name:<34} | {self.injected:<38} | x{self.count:<4} | {self.did} | '
                 f'bad commands {self.bad_commands} | upright +3 s: {up}{rec} | '
                 f'lost in bag: {lost}{flag}')
