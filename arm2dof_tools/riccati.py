@@ -19,7 +19,7 @@ right-hand side has nd columns, one per direction, e.g. the 4 components of x_in
          u_k[i] = 0                 where fixed_k[i]     (an active bound fixes an input)
 
 All stages have the same sizes (nx, nu, nc): the last stage has inputs but no dynamics (the
-slack of the last node; pad inputs a stage lacks and mark them fixed), rows not held are
+slacks of the last node; pad inputs a stage lacks and mark them fixed), rows not held are
 masked out by `active`. A fixed input is taken out by masking (its column of B and D, its
 row of S and R zeroed, a 1 on R's diagonal), so the recursion runs on constant shapes.
 

@@ -66,10 +66,10 @@ def stage_layout(ocp, rate: bool = False) -> dict:
     """NLP indices per stage (-1: padding): states, inputs [u_k, s_k], gap and path rows."""
     N = ocp.dims.N
     if not ocp.ns:
-        raise ValueError('stage_layout expects the softened problem (one slack per node)')
+        raise ValueError('stage_layout expects the softened problem (slacks on the path rows)')
     u_prev = [-1] * NU
     x = -np.ones((N + 1, NX + (NU if rate else 0)), int)
-    ins = -np.ones((N + 1, NU + 1), int)
+    ins = -np.ones((N + 1, NU + ocp.ns), int)
     for k in range(N + 1):
         x[k, :NX] = np.arange(ocp.x_index[k].start, ocp.x_index[k].stop)
         if rate:
@@ -77,7 +77,7 @@ def stage_layout(ocp, rate: bool = False) -> dict:
         if k < N:
             ins[k, :NU] = np.arange(ocp.u_index[k].start, ocp.u_index[k].stop)
             u_prev = ins[k, :NU]
-        ins[k, NU] = ocp.s_index[k].start
+        ins[k, NU:] = np.arange(ocp.s_index[k].start, ocp.s_index[k].stop)
     gap = np.array([np.arange(b['gap'].start, b['gap'].stop) for b in ocp.g_blocks[:N]])
     path = -np.ones((N + 1, ocp.n_path), int)
     for k, b in enumerate(ocp.g_blocks):

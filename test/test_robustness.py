@@ -177,6 +177,33 @@ def test_speed_backoff_follows_the_estimate_covariance():
     assert np.max(np.abs(step.X[1:, 3])) <= s.omega_max - 0.2 + 1e-3
 
 
+def test_speed_and_clearance_rows_have_their_own_slack():
+    """A speed the plan cannot meet does not relax the clearances, nor the reverse."""
+    import casadi as ca
+    from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims
+
+    ocp = MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=2), 10.0)
+    assert ocp.ns == 2
+    for k in range(1, 6):
+        rows = ocp.g[ocp.g_blocks[k]['path'].start:ocp.g_blocks[k]['path'].stop]
+        J = np.array(ca.evalf(ca.jacobian(rows, ocp.w[ocp.s_index[k]])))
+        kinds = [r[0] for r in ocp.path_rows]
+        np.testing.assert_array_equal(J, [[1.0, 0.0] if kind == 'speed' else [0.0, 1.0]
+                                          for kind in kinds])
+    # the cost prices both alike (the exact L1 penalty)
+    X, U = np.zeros((6, 4)), np.zeros((5, 2))
+    f = ca.Function('f', [ocp.w, ocp.p], [ocp.f])
+    prob = MpcController(load_settings(CONFIG / 'default.yaml')).problem.replace(
+        x_init=np.zeros(4), Q=np.zeros(4), R=np.zeros(2))
+    p = ocp.parameters(prob)
+    S = np.zeros((6, 2))
+    S[3] = [0.2, 0.05]
+    cost = float(f(ocp.pack(X, U, S), p)) - float(f(ocp.pack(X, U), p))
+    assert cost == pytest.approx(prob.slack_weight * 0.25)
+    # no objects, no clearance rows: the speed slack only
+    assert MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=0), 10.0).ns == 1
+
+
 # ---- safe stop ----
 
 def test_safety_monitor_trips_brakes_and_resumes():

@@ -22,7 +22,9 @@ DETERMINISTIC = {'deterministic': True}
 
 # The reference trajectories (test/data) were recorded before the advanced-step scheme, with
 # the weights of their time (the paper's, no schedule), the small EKF process noise and none
-# of what came later (no torque-error states, no speed back-off).
+# of what came later (no torque-error states, no speed back-off). The near one was recorded
+# again when the speed rows and the clearance rows got a slack each (one slack had relaxed
+# both): from 1.0 s it moved by up to 5e-3 rad, the far one not beyond the tolerances.
 REFERENCE_CASES = [('default', 3), ('near_obstacles', 5)]
 REFERENCE_SECONDS = 3.0
 # Tolerances against a file recorded on another machine, per column group [rad, rad/s, N m].

@@ -97,7 +97,7 @@ def compare(law, w, lam_x, lam_g, p, rate=False) -> dict:
     u_fixed = ref['fixed_w'][lay['u'][:-1, :2]]
     out['torque_bounds'] = int(u_fixed.sum())
     out['u0_bounds'] = int(u_fixed[0].sum())
-    out['free_slacks'] = int((~ref['fixed_w'][lay['u'][1:, 2]]).sum())
+    out['free_slacks'] = int((~ref['fixed_w'][lay['u'][1:, 2:]]).sum())
     return out
 
 

@@ -110,8 +110,9 @@ class MpcController:
     Nonlinear MPC on the shared multiple-shooting transcription.
 
     Torque bounds are hard; the speed bounds and the object clearances on nodes 1..N are
-    softened by one slack per node under an L1 penalty (`slack_weight`), so a measured state
-    beyond a limit or inside an object never makes the problem infeasible. The objects are
+    softened under an L1 penalty (`slack_weight`), a slack per node for the speed rows and one
+    for the clearances, so a measured state beyond a limit or inside an object never makes the
+    problem infeasible. The objects are
     kept `obstacle_margin` further out than their radius to cover the estimation error.
     """
 

@@ -8,8 +8,10 @@ Decision vector, stage-wise (the order a structure-exploiting solver expects):
 Constraints, stage-wise: stage k holds [x_0 - x_init (k = 0)], [path constraints of node k],
 [x_{k+1} - F(x_k, u_k)]; the last block holds the path constraints of node N and, for the
 open loop, the terminal equality. Path constraints are the speed bounds and the clearance of
-the P+1 link-2 points to every object; with `soft=True` each node has one slack s_k >= 0
-that relaxes all of them under an exact L1 penalty.
+the P+1 link-2 points to every object; with `soft=True` each node has a slack s_k >= 0 per
+kind of row, s_k = [speed slack (rad/s), clearance slack (m)] (the second only when there is
+a clearance row), under an exact L1 penalty. Separate slacks: a speed that the plan cannot
+meet (a measured state beyond the limit) does not relax the clearances, and the reverse.
 
 Everything that may change between solves (initial state, target, objects, weights,
 margins) is a parameter p of the NLP, so a solver is built once and re-used.
@@ -102,8 +104,9 @@ class MultipleShooting:
         self.arm = arm
         self.dims = dims
         self.tau_max = float(tau_max)
-        self.ns = 1 if dims.soft else 0
         self.n_path = 4 + sum(len(c) for c in dims.points)
+        # slacks per node: one for the speed rows, one for the clearance rows (if any)
+        self.ns = (1 + (self.n_path > 4)) if dims.soft else 0
         self._declare_parameters()
         # ---- dynamics: one RK4 interval, F(x, u) ----
         self.F = model.rk4_function(arm, dims.rk4_steps, h=dims.dt)
@@ -124,11 +127,12 @@ class MultipleShooting:
         backoff = self.layout.path_backoff(k)
         obstacles = [(obs[3 * j], obs[3 * j + 1], obs[3 * j + 2])
                      for j in range(self.dims.n_obstacles)]
-        slack = s[0] if self.ns else 0
-        g = [wmax - x[2] + slack, wmax + x[2] + slack, wmax - x[3] + slack, wmax + x[3] + slack]
+        speed = s[0] if self.ns else 0
+        clear = s[self.ns - 1] if self.ns else 0
+        g = [wmax - x[2] + speed, wmax + x[2] + speed, wmax - x[3] + speed, wmax + x[3] + speed]
         for c in model.clearances(x[0], x[1], self.arm, obstacles, self.dims.link_points, ca,
                                   eps=1e-12, points=self.dims.points):
-            g.append(c - margin + slack)
+            g.append(c - margin + clear)
         return [gi - backoff[i] for i, gi in enumerate(g)]
 
     @property
@@ -175,7 +179,7 @@ class MultipleShooting:
             if k < N:
                 add_w(u_sym[k], [-self.tau_max] * NU, [self.tau_max] * NU, self.u_index)
             if ns:
-                add_w(s_sym[k], [0.0], [inf if k >= first else 0.0], self.s_index)
+                add_w(s_sym[k], [0.0] * ns, [inf if k >= first else 0.0] * ns, self.s_index)
             block = {}
             if k == 0:
                 block['init'] = add_g(x_sym[0] - x_init, 0.0, 0.0, True)
@@ -217,7 +221,7 @@ class MultipleShooting:
                 du = u_sym[k] - (u_prev if k == 0 else u_sym[k - 1])
                 J += 0.5 * ca.dot(r_rate, du * du)
             if self.ns and k >= first:
-                J += ps['slack_weight'] * s_sym[k][0]
+                J += ps['slack_weight'] * ca.sum1(s_sym[k])
         return J
 
     # ------------------------------------------------------------------
@@ -272,7 +276,7 @@ class MultipleShooting:
         return np.array([lam_g[old[lab]] if lab in old else 0.0 for lab in self.g_labels()])
 
     def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
-        """Decision vector from states (N+1, 4), controls (N, 2) and slacks (N+1,)."""
+        """Decision vector from states (N+1, 4), controls (N, 2), slacks (N+1, ns) or (N+1,)."""
         w = np.zeros(self.nw)
         for k, sl in enumerate(self.x_index):
             w[sl] = X[k]
@@ -284,12 +288,12 @@ class MultipleShooting:
         return w
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(X (N+1, 4), U (N, 2), S (N+1,)) from a decision vector."""
+        """(X (N+1, 4), U (N, 2), S (N+1, ns): speed, clearance slack) from a decision vector."""
         w = np.asarray(w, float).ravel()
         X = np.array([w[sl] for sl in self.x_index])
         U = np.array([w[sl] for sl in self.u_index])
-        S = (np.array([w[sl][0] for sl in self.s_index]) if self.ns
-             else np.zeros(self.dims.N + 1))
+        S = (np.array([w[sl] for sl in self.s_index]) if self.ns
+             else np.zeros((self.dims.N + 1, 0)))
         return X, U, S
 
     def shift(self, w: np.ndarray, lam_x: np.ndarray | None = None,

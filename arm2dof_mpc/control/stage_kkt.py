@@ -63,7 +63,7 @@ class StageData:
     def __init__(self, ocp: MultipleShooting, jit: bool = False) -> None:
         if not ocp.ns:
             raise ValueError('the stage-wise sensitivity expects the softened problem '
-                             '(one slack per node)')
+                             '(slacks on the path rows)')
         self.ocp = ocp
         self.idx: NodeIndex = node_index(ocp)
         self.n_pn = self.idx.path_nodes.size
@@ -96,7 +96,7 @@ class StageData:
         # path rows of the last node, its back-off made an input (the other nodes differ
         # from it only there)
         k = int(idx.path_nodes[-1])
-        x, s = w[idx.x[k].tolist()], w[int(idx.s[k])]
+        x, s = w[idx.x[k].tolist()], w[idx.s[k].tolist()]
         shift = ca.SX.sym('row_shift', self.n_path)
         rows = ca.substitute(ocp.g[idx.path[k].tolist()], ocp.layout.path_backoff(k), shift)
         mu = ca.SX.sym('mu', self.n_path)
@@ -119,16 +119,16 @@ class StageData:
         Hg, Jg = gap.map(N)(cols(w, idx.x[:N]), cols(w, idx.u), cols(lam, idx.gap), p)
         base = int(np.flatnonzero(ocp.layout.mask('backoff'))[0])
         shift = base + pn[:, None] * self.n_path + np.arange(self.n_path)
-        Hp, Jp, c = path.map(self.n_pn)(cols(w, idx.x[pn]), cols(w, idx.s[pn][:, None]),
+        Hp, Jp, c = path.map(self.n_pn)(cols(w, idx.x[pn]), cols(w, idx.s[pn]),
                                         cols(lam, idx.path[pn]), cols(p, shift), p)
         out = ca.vertcat(*(ca.vec(a) for a in (Hg, Jg, Hp, Jp, c)))
         return ca.Function('stage_kkt', [w, p, lam], [out])
 
     def _views(self) -> None:
         """Numpy views of the output buffer: the blocks per node."""
-        N, n, m = self.idx.N, self.n_pn, self.n_path
+        N, n, m, ns = self.idx.N, self.n_pn, self.n_path, self.ocp.ns
         shapes = {'Hg': (N, NZ, NZ), 'Jg': (N, NZ, NX), 'Hp': (n, NX, NX),
-                  'Jp': (n, NX + 1, m), 'c': (n, m)}
+                  'Jp': (n, NX + ns, m), 'c': (n, m)}
         self.offset, pos = {}, 0
         self.view = {}
         for name, shp in shapes.items():
@@ -232,9 +232,9 @@ class StageKkt:
         add(gap[:, None, :], z[:, :, None], src, s_g + idx.gap[:, None, :], sym=True)
         add(gap, idx.x[1:], self.src_one + 1, s_g + idx.gap, sym=True)
         prow = idx.path[pn]                                           # (n, m)
-        zp = np.concatenate([xp, idx.s[pn][:, None]], axis=1)         # (n, 5)
-        src = off['Jp'] + np.arange(pn.size * (NX + 1) * self.data.n_path).reshape(
-            pn.size, NX + 1, self.data.n_path)
+        zp = np.concatenate([xp, idx.s[pn]], axis=1)                  # (n, NX + ns)
+        src = off['Jp'] + np.arange(pn.size * zp.shape[1] * self.data.n_path).reshape(
+            pn.size, zp.shape[1], self.data.n_path)
         add(nw + prow[:, None, :], zp[:, :, None], src, s_g + prow[:, None, :], sym=True)
         # ---- bound rows (masked by a_b), and the unit rows of what is not held ----
         jb = np.arange(self.nb)

@@ -54,7 +54,7 @@ class StageLayout:
         copy_of = {}           # z index of a copy -> z index of the original
         nx, nu = [], []
         self.zu_prev = {}      # k -> z indices of u_{k-1} on stage k
-        self.zs_N = -1
+        self.zs_N: list[int] = []   # z indices of s_N on stage N (none: unsoftened)
         zu = {}
         pending = []           # copies whose original comes later in z
 
@@ -72,7 +72,7 @@ class StageLayout:
                 for a, b in zip(self.zu_prev[k], zu[k - 1]):
                     copy_of[a] = b
             if ns and k == N:
-                self.zs_N = add([ocp.s_index[N].start])[0]
+                self.zs_N = add(range(ocp.s_index[N].start, ocp.s_index[N].stop))
             nx.append(len(w_of_z) - n0)
             if k == N:
                 break
@@ -80,12 +80,12 @@ class StageLayout:
             n0 = len(w_of_z)
             zu[k] = add(range(ocp.u_index[k].start, ocp.u_index[k].stop))
             if ns:
-                add([ocp.s_index[k].start])
+                add(range(ocp.s_index[k].start, ocp.s_index[k].stop))
             if ns and k == N - 1:
-                pending.append(add([-1])[0])
+                pending = add([-1] * ns)
             nu.append(len(w_of_z) - n0)
-        for a in pending:
-            copy_of[a] = self.zs_N
+        for a, b in zip(pending, self.zs_N):
+            copy_of[a] = b
         self.nz = len(w_of_z)
         w_of_z = np.array(w_of_z, int)
         self.z_orig = np.flatnonzero(w_of_z >= 0)          # z entries that are NLP entries
@@ -154,9 +154,10 @@ class StageLayout:
                 for a in self.zu_prev[k]:
                     src = int(self.copy_src[np.searchsorted(self.copy_dst, a)])
                     res.append(z[src] - z[a])
-            if k == self.N and self.zs_N >= 0:
-                dst = int(self.copy_dst[self.copy_src == self.zs_N][0])
-                res.append(z[dst] - z[self.zs_N])
+            if k == self.N:
+                for b in self.zs_N:
+                    dst = int(self.copy_dst[self.copy_src == b][0])
+                    res.append(z[dst] - z[b])
         return ca.vertcat(*res) if res else ca.SX(0, 1)
 
     # ---- conversions ----
@@ -194,7 +195,7 @@ class NodeIndex:
 
     x: np.ndarray          # (N+1, NX) x_k
     u: np.ndarray          # (N, NU) u_k
-    s: np.ndarray          # (N+1,) the slack s_k (-1: unsoftened problem)
+    s: np.ndarray          # (N+1, ns) the slacks s_k (speed, clearance); (N+1, 0) unsoftened
     init: np.ndarray       # (NX,) rows x_0 - x_init
     gap: np.ndarray        # (N, NX) rows F(x_k, u_k) - x_{k+1}
     path: np.ndarray       # (N+1, n_path) path rows of node k (-1: none at node k)
@@ -217,8 +218,8 @@ def node_index(ocp: MultipleShooting) -> NodeIndex:
     for k, blk in enumerate(ocp.g_blocks):
         if 'path' in blk:
             path[k] = rng(blk['path'])
-    s = (np.array([sl.start for sl in ocp.s_index], int) if ocp.ns
-         else -np.ones(N + 1, int))
+    s = (np.array([rng(sl) for sl in ocp.s_index], int) if ocp.ns
+         else np.zeros((N + 1, 0), int))
     return NodeIndex(x=np.array([rng(sl) for sl in ocp.x_index]),
                      u=np.array([rng(sl) for sl in ocp.u_index]), s=s,
                      init=rng(ocp.g_blocks[0]['init']),

@@ -83,7 +83,7 @@ class StageSensitivity:
             raise ValueError('the stage-wise sensitivity expects the path rows g >= lbg as '
                              'the only inequality rows')
         self.u0 = idx.u[0]
-        self.zp = np.concatenate([idx.x[idx.path_nodes], idx.s[idx.path_nodes][:, None]], 1)
+        self.zp = np.concatenate([idx.x[idx.path_nodes], idx.s[idx.path_nodes]], 1)
         nw, ng, kkt = ocp.nw, ocp.ng, self.kkt
         self.rhs = np.zeros((kkt.n, N_RHS))
         self.rhs[nw + idx.init, np.arange(NX)] = 1.0
@@ -161,7 +161,7 @@ class StageSensitivity:
             rows.append(sgn * dw[fin])
             rhs.append(sgn * (lim[fin] - w[fin]))
         # inactive (or weak) path rows stay feasible: g + J dw >= lbg, J dw node by node
-        Jp = self.data.view['Jp']                                # (n, m, 5)
+        Jp = self.data.view['Jp']                                # (n, m, NX + ns)
         Jdw = np.matmul(Jp, dw[self.zp]).reshape(-1, N_RHS)      # path rows in NLP order
         ri = self.ineq_rows
         inact = ~act.act_g
