@@ -165,6 +165,11 @@ class ProblemSettings:
                               'the planned speeds are kept this many standard deviations of the '
                               "estimate's speed below omega_max - omega_margin (the TRUE arm "
                               'within the limit); 0: off', low=0.0, high=10.0, used_by='mpc')
+    obstacle_backoff: float = _p(0.0, 'float', '-',
+                                 'link 2 is kept this many standard deviations of the '
+                                 "estimate's clearance (from its angles' covariance) further "
+                                 'outside the objects than obstacle_margin (the TRUE arm '
+                                 'clear); 0: off', low=0.0, high=10.0, used_by='mpc')
     slack_weight: float = _p(1e4, 'float', '-',
                              'L1 penalty on softened state constraints (speed, objects)',
                              low=0.0, low_open=True, used_by='mpc')

@@ -28,6 +28,7 @@
     omega_margin: 0.0  # [rad/s] MPC keeps the planned speeds this far below omega_max
     plan_with_torque_error: true  # [-] the MPC's model takes the estimated torque error and gain (false: the estimator keeps them, the plan does not)
     omega_backoff: 1.0  # [-] the planned speeds are kept this many standard deviations of the estimate's speed below omega_max - omega_margin (the TRUE arm within the limit); 0: off
+    obstacle_backoff: 0.0  # [-] link 2 is kept this many standard deviations of the estimate's clearance (from its angles' covariance) further outside the objects than obstacle_margin (the TRUE arm clear); 0: off
     slack_weight: 10000.0  # [-] L1 penalty on softened state constraints (speed, objects)
     hold_q_diag: [1000.0, 1000.0, 1.0, 1.0]  # [-] state weight Q while holding (weight schedule)
     hold_r_diag: [0.2, 0.2]  # [-] torque weight R while holding (weight schedule)

@@ -161,7 +161,8 @@ def test_speed_backoff_follows_the_estimate_covariance():
     """The planned speeds are kept omega_backoff standard deviations inside the limit."""
     from arm2dof_mpc.control.estimate import Estimate
 
-    s = load_settings(CONFIG / 'default.yaml', deterministic=True, omega_backoff=2.0)
+    s = load_settings(CONFIG / 'default.yaml', deterministic=True, omega_backoff=2.0,
+                      obstacle_backoff=0.0)
     mpc = MpcController(s)
     P = np.diag([1e-3, 1e-3, 0.2 ** 2, 0.1 ** 2])
     b = mpc.backoffs(Estimate(np.zeros(4), P))
@@ -175,6 +176,48 @@ def test_speed_backoff_follows_the_estimate_covariance():
     assert step.success
     assert np.max(np.abs(step.X[1:, 2])) <= s.omega_max - 0.4 + 1e-3
     assert np.max(np.abs(step.X[1:, 3])) <= s.omega_max - 0.2 + 1e-3
+
+
+def test_clearance_backoff_follows_the_angle_covariance():
+    """Each clearance row is kept obstacle_backoff standard deviations of it further out."""
+    from arm2dof_mpc.control.estimate import Estimate
+
+    s = load_settings(CONFIG / 'near_obstacles.yaml', deterministic=True, omega_backoff=0.0,
+                      obstacle_backoff=2.0)
+    mpc = MpcController(s)
+    points = mpc.ocp.dims.points
+
+    def clearances(theta):
+        return np.array(model.clearances(theta[0], theta[1], s.arm.params(), s.obstacles,
+                                         s.link_points, np, points=points))
+
+    x = np.array([2.3, -1.2, 0.0, 0.0])     # link 2 0.2-0.5 m from the upper object
+    assert 0.15 < clearances(x).min() < 0.6
+    P = np.diag([0.03 ** 2, 0.02 ** 2, 0.1, 0.1])
+    P[0, 1] = P[1, 0] = -0.5 * 0.03 * 0.02
+    b = mpc.backoffs(Estimate(x, P))
+    h = 1e-6
+    J = np.column_stack([(clearances(x[:2] + h * e) - clearances(x[:2] - h * e)) / (2 * h)
+                         for e in np.eye(2)])
+    sigma = np.sqrt(np.einsum('ij,jk,ik->i', J, P[:2, :2], J))
+    np.testing.assert_allclose(b[1:, 4:], np.tile(2.0 * sigma, (s.horizon, 1)), rtol=1e-6)
+    assert np.all(b[0] == 0) and np.all(b[:, :4] == 0)
+    # in a solve the rows are linearised at the warm start's states, and the plan keeps them:
+    # from a noise-free swing-up's state where link 2 passes the object on the margin
+    x = np.array([3.1418, -1.5158, 1.2637, 2.3737])
+    step = mpc.solve(Estimate(x, P))
+    assert step.success
+    backoff = mpc.ocp.layout.get(mpc.solution.p, 'backoff').reshape(s.horizon + 1, -1)
+    assert np.all(backoff[1:, 4:] > 0)
+    planned = np.array([clearances(xk) for xk in step.X[1:]])
+    room = planned - s.obstacle_margin - backoff[1:, 4:]
+    slack = mpc.ocp.unpack(mpc.solution.w)[2][1:, 1]        # the clearance slack
+    assert np.all(room + slack[:, None] >= -1e-6)
+    assert np.min(room + slack[:, None]) < 1e-4               # held on the margin + back-off
+    # without the back-off the same plan comes closer than that
+    plain = MpcController(s.replace(obstacle_backoff=0.0)).solve(Estimate(x, P))
+    closer = np.array([clearances(xk) for xk in plain.X[1:]]) - s.obstacle_margin
+    assert np.min(closer - backoff[1:, 4:]) < -0.01
 
 
 def test_speed_and_clearance_rows_have_their_own_slack():

@@ -170,33 +170,49 @@ class MpcController:
                                   settings.hold_r_diag)
         self.set_problem(**{name: getattr(fresh, name) for name in PROBLEM_FIELDS})
 
-    def parameters(self, x: np.ndarray | Estimate) -> np.ndarray:
-        """Return the NLP parameter vector of a solve from x (the weights in force)."""
+    def parameters(self, x: np.ndarray | Estimate, X_guess: np.ndarray | None = None
+                   ) -> np.ndarray:
+        """
+        Return the NLP parameter vector of a solve from x (the weights in force).
+
+        X_guess (N+1, 4): the states the solve starts from (its warm start), where the
+        clearance back-offs are linearised; None: at x.
+        """
         est = as_estimate(x)
         Q, R = self.schedule.weights()
         prob = self.problem.replace(x_init=est.x, u_prev=self.u_prev, Q=Q, R=R,
-                                    backoff=self.backoffs(est))
+                                    backoff=self.backoffs(est, X_guess))
         if self.settings.plan_with_torque_error:
             prob = prob.replace(tau_offset=est.tau_error, tau_gain=est.tau_gain)
         return self.ocp.parameters(prob)
 
-    def backoffs(self, est: Estimate) -> np.ndarray | None:
+    def backoffs(self, est: Estimate, X_guess: np.ndarray | None = None
+                 ) -> np.ndarray | None:
         """
         Return per node and path row how far the plan keeps inside (None: nowhere).
 
-        The speed rows back off by
-        omega_backoff standard deviations of the speeds one sample on (the one-step
-        prediction's, else the estimate's), on nodes 1..N alike: every node becomes the next
-        one of a later plan, so that the true arm, not only the plan, stays within the limit.
+        From the covariance one sample on (the one-step prediction's, else the estimate's),
+        on nodes 1..N alike (every node becomes the next one of a later plan), so that the
+        true arm, not only the plan, stays within the limits:
+        - the speed rows by omega_backoff standard deviations of that speed;
+        - each clearance row by obstacle_backoff standard deviations of that clearance,
+          sqrt(J P_angles J') with J its gradient in the angles at the node's state of
+          X_guess (at est.x without one).
         """
-        gamma = self.settings.omega_backoff
+        s = self.settings
         P = est.P_next if est.P_next is not None else est.P
-        if P is None or gamma <= 0:
+        if P is None or (s.omega_backoff <= 0 and s.obstacle_backoff <= 0):
             return None
         sd = np.sqrt(np.maximum(np.diag(P)[2:4], 0.0))     # [rad/s] omega1, omega2
         b = np.zeros((self.N + 1, self.ocp.n_path))
-        b[1:, 0:2] = gamma * sd[0]    # the rows of omega1 (upper, lower), then omega2
-        b[1:, 2:4] = gamma * sd[1]
+        b[1:, 0:2] = s.omega_backoff * sd[0]   # the rows of omega1 (upper, lower), then omega2
+        b[1:, 2:4] = s.omega_backoff * sd[1]
+        if s.obstacle_backoff > 0 and self.ocp.n_path > 4:
+            theta = (np.asarray(X_guess, float)[1:, :2] if X_guess is not None
+                     else np.tile(est.x[:2], (self.N, 1)))
+            J = self.ocp.clearance_jacobian(theta, self.problem.obstacles)   # (N, n_c, 2)
+            var = np.einsum('kij,jl,kil->ki', J, P[:2, :2], J)
+            b[1:, 4:] = s.obstacle_backoff * np.sqrt(np.maximum(var, 0.0))
         return b
 
     # ------------------------------------------------------------------
@@ -263,7 +279,7 @@ class MpcController:
         ocp = self.ocp
         w0, lam_x0, lam_g0, cold = self.starts.choose(ocp, x, self.consecutive_failures)
         solver = self.solvers.cold if cold else self.solvers.warm
-        p = self.parameters(est)
+        p = self.parameters(est, ocp.unpack(w0)[0])
         try:
             res: SolveResult = solver.solve(w0, p, lam_x0, lam_g0)
         except Exception as exc:  # a solver must never take the controller down

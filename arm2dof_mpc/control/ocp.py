@@ -135,6 +135,27 @@ class MultipleShooting:
             g.append(c - margin + clear)
         return [gi - backoff[i] for i, gi in enumerate(g)]
 
+    def clearance_jacobian(self, theta: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+        """
+        Return each clearance row's gradient in the angles at n states: (n, n_clearance, 2).
+
+        theta (n, 2) [rad]; obstacles (n_obstacles, 3) rows [x, y, r]. The rows are the
+        path rows after the four speed rows, in their order.
+        """
+        theta = np.atleast_2d(np.asarray(theta, float))
+        n_c = self.n_path - 4
+        if n_c == 0:
+            return np.zeros((theta.shape[0], 0, 2))
+        if getattr(self, '_clear_jac', None) is None:
+            x = ca.SX.sym('x', 4)
+            c = ca.vertcat(*self._path(x, ca.SX.zeros(self.ns), 1)[4:])
+            self._clear_jac = ca.Function(
+                'clearance_jacobian', [x[:2], self.layout.sym['obstacles']],
+                [ca.jacobian(c, x[:2])])
+        n = theta.shape[0]
+        J = self._clear_jac.map(n)(theta.T, np.asarray(obstacles, float).ravel())
+        return np.asarray(J.full()).reshape(n_c, n, 2).transpose(1, 0, 2)
+
     @property
     def path_rows(self) -> list[tuple]:
         """Return what each path row bounds: ('speed', i) i = 0..3, ('clearance', j, point)."""
