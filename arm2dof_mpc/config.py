@@ -279,6 +279,16 @@ class EstimationSettings:
     ekf_torque_std: list = _p([0.15, 0.15], 'floats', 'N m',
                               'EKF: std per sample of the torque error change while the arm '
                               'swings', length=2, low=0.0, low_open=True, used_by='mpc')
+    ekf_torque_quiet_std: list = _p([0.0, 0.0], 'floats', 'N m',
+                                    'EKF: std per sample of the torque error change while the '
+                                    'arm swings and the innovations are consistent (their mean '
+                                    'NIS per component over ekf_nis_window samples <= 1); '
+                                    'ekf_torque_std from 2 on, blended between; 0: off '
+                                    '(ekf_torque_std always)', length=2, low=0.0,
+                                    used_by='mpc')
+    ekf_nis_window: float = _p(5.0, 'float', 'samples',
+                               'EKF: time constant of the mean NIS that ekf_torque_quiet_std '
+                               'is chosen by', low=1.0, used_by='mpc')
     ekf_torque_hold_std: list = _p([0.05, 0.05], 'floats', 'N m',
                                    'EKF: std per sample of the torque error change near the '
                                    'target (both angles within ekf_torque_near; blended up '

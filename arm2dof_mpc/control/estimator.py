@@ -103,7 +103,11 @@ class TorqueErrorModel:
     length follow the accelerations and the pose, fast), `hold_std` once both angles are
     within `near` of the target (upright the gravity torque vanishes whatever the masses:
     the error is nearly constant there, and a quiet d keeps the estimate smooth), blended
-    linearly up to 2 `near`; plus `rel` |u| per joint.
+    linearly up to 2 `near`; plus `rel` |u| per joint. With `quiet_std`, the swing std is
+    that while the filter's innovations are consistent (`loud` 0: their mean NIS per
+    component <= 1) and `std` once they are not (`loud` 1: from 2 on), blended between: on the
+    arm of the model a quiet d keeps the estimate from explaining sensor noise as torque; on
+    another arm the innovations grow and d follows fast.
     """
 
     std: tuple[float, float] = (0.15, 0.15)    # [N m] per sample while swinging
@@ -111,6 +115,8 @@ class TorqueErrorModel:
     target: tuple = (math.pi, 0.0, 0.0, 0.0)   # the state near which hold_std applies
     near: float = 0.3                         # [rad]
     rel: float = 0.0                          # std grows by this share of |u| per joint
+    quiet_std: tuple[float, float] | None = None  # [N m] swinging, consistent innovations
+    nis_window: float = 5.0                   # [samples] time constant of the mean NIS
     prior_std: float = 1.0                    # [N m] at the first measurement
     tau_revert: float = 10.0                  # [s] mean reversion (inf: none)
     limit: float = 5.0                        # [N m] |d| clipped to this
@@ -126,13 +132,17 @@ class TorqueErrorModel:
         """Return the number of states it adds: d, and g with the gain."""
         return NU * (2 if self.gain_std is not None else 1)
 
-    def noise(self, u: np.ndarray, h: float, dt: float, x=None) -> np.ndarray:
+    def noise(self, u: np.ndarray, h: float, dt: float, x=None, loud: float = 1.0
+              ) -> np.ndarray:
         """Return the covariance of d's change over h [s] from x (dt: the nominal sample)."""
         w = 1.0
         if x is not None and self.near > 0:
             err = float(np.max(model.angle_errors(np.asarray(x, float)[:NX], self.target)))
             w = min(max(err / self.near - 1.0, 0.0), 1.0)
         hold, swing = np.asarray(self.hold_std, float), np.asarray(self.std, float)
+        if self.quiet_std is not None:
+            quiet = np.asarray(self.quiet_std, float)
+            swing = quiet + min(max(loud, 0.0), 1.0) * (swing - quiet)
         sd = hold + w * (swing - hold) + self.rel * np.abs(np.asarray(u, float))
         return np.diag(sd ** 2 * (h / dt))
 
@@ -198,6 +208,8 @@ class StateEstimator:
             torque = TorqueErrorModel(
                 std=tuple(e.ekf_torque_std), hold_std=tuple(e.ekf_torque_hold_std),
                 target=tuple(s.target), near=e.ekf_torque_near, rel=e.ekf_torque_rel,
+                quiet_std=(tuple(e.ekf_torque_quiet_std) if any(e.ekf_torque_quiet_std)
+                           else None), nis_window=e.ekf_nis_window,
                 prior_std=e.ekf_torque_prior_std, tau_revert=e.ekf_torque_revert,
                 limit=e.ekf_torque_limit,
                 gain_std=e.ekf_gain_std if e.ekf_gain_std > 0 else None,
@@ -224,7 +236,13 @@ class StateEstimator:
                         np.diag(np.broadcast_to(np.asarray(prior_std, float), (NX,)) ** 2))
         self.last_innovation = np.zeros(self.measurement.size)
         self.last_nis: float | None = None   # of the last correction (all components)
+        self.nis_mean = 1.0   # mean NIS per component (exponential, TorqueErrorModel.nis_window)
         self.prior_used = False
+
+    @property
+    def loudness(self) -> float:
+        """Return how inconsistent the innovations are: 0 (mean NIS <= 1) .. 1 (>= 2)."""
+        return min(max(self.nis_mean - 1.0, 0.0), 1.0)
 
     def _measured_cov(self) -> np.ndarray:
         """Covariance of x from a measurement alone (R when it measures the whole state)."""
@@ -334,7 +352,7 @@ class StateEstimator:
         Qz = np.zeros((self.n, self.n))
         Qz[:NX, :NX] = Q
         te = self.torque_error
-        Qz[D, D] = te.noise(np.zeros(NU) if u is None else u, h, self.dt, z)
+        Qz[D, D] = te.noise(np.zeros(NU) if u is None else u, h, self.dt, z, self.loudness)
         if self.gain:
             Qz[G, G] = np.eye(NU) * te.gain_std ** 2 * (h / self.dt)
         return Qz
@@ -354,7 +372,7 @@ class StateEstimator:
         the update that follows it need the same prediction.
         """
         key = (tuple((h, tuple(np.asarray(u, float).ravel())) for h, u in segments),
-               self.z.tobytes(), self.Pz.tobytes())
+               self.z.tobytes(), self.Pz.tobytes(), self.nis_mean)
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1], self._cache[2]
         z, P = self.z, self.Pz
@@ -426,6 +444,9 @@ class StateEstimator:
         self.Pz = IK @ self.Pz @ IK.T + K @ self.R @ K.T  # Joseph form
         self.last_innovation = innov
         self.last_nis = float(innov @ np.linalg.solve(S, innov))
+        if self.torque_error is not None:
+            a = 1.0 / max(self.torque_error.nis_window, 1.0)
+            self.nis_mean += a * (self.last_nis / meas.size - self.nis_mean)
         return self.z
 
     def update(self, z, u_prev=None, dt: float | None = None) -> np.ndarray:
