@@ -10,7 +10,7 @@ from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.estimator import StateEstimator, TorqueErrorModel
 from arm2dof_mpc.control.model import ArmParams
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.mpc import MpcController, nominal_problem
 from arm2dof_mpc.control.plant import make_plant, plant_arm
 from arm2dof_mpc.control.safety import SafetyLimits, SafetyMonitor
 from conftest import CONFIG
@@ -265,7 +265,7 @@ def test_speed_and_clearance_rows_have_their_own_slack():
     # the cost prices both alike (the exact L1 penalty)
     X, U = np.zeros((6, 4)), np.zeros((5, 2))
     f = ca.Function('f', [ocp.w, ocp.p], [ocp.f])
-    prob = MpcController(load_settings(CONFIG / 'default.yaml')).problem.replace(
+    prob = nominal_problem(load_settings(CONFIG / 'default.yaml')).replace(
         x_init=np.zeros(4), Q=np.zeros(4), R=np.zeros(2))
     p = ocp.parameters(prob)
     S = np.zeros((6, 2))

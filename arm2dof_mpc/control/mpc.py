@@ -112,8 +112,8 @@ class MpcController:
     Torque bounds are hard; the speed bounds and the object clearances on nodes 1..N are
     softened under an L1 penalty (`slack_weight`), a slack per node for the speed rows and one
     for the clearances, so a measured state beyond a limit or inside an object never makes the
-    problem infeasible. The objects are
-    kept `obstacle_margin` further out than their radius to cover the estimation error.
+    problem infeasible. The objects are kept `obstacle_margin` further out than their radius
+    to cover the estimation error.
     """
 
     def __init__(self, settings: Settings) -> None:
@@ -279,7 +279,9 @@ class MpcController:
         ocp = self.ocp
         w0, lam_x0, lam_g0, cold = self.starts.choose(ocp, x, self.consecutive_failures)
         solver = self.solvers.cold if cold else self.solvers.warm
-        p = self.parameters(est, ocp.unpack(w0)[0])
+        # the clearance back-off is linearised at the warm start's states (only when it is on)
+        X_guess = ocp.unpack(w0)[0] if self.settings.obstacle_backoff > 0 else None
+        p = self.parameters(est, X_guess)
         try:
             res: SolveResult = solver.solve(w0, p, lam_x0, lam_g0)
         except Exception as exc:  # a solver must never take the controller down

@@ -146,14 +146,17 @@ class MultipleShooting:
         n_c = self.n_path - 4
         if n_c == 0:
             return np.zeros((theta.shape[0], 0, 2))
+        n = theta.shape[0]
         if getattr(self, '_clear_jac', None) is None:
             x = ca.SX.sym('x', 4)
             c = ca.vertcat(*self._path(x, ca.SX.zeros(self.ns), 1)[4:])
             self._clear_jac = ca.Function(
                 'clearance_jacobian', [x[:2], self.layout.sym['obstacles']],
                 [ca.jacobian(c, x[:2])])
-        n = theta.shape[0]
-        J = self._clear_jac.map(n)(theta.T, np.asarray(obstacles, float).ravel())
+            self._clear_jac_maps: dict[int, ca.Function] = {}
+        if n not in self._clear_jac_maps:    # (built once per n: N in every solve)
+            self._clear_jac_maps[n] = self._clear_jac.map(n)
+        J = self._clear_jac_maps[n](theta.T, np.asarray(obstacles, float).ravel())
         return np.asarray(J.full()).reshape(n_c, n, 2).transpose(1, 0, 2)
 
     @property
