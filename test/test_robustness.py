@@ -207,6 +207,22 @@ def test_speed_backoff_follows_the_estimate_covariance():
     assert np.max(np.abs(step.X[1:, 3])) <= s.omega_max - 0.2 + 1e-3
 
 
+def test_first_plan_backs_off_by_the_prior():
+    """The plan solved before the first measurement keeps the prior's speed std inside too."""
+    def first_speeds(**kw):
+        s = load_settings(CONFIG / 'default.yaml', deterministic=True, obstacle_backoff=0.0,
+                          ekf_prior_std=[0.02, 0.02, 0.1, 0.1], **kw)
+        mpc = MpcController(s)
+        step, _ = mpc.start_plan()
+        return s, mpc, np.abs(step.X[1:, 2:4])
+
+    s, mpc, speeds = first_speeds(omega_backoff=1.0)
+    np.testing.assert_allclose(np.sqrt(np.diag(mpc.prior.P))[2:], 0.1)
+    assert speeds.max() <= s.omega_max - 0.1 + 1e-3
+    _, _, plain = first_speeds(omega_backoff=0.0)   # without a back-off it rides the limit
+    assert plain.max() >= s.omega_max - 1e-3
+
+
 def test_clearance_backoff_follows_the_angle_covariance():
     """Each clearance row is kept obstacle_backoff standard deviations of it further out."""
     from arm2dof_mpc.control.estimate import Estimate

@@ -19,6 +19,7 @@ from typing import Any
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimate import as_estimate, Estimate
+from arm2dof_mpc.control.estimator import StateEstimator
 from arm2dof_mpc.control.fallback import PlanFallback
 from arm2dof_mpc.control.model import NU
 from arm2dof_mpc.control.ocp import MultipleShooting
@@ -132,7 +133,10 @@ class MpcController:
         self.fallback = PlanFallback(s.horizon, s.tau_max, s.omega_max)
         self.unwinder = TurnUnwinder()
         self.reset()
-        self.starts.initial, self._initial_status = self._warm_up(s.x0)
+        # the plan before the first measurement backs off by the prior's covariance
+        prior = StateEstimator.from_settings(s).prior_estimate
+        self.prior: Estimate = prior if prior is not None else as_estimate(s.x0)
+        self.starts.initial, self._initial_status = self._warm_up(self.prior)
         self.reset()
 
     # ---- the problem ----
@@ -334,9 +338,10 @@ class MpcController:
         return cold_guess(self.ocp, x)
 
     # ---- the plan solved when the controller was built ----
-    def _warm_up(self, x0: np.ndarray) -> tuple[tuple | None, str]:
+    def _warm_up(self, x0: Estimate) -> tuple[tuple | None, str]:
         """Solve once from x0 without the time budget so that the first real solve is warm."""
-        res = setup_solver(self.ocp, self.settings).solve(self.cold_guess(x0), self.parameters(x0))
+        res = setup_solver(self.ocp, self.settings).solve(self.cold_guess(x0.x),
+                                                           self.parameters(x0))
         if not res.success:
             return None, res.status
         # not shifted: the first measurement arrives at the time the plan starts
@@ -356,7 +361,7 @@ class MpcController:
             return None
         guess = self.starts.initial
         w, lam_x, lam_g = guess
-        p = self.parameters(x0)
+        p = self.parameters(self.prior)
         X, U, S = self.ocp.unpack(w)
         self.starts.taken(self.ocp, guess)
         self.fallback.x_last = x0
