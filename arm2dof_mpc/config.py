@@ -286,12 +286,6 @@ class EstimationSettings:
                                     'ekf_torque_std from 2 on, blended between; 0: off '
                                     '(ekf_torque_std always)', length=2, low=0.0,
                                     used_by='mpc')
-    ekf_torque_loud_error: float = _p(0.0, 'float', 'N m',
-                                      'EKF: with ekf_torque_quiet_std, the swing std is also '
-                                      'ekf_torque_std once an estimated torque error reaches '
-                                      'this (an arm unlike the model: its error changes with '
-                                      'the pose), blended from 0; 0: off', low=0.0,
-                                      used_by='mpc')
     ekf_nis_window: float = _p(5.0, 'float', 'samples',
                                'EKF: time constant of the mean NIS that ekf_torque_quiet_std '
                                'is chosen by', low=1.0, used_by='mpc')

@@ -16,7 +16,7 @@ safe stops. Rates with binomial 95 % intervals. Figures only from the sweep file
 --out, resumable).
 Usage: python benchmarks/bench_mismatch.py [--swing-seeds 1000..1099] [--hold-seeds
        1000..1199] [--mismatch-hold-seeds 1000..1099] [--mujoco-seeds 1000..1019]
-       [--only exact,mismatch,hold,stress,mujoco] [--workers 2] [--out DIR]
+       [--only exact,mismatch,hold,oracle,stress,mujoco] [--workers 2] [--out DIR]
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def main() -> int:
     ap.add_argument('--hold-seeds', default='1000..1199')
     ap.add_argument('--mismatch-hold-seeds', default='1000..1099')
     ap.add_argument('--mujoco-seeds', default='1000..1019')
-    ap.add_argument('--only', default='exact,mismatch,hold,stress,mujoco')
+    ap.add_argument('--only', default='exact,mismatch,hold,oracle,stress,mujoco')
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     args = ap.parse_args()
@@ -129,6 +129,9 @@ def main() -> int:
             (label, 'default.yaml', sw, 'hanging', sets) for label, sets in MISMATCH]),
         'hold': ('## mismatched plant, far, holding (beside the oracle: the true values told)', [
             (label, 'default.yaml', mh, 'target', sets) for label, sets in HOLD + ORACLE]),
+        'oracle': ('## the same controller told the true values, far, swing-up (what the '
+                   'physics allows)', [
+                       (label, 'default.yaml', sw, 'hanging', sets) for label, sets in ORACLE]),
         'stress': ('## stress rows, far, swing-up', [
             (label, 'default.yaml', sw, 'hanging', sets) for label, sets in STRESS]),
         'mujoco': ('## through MuJoCo (plant_engine: mujoco, urdf/arm2dof.urdf), far, swing-up', [

@@ -55,7 +55,6 @@
     ekf_torque_error: true  # [-] EKF: estimate the torque error of each joint (the arm gets u + d: a mass, length, friction or payload the model does not have) and plan with it
     ekf_torque_std: [0.15, 0.15]  # [N m] EKF: std per sample of the torque error change while the arm swings
     ekf_torque_quiet_std: [0.0, 0.0]  # [N m] EKF: std per sample of the torque error change while the arm swings and the innovations are consistent (their mean NIS per component over ekf_nis_window samples <= 1); ekf_torque_std from 2 on, blended between; 0: off (ekf_torque_std always)
-    ekf_torque_loud_error: 0.0  # [N m] EKF: with ekf_torque_quiet_std, the swing std is also ekf_torque_std once an estimated torque error reaches this (an arm unlike the model: its error changes with the pose), blended from 0; 0: off
     ekf_nis_window: 5.0  # [samples] EKF: time constant of the mean NIS that ekf_torque_quiet_std is chosen by
     ekf_torque_hold_std: [0.05, 0.05]  # [N m] EKF: std per sample of the torque error change near the target (both angles within ekf_torque_near; blended up to twice that)
     ekf_torque_near: 0.3  # [rad] EKF: see ekf_torque_hold_std

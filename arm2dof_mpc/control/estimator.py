@@ -107,8 +107,7 @@ class TorqueErrorModel:
     that while the filter's innovations are consistent (`loud` 0: their mean NIS per
     component <= 1) and `std` once they are not (`loud` 1: from 2 on), blended between: on the
     arm of the model a quiet d keeps the estimate from explaining sensor noise as torque; on
-    another arm the innovations grow and d follows fast. With `loud_error`, an estimated
-    |d| of that size is loud too (an error that large changes with the pose: a payload).
+    another arm the innovations grow and d follows fast.
     """
 
     std: tuple[float, float] = (0.15, 0.15)    # [N m] per sample while swinging
@@ -118,7 +117,6 @@ class TorqueErrorModel:
     rel: float = 0.0                          # std grows by this share of |u| per joint
     quiet_std: tuple[float, float] | None = None  # [N m] swinging, consistent innovations
     nis_window: float = 5.0                   # [samples] time constant of the mean NIS
-    loud_error: float = 0.0                   # [N m] |d| from which the swing std is loud
     prior_std: float = 1.0                    # [N m] at the first measurement
     tau_revert: float = 10.0                  # [s] mean reversion (inf: none)
     limit: float = 5.0                        # [N m] |d| clipped to this
@@ -143,8 +141,6 @@ class TorqueErrorModel:
             w = min(max(err / self.near - 1.0, 0.0), 1.0)
         hold, swing = np.asarray(self.hold_std, float), np.asarray(self.std, float)
         if self.quiet_std is not None:
-            if self.loud_error > 0 and x is not None and len(x) > NX:
-                loud = max(loud, float(np.max(np.abs(np.asarray(x, float)[D]))) / self.loud_error)
             quiet = np.asarray(self.quiet_std, float)
             swing = quiet + min(max(loud, 0.0), 1.0) * (swing - quiet)
         sd = hold + w * (swing - hold) + self.rel * np.abs(np.asarray(u, float))
@@ -214,7 +210,6 @@ class StateEstimator:
                 target=tuple(s.target), near=e.ekf_torque_near, rel=e.ekf_torque_rel,
                 quiet_std=(tuple(e.ekf_torque_quiet_std) if any(e.ekf_torque_quiet_std)
                            else None), nis_window=e.ekf_nis_window,
-                loud_error=e.ekf_torque_loud_error,
                 prior_std=e.ekf_torque_prior_std, tau_revert=e.ekf_torque_revert,
                 limit=e.ekf_torque_limit,
                 gain_std=e.ekf_gain_std if e.ekf_gain_std > 0 else None,
