@@ -328,7 +328,10 @@ class SupervisorSettings:
 
     safe_stop_speed: float = _p(5.0, 'float', 'rad/s',
                                 'safe stop: brake instead of the MPC when a measured joint speed '
-                                'is beyond this on two samples in a row (or 1.5 x once); 0: off',
+                                'is beyond this on two samples in a row (or 1.5 x once), or when '
+                                'the torque would take a joint beyond 1.5 x this within a sample '
+                                "(the model's prediction; a feedback correction that would go "
+                                'beyond this is solved again first); 0: off',
                                 low=0.0, used_by='mpc')
     safe_stop_nis: float = _p(0.0, 'float', '-',
                               'safe stop: brake when the mean normalised innovation of the last '

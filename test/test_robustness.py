@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from arm2dof_mpc.config import load_settings, Settings
@@ -306,6 +307,58 @@ def test_safety_monitor_trips_brakes_and_resumes():
     assert mon.check(np.array([0, 0, 0.5, 0.2]), 4.0)           # calm once: still braking
     assert not mon.check(np.array([0, 0, 0.4, 0.1]), 4.0) and mon.resumed
     assert mon.check(np.array([0, 0, 9.0, 0.0]), 4.0) and mon.stops == 2  # 1.5 x: at once
+
+
+def test_safety_monitor_trips_on_a_torque_that_would_whip_a_link():
+    """A torque the model says takes a joint beyond 1.5 trip_speed in a sample: brake now."""
+    mon = SafetyMonitor(ArmParams(), 10.0, SafetyLimits(trip_speed=5.0))
+    x = np.array([3.5, 0.5, 0.1, 2.1])
+    fast, whip = np.array([0.0, 0.0, -5.0, 50.0]), np.array([0.0, 0.0, -5.0, 75.0])
+    assert mon.whip_speed(x, np.array([0.0, 0.0, -5.0, 25.0]), 0.1) is None  # to 4.6 rad/s
+    assert mon.whip_speed(x, fast, 0.1) == pytest.approx(7.1)   # beyond 5: solve again
+    assert not mon.check_command(x, fast, 0.1)                  # ... but no stop
+    assert mon.check_command(x, whip, 0.1)                      # to 9.6 rad/s: brake
+    assert mon.tripped and mon.stops == 1 and '9.6 rad/s' in mon.reason
+    assert mon.check_command(x, np.zeros(4), 0.1) and mon.stops == 1   # braking: stays
+    off = SafetyMonitor(ArmParams(), 10.0, SafetyLimits(trip_speed=0.0))
+    assert not off.check_command(x, np.array([0.0, 0.0, 0.0, 500.0]), 0.1)
+
+
+def test_loop_brakes_before_the_torque_whips_link_2():
+    """In the loop: the sample whose command would spin link 2 is a brake, counted once."""
+    from arm2dof_mpc.control.control_loop import ControlLoop
+
+    s = load_settings(CONFIG / 'default.yaml', deterministic=True, **EXACT,
+                      scheme='on-arrival')
+    loop = ControlLoop(s)
+    x = np.array([3.53, 0.50, 0.12, 2.09])     # link 1 past what 10 N m holds, link 2 falling
+    plan = loop.sample(x, 0.0).step            # this plan resists the fall: driven
+    assert plan.path == 'solve' and loop.safety.stops == 0
+    whip = dataclasses.replace(plan, u=np.array([-10.0, 10.0]))   # a plan that whips it
+    loop._step = lambda estimate, t: whip
+    out = loop.sample(x, 0.1)
+    assert out.step.path == 'brake' and loop.safety.stops == 1, out.step.status
+    assert 'within a sample' in out.step.status
+    np.testing.assert_allclose(out.step.u, loop.safety.brake(x))
+
+
+def test_a_feedback_correction_that_would_whip_a_link_is_solved_again():
+    """Advanced-step: a corrected torque the model says spins link 2 is replaced by a solve."""
+    from arm2dof_mpc.control.control_loop import ControlLoop
+
+    s = load_settings(CONFIG / 'default.yaml', deterministic=True, **EXACT)
+    loop = ControlLoop(s)
+    x = np.array([3.53, 0.50, 0.12, 2.09])
+    first = loop.sample(x, 0.0).step
+    whip = dataclasses.replace(first, u=np.array([-10.0, 10.0]), path='qp')
+    loop.advanced.feedback = lambda estimate, t: whip
+    before = loop.advanced.arrival_solves
+    out = loop.sample(x, 0.1)
+    assert out.step.path == 'solve' and loop.advanced.arrival_solves == before + 1
+    assert loop.safety.stops == 0 and not np.allclose(out.step.u, whip.u)
+    w = loop.safety.whip_speed(loop.estimator.z, loop.estimator.rate(loop.estimator.z,
+                                                                     out.step.u), 0.1)
+    assert w is None
 
 
 def test_safety_monitor_trips_on_inconsistent_innovations():

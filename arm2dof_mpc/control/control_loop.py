@@ -220,7 +220,13 @@ class ControlLoop:
         if self.safety.resumed:
             self._restart()
         x_solve = self._solve_state(x_hat, t)
-        step = self._step(self._estimate_at(x_solve), t)
+        estimate = self._estimate_at(x_solve)
+        step = self._step(estimate, t)
+        if (self.advanced is not None and step.path != 'solve' and self.safety.whip_speed(
+                x_hat, est.rate(x_hat, step.u), self.period) is not None):
+            step = self.advanced.on_arrival(estimate)   # the correction whips: solve it
+        if self.safety.check_command(x_hat, est.rate(x_hat, step.u), self.period):
+            step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
         return self._sample(x_hat, x_solve, step)
 
     def _restart(self) -> None:

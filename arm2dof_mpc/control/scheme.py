@@ -139,11 +139,11 @@ class AdvancedStep:
         x = est.x
         if (prep is None or (prep.t is not None and abs(prep.t - t) > self.tolerance)
                 or not np.all(np.isfinite(x))):
-            return self._on_arrival(est)
+            return self.on_arrival(est)
         x_c = x.copy()
         x_c[:2] -= prep.turns
         if is_jump(x_c, prep.x_pred):
-            return self._on_arrival(est)
+            return self.on_arrival(est)
         dx = x_c - prep.x_pred
         mpc = self.controller
         if prep.sensitivity is not None:
@@ -164,7 +164,8 @@ class AdvancedStep:
                        preparation_s=prep.seconds,
                        prediction_error=float(np.linalg.norm(dx)))
 
-    def _on_arrival(self, est: Estimate) -> MpcStep:
+    def on_arrival(self, est: Estimate) -> MpcStep:
+        """Solve for the estimate now, as without a prepared plan (counted)."""
         self.arrival_solves += 1
         self.paths['solve'] = self.paths.get('solve', 0) + 1
         return self.controller.solve(est)
