@@ -311,17 +311,24 @@ def test_safety_monitor_trips_brakes_and_resumes():
 
 def test_safety_monitor_trips_on_a_torque_that_would_whip_a_link():
     """A torque the model says takes a joint beyond 1.5 trip_speed in a sample: brake now."""
-    mon = SafetyMonitor(ArmParams(), 10.0, SafetyLimits(trip_speed=5.0))
-    x = np.array([3.5, 0.5, 0.1, 2.1])
-    fast, whip = np.array([0.0, 0.0, -5.0, 50.0]), np.array([0.0, 0.0, -5.0, 75.0])
-    assert mon.whip_speed(x, np.array([0.0, 0.0, -5.0, 25.0]), 0.1) is None  # to 4.6 rad/s
-    assert mon.whip_speed(x, fast, 0.1) == pytest.approx(7.1)   # beyond 5: solve again
-    assert not mon.check_command(x, fast, 0.1)                  # ... but no stop
-    assert mon.check_command(x, whip, 0.1)                      # to 9.6 rad/s: brake
-    assert mon.tripped and mon.stops == 1 and '9.6 rad/s' in mon.reason
-    assert mon.check_command(x, np.zeros(4), 0.1) and mon.stops == 1   # braking: stays
-    off = SafetyMonitor(ArmParams(), 10.0, SafetyLimits(trip_speed=0.0))
-    assert not off.check_command(x, np.array([0.0, 0.0, 0.0, 500.0]), 0.1)
+    arm = ArmParams()
+    mon = SafetyMonitor(arm, 10.0, SafetyLimits(trip_speed=5.0))
+    x = np.array([3.5, 0.5, 0.1, 2.1])   # link 1 past upright, link 2 falling
+
+    def one_step(tau):   # the same explicit step, from the model's accelerations
+        return np.max(np.abs(x[2:] + 0.1 * np.array(model.accelerations(x, tau, arm, np))))
+
+    resist, fast, whip = np.array([-10.0, -4.26]), np.array([-10.0, 0.0]), np.array([-10.0, 3.0])
+    assert mon.whip_speed(x, resist, 0.1) is None and one_step(resist) < 5.0
+    w = mon.whip_speed(x, fast, 0.1)                 # beyond 5: the loop solves again ...
+    assert 5.0 < w < 7.5 and w == pytest.approx(one_step(fast))
+    assert not mon.check_whip(w) and mon.stops == 0  # ... but no stop
+    w = mon.whip_speed(x, whip, 0.1)
+    assert w > 7.5 and mon.check_whip(w)             # beyond 1.5 x: brake
+    assert mon.tripped and mon.stops == 1 and f'{w:.1f} rad/s' in mon.reason
+    assert mon.check_whip(None) and mon.stops == 1   # braking: stays, counted once
+    off = SafetyMonitor(arm, 10.0, SafetyLimits(trip_speed=0.0))
+    assert off.whip_speed(x, np.array([-10.0, 10.0]), 0.1) is None
 
 
 def test_loop_brakes_before_the_torque_whips_link_2():
@@ -356,9 +363,9 @@ def test_a_feedback_correction_that_would_whip_a_link_is_solved_again():
     out = loop.sample(x, 0.1)
     assert out.step.path == 'solve' and loop.advanced.arrival_solves == before + 1
     assert loop.safety.stops == 0 and not np.allclose(out.step.u, whip.u)
-    w = loop.safety.whip_speed(loop.estimator.z, loop.estimator.rate(loop.estimator.z,
-                                                                     out.step.u), 0.1)
-    assert w is None
+    est = loop.estimator
+    tau = (1.0 + est.tau_gain) * out.step.u + est.tau_error   # what the arm gets
+    assert loop.safety.whip_speed(est.x, tau, 0.1) is None
 
 
 def test_safety_monitor_trips_on_inconsistent_innovations():

@@ -26,7 +26,7 @@ from typing import Any
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimate import Estimate
 from arm2dof_mpc.control.estimator import Segments, StateEstimator
-from arm2dof_mpc.control.model import NU
+from arm2dof_mpc.control.model import NU, NX
 from arm2dof_mpc.control.mpc import MpcController, MpcStep
 from arm2dof_mpc.control.safety import SafetyMonitor
 from arm2dof_mpc.control.scheme import AdvancedStep
@@ -221,13 +221,27 @@ class ControlLoop:
             self._restart()
         x_solve = self._solve_state(x_hat, t)
         estimate = self._estimate_at(x_solve)
-        step = self._step(estimate, t)
-        if (self.advanced is not None and step.path != 'solve' and self.safety.whip_speed(
-                x_hat, est.rate(x_hat, step.u), self.period) is not None):
-            step = self.advanced.on_arrival(estimate)   # the correction whips: solve it
-        if self.safety.check_command(x_hat, est.rate(x_hat, step.u), self.period):
-            step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
+        step = self._guarded(self._step(estimate, t), estimate, x_hat, z, t0)
         return self._sample(x_hat, x_solve, step)
+
+    def _guarded(self, step: MpcStep, estimate: Estimate, x_hat: np.ndarray, z,
+                 t0: float) -> MpcStep:
+        """
+        Return the step, or what replaces a torque that would whip a joint around.
+
+        The model's one-step speeds from x_hat under the torque the arm gets (with the
+        estimated torque error and gain): a feedback correction beyond the safe-stop speed is
+        solved again; a torque still beyond 1.5 x it is a safe stop (brake) now.
+        """
+        est = self.estimator
+        x4, gain, err = x_hat[:NX], est.tau_gain, est.tau_error
+        whip = self.safety.whip_speed(x4, (1.0 + gain) * step.u + err, self.period)
+        if whip is not None and self.advanced is not None and step.path != 'solve':
+            step = self.advanced.on_arrival(estimate)
+            whip = self.safety.whip_speed(x4, (1.0 + gain) * step.u + err, self.period)
+        if self.safety.check_whip(whip):
+            step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
+        return step
 
     def _restart(self) -> None:
         """After a safe stop: the MPC starts cold from the state it finds."""

@@ -93,15 +93,19 @@ def bias_forces(x: Any, p: ArmParams, lib: Any = ca) -> tuple:
     return b1, b2
 
 
-def dynamics_expr(x: ca.SX | ca.MX, u: ca.SX | ca.MX, p: ArmParams) -> ca.SX | ca.MX:
-    """Symbolic dx/dt = f(x, u) (solves the 2x2 inertia system in closed form)."""
-    m11, m12, m22 = mass_matrix(x[1], p)
-    b1, b2 = bias_forces(x, p)
+def accelerations(x: Any, u: Any, p: ArmParams, lib: Any = ca) -> tuple:
+    """Return the joint accelerations [a1, a2] at state x under torques u (M a = u - b)."""
+    m11, m12, m22 = mass_matrix(x[1], p, lib)
+    b1, b2 = bias_forces(x, p, lib)
     r1 = u[0] - b1
     r2 = u[1] - b2
     det = m11 * m22 - m12 * m12
-    a1 = (m22 * r1 - m12 * r2) / det
-    a2 = (m11 * r2 - m12 * r1) / det
+    return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
+def dynamics_expr(x: ca.SX | ca.MX, u: ca.SX | ca.MX, p: ArmParams) -> ca.SX | ca.MX:
+    """Symbolic dx/dt = f(x, u) (solves the 2x2 inertia system in closed form)."""
+    a1, a2 = accelerations(x, u, p)
     return ca.vertcat(x[2], x[3], a1, a2)
 
 

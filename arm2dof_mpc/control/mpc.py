@@ -340,8 +340,8 @@ class MpcController:
     # ---- the plan solved when the controller was built ----
     def _warm_up(self, x0: Estimate) -> tuple[tuple | None, str]:
         """Solve once from x0 without the time budget so that the first real solve is warm."""
-        res = setup_solver(self.ocp, self.settings).solve(self.cold_guess(x0.x),
-                                                           self.parameters(x0))
+        solver = setup_solver(self.ocp, self.settings)
+        res = solver.solve(self.cold_guess(x0.x), self.parameters(x0))
         if not res.success:
             return None, res.status
         # not shifted: the first measurement arrives at the time the plan starts

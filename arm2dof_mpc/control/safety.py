@@ -10,12 +10,13 @@ innovations). It trips when a measured speed is far beyond the limit (`trip_spee
 samples in a row, or 1.5 x that once), when the torque about to be sent would take a joint
 beyond 1.5 `trip_speed` within one sample (the model's one-step prediction from the
 estimate: an arm falling past what the torque limit holds, whipped around; the loop first
-solves again a feedback correction that would go beyond `trip_speed`), or when the innovations of the last `window` samples are far
-larger than a consistent filter gives (their mean NIS beyond `trip_nis`). While
-tripped the loop does not run the MPC: the arm is braked (the model's gravity torque held,
-each joint's speed damped with its inertia over brake_time, clipped), and the stop is
-reported (ERROR on /diagnostics, `safe_stops`). Once the measured speeds stayed below
-`resume_speed` for `resume_samples` samples the MPC takes over again from a cold start.
+solves again a feedback correction that would go beyond `trip_speed`), or when the
+innovations of the last `window` samples are far larger than a consistent filter gives
+(their mean NIS beyond `trip_nis`). While tripped the loop does not run the MPC: the arm
+is braked (the model's gravity torque held, each joint's speed damped with its inertia over
+brake_time, clipped), and the stop is reported (ERROR on /diagnostics, `safe_stops`).
+Once the measured speeds stayed below `resume_speed` for `resume_samples` samples the MPC
+takes over again from a cold start.
 """
 
 from __future__ import annotations
@@ -99,27 +100,33 @@ class SafetyMonitor:
                               f'{len(self._nis)} samples)')
         return False
 
-    def check_command(self, x: np.ndarray, rate: np.ndarray, period: float) -> bool:
+    def check_whip(self, speed: float | None) -> bool:
         """
         Trip when the torque chosen would take a joint beyond 1.5 trip_speed within a sample.
 
-        x: the estimate, rate: its dx/dt under that torque (the model's), period [s]. A plan
+        speed: `whip_speed` of that torque (None: within trip_speed). A plan
         that trades the speed limit for the angles (an arm falling past what the torque limit
         holds) whips a link around; braking then, not a sample later, keeps the fall slow.
         """
         if self.tripped:
             return True
-        w = self.whip_speed(x, rate, period)
-        if w is not None and w > 1.5 * self.limits.trip_speed:
-            return self._trip(f'the torque would take a joint to {w:.1f} rad/s '
+        if speed is not None and speed > 1.5 * self.limits.trip_speed:
+            return self._trip(f'the torque would take a joint to {speed:.1f} rad/s '
                               f'(beyond {self.limits.trip_speed:g}) within a sample')
         return False
 
-    def whip_speed(self, x: np.ndarray, rate: np.ndarray, period: float) -> float | None:
-        """Return the largest joint speed one sample on when beyond trip_speed, else None."""
+    def whip_speed(self, x: np.ndarray, tau: np.ndarray, period: float) -> float | None:
+        """
+        Return the largest joint speed one sample on when beyond trip_speed, else None.
+
+        One explicit step of the model's accelerations at x under tau (numpy: tens of
+        microseconds, no solver call in the feedback path).
+        """
         if self.limits.trip_speed <= 0:
             return None
-        w = np.abs(np.asarray(x, float)[2:NX] + period * np.asarray(rate, float)[2:NX])
+        x = np.asarray(x, float)[:NX]
+        acc = np.array(model.accelerations(x, np.asarray(tau, float), self.arm, np), float)
+        w = np.abs(x[2:NX] + period * acc)
         if np.all(np.isfinite(w)) and float(np.max(w)) > self.limits.trip_speed:
             return float(np.max(w))
         return None
