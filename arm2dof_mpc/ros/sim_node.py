@@ -66,7 +66,7 @@ class SimNode(Node):
         self.get_logger().info(
             f'{SIM_READY} {s.rate_hz:g} Hz from x0 = {list(s.initial_state)}, '
             f'noise std {list(s.noise_std)}, seed {s.seed}, command timeout '
-            f'{s.command_timeout:g} s' + _mismatch(s))
+            f'{s.command_timeout:g} s, physics {s.plant_engine}' + _mismatch(s))
 
     # ---- time ----
     def _now_ns(self) -> int:
