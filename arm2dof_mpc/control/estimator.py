@@ -16,8 +16,8 @@ from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
 
-__all__ = ['StateEstimator', 'MeasurementModel', 'TorqueErrorModel', 'chi2_quantile', 'Segments',
-           'PRIOR_QUANTILE']
+__all__ = ['StateEstimator', 'prior_estimate', 'prior_covariance', 'MeasurementModel',
+           'TorqueErrorModel', 'chi2_quantile', 'Segments', 'PRIOR_QUANTILE']
 
 PRIOR_QUANTILE = 0.999   # the first measurement is fused with the prior below this quantile
 D = slice(NX, NX + NU)            # the torque error d in the filter state z
@@ -48,6 +48,24 @@ def chi2_quantile(q: float, dof: int) -> float:
         else:
             hi = mid
     return 0.5 * (lo + hi)
+
+
+def prior_covariance(prior_std) -> np.ndarray:
+    """Return the covariance (4, 4) of a prior with std per state (one value: all four)."""
+    return np.diag(np.broadcast_to(np.asarray(prior_std, float), (NX,)) ** 2)
+
+
+def prior_estimate(s: Settings) -> Estimate | None:
+    """
+    Return the estimator's prior (initial_state, ekf_prior_std) as an estimate; None: no filter.
+
+    What the plan solved before the first measurement backs off by: the speeds the prior is
+    sure of (without a one-step prediction, as any estimate without one).
+    """
+    e = s.estimation
+    if e.estimator == 'none':
+        return None
+    return Estimate(s.x0, prior_covariance(e.ekf_prior_std))
 
 
 class MeasurementModel:
@@ -232,8 +250,7 @@ class StateEstimator:
         self.z: np.ndarray | None = None
         self.Pz = self._first_cov(self._measured_cov())
         self.prior = None if prior is None else np.asarray(prior, float).reshape(NX).copy()
-        self.prior_P = (None if prior is None else
-                        np.diag(np.broadcast_to(np.asarray(prior_std, float), (NX,)) ** 2))
+        self.prior_P = None if prior is None else prior_covariance(prior_std)
         self.last_innovation = np.zeros(self.measurement.size)
         self.last_nis: float | None = None   # of the last correction (all components)
         self.nis_mean = 1.0   # mean NIS per component (exponential, TorqueErrorModel.nis_window)
@@ -259,19 +276,6 @@ class StateEstimator:
         if self.gain:
             P[G, G] = np.eye(NU) * te.gain_prior_std ** 2
         return P
-
-    @property
-    def prior_estimate(self) -> Estimate | None:
-        """
-        Return the prior (initial_state) as an estimate, None without a prior or a filter.
-
-        Its covariance (ekf_prior_std) is what the plan solved before the first measurement
-        backs off by: the speeds the prior is sure of (without a one-step prediction, as any
-        estimate without one).
-        """
-        if self.prior is None or self.mode == 'none':
-            return None
-        return self.estimate_of(self._first_state(self.prior), self._first_cov(self.prior_P))
 
     def _first_state(self, x: np.ndarray) -> np.ndarray:
         return x.copy() if self.n == NX else np.concatenate([x, np.zeros(self.n - NX)])

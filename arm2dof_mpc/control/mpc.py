@@ -19,7 +19,7 @@ from typing import Any
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimate import as_estimate, Estimate
-from arm2dof_mpc.control.estimator import StateEstimator
+from arm2dof_mpc.control.estimator import prior_estimate
 from arm2dof_mpc.control.fallback import PlanFallback
 from arm2dof_mpc.control.model import NU
 from arm2dof_mpc.control.ocp import MultipleShooting
@@ -134,7 +134,7 @@ class MpcController:
         self.unwinder = TurnUnwinder()
         self.reset()
         # the plan before the first measurement backs off by the prior's covariance
-        prior = StateEstimator.from_settings(s).prior_estimate
+        prior = prior_estimate(s)
         self.prior: Estimate = prior if prior is not None else as_estimate(s.x0)
         self.starts.initial, self._initial_status = self._warm_up(self.prior)
         self.reset()
