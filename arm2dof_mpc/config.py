@@ -179,9 +179,10 @@ class ProblemSettings:
 class ScheduleSettings:
     """The weight schedule: swing-up weights (q_diag, r_diag) far from the target, holding near."""
 
-    hold_q_diag: list = _p([1e3, 1e3, 1.0, 1.0], 'floats', '-',
-                           'state weight Q while holding (weight schedule)', length=4, low=0.0,
-                           used_by='mpc')
+    hold_q_diag: list = _p([1e3, 1e3, 10.0, 10.0], 'floats', '-',
+                           'state weight Q while holding (weight schedule; the speed weights '
+                           'damp the sample-to-sample speed chatter the noise drives)',
+                           length=4, low=0.0, used_by='mpc')
     hold_r_diag: list = _p([0.2, 0.2], 'floats', '-',
                            'torque weight R while holding (weight schedule)', length=2,
                            low=0.0, low_open=True, used_by='mpc')

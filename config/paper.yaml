@@ -30,7 +30,7 @@
     omega_backoff: 1.0  # [-] the planned speeds are kept this many standard deviations of the estimate's speed below omega_max - omega_margin (the TRUE arm within the limit); 0: off
     obstacle_backoff: 0.0  # [-] link 2 is kept this many standard deviations of the estimate's clearance (from its angles' covariance) further outside the objects than obstacle_margin (the TRUE arm clear); 0: off
     slack_weight: 10000.0  # [-] L1 penalty on softened state constraints (speed, objects)
-    hold_q_diag: [1000.0, 1000.0, 1.0, 1.0]  # [-] state weight Q while holding (weight schedule)
+    hold_q_diag: [1000.0, 1000.0, 10.0, 10.0]  # [-] state weight Q while holding (weight schedule; the speed weights damp the sample-to-sample speed chatter the noise drives)
     hold_r_diag: [0.2, 0.2]  # [-] torque weight R while holding (weight schedule)
     hold_enter: 0.0  # [rad] holding weights from when both angle errors are below this; 0 = no schedule, q_diag and r_diag always
     hold_exit: 0.6  # [rad] weight schedule: back to the swing-up weights when an angle error exceeds this (>= hold_enter)
