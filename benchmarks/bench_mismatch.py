@@ -17,6 +17,11 @@ safe stops. Rates with binomial 95 % intervals. Figures only from the sweep file
 Usage: python benchmarks/bench_mismatch.py [--swing-seeds 1000..1099] [--hold-seeds
        1000..1199] [--mismatch-hold-seeds 1000..1099] [--mujoco-seeds 1000..1019]
        [--only exact,mismatch,hold,oracle,stress,mujoco] [--workers 2] [--out DIR]
+       [--against EARLIER_OUT]
+With --against (the --out of an earlier run, e.g. before a change), a last table compares
+each row run by run on the seeds both have: runs that reach within 4 s only before (lost) or
+only after (won), and before -> after of the mean reach time, the runs with a fall, the runs
+inside an object and the speed excess (paired: the same noise, so small changes show).
 """
 
 from __future__ import annotations
@@ -98,6 +103,43 @@ def row(label: str, out: Path, cfg: str, seeds: str, start: str, sets: list[str]
           f'{int(np.sum(wb > RUNAWAY))} | {stops} |', flush=True)
 
 
+def _by_seed(folder: Path) -> dict:
+    return {int(r['seed']): r for r in read_results(folder)}
+
+
+def paired(label: str, before: Path, after: Path) -> str | None:
+    """Return one row comparing two sweeps of the same row run by run (None: nothing to pair)."""
+    try:
+        a, b = _by_seed(before), _by_seed(after)
+    except (FileNotFoundError, OSError, ValueError):
+        return None
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+
+    def col(rs, key, fill=math.nan):
+        v = np.array([_num(rs[s][key]) for s in seeds])
+        return np.where(np.isfinite(v), v, fill)
+
+    ta, tb = col(a, 'reach_time_s', np.inf), col(b, 'reach_time_s', np.inf)
+    lost = int(np.sum((ta <= 4.0 + 1e-9) & (tb > 4.0 + 1e-9)))
+    won = int(np.sum((tb <= 4.0 + 1e-9) & (ta > 4.0 + 1e-9)))
+    dur = col(a, 'duration_s', 10.0)
+    mean = (f'{np.mean(np.minimum(ta, dur)):.2f} -> {np.mean(np.minimum(tb, dur)):.2f}'
+            if np.any(ta > 0) else '-')
+    fa, fb = np.sum(col(a, 'falls', 0.0) > 0), np.sum(col(b, 'falls', 0.0) > 0)
+    ca, cb = np.sum(col(a, 'min_clearance_m') < 0), np.sum(col(b, 'min_clearance_m') < 0)
+    ea, eb = 100 * np.nanmean(col(a, 'omega_excess_share')), 100 * np.nanmean(
+        col(b, 'omega_excess_share'))
+    return (f'| {label} | {len(seeds)} | {lost} / {won} | {mean} | {fa} -> {fb} | '
+            f'{ca} -> {cb} | {ea:.2f} -> {eb:.2f} |')
+
+
+PAIRED_HEADER = ('| plant | runs paired | reach <= 4 s lost / won | mean reach s (never: the '
+                 'length of the run) | runs with a fall | runs inside an object | true speed '
+                 '> omega_max, % of samples |\n|---|---|---|---|---|---|---|')
+
+
 HEADER = ('| plant | runs | success | reach <= 3 s | reach <= 4 s | runs with a fall | '
           'runs inside an object | true speed > omega_max, % of samples (at / between) | '
           'runs without a fall within 2.75 rad/s | largest true speed | runs > 8 rad/s | '
@@ -114,6 +156,8 @@ def main() -> int:
     ap.add_argument('--only', default='exact,mismatch,hold,oracle,stress,mujoco')
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
+    ap.add_argument('--against', default=None,
+                    help='an earlier --out: compare every row run by run with it')
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_mismatch_'))
     only = args.only.split(',')
@@ -138,12 +182,19 @@ def main() -> int:
             (label, 'default.yaml', args.mujoco_seeds, 'hanging', sets)
             for label, sets in MUJOCO]),
     }
+    done = []
     for name in only:
         title, rows = groups[name]
         print(f'\n{title}\n{HEADER}', flush=True)
         for label, cfg, seeds, start, sets in rows:
             folder = out / f'{name}-{label}'.replace(' ', '_').replace('/', '_')
             row(label, folder, cfg, seeds, start, sets, args.workers)
+            done.append((f'{name}: {label}', folder))
+    if args.against:
+        print(f'\n## run by run against {args.against} (before -> after)\n{PAIRED_HEADER}')
+        for label, folder in done:
+            line = paired(label, Path(args.against) / folder.name, folder)
+            print(line if line else f'| {label} | 0 | - | - | - | - | - |', flush=True)
     return 0
 
 
