@@ -233,12 +233,11 @@ class ControlLoop:
         estimated torque error and gain): a feedback correction beyond the safe-stop speed is
         solved again; a torque still beyond 1.5 x it is a safe stop (brake) now.
         """
-        est = self.estimator
-        x4, gain, err = x_hat[:NX], est.tau_gain, est.tau_error
-        whip = self.safety.whip_speed(x4, (1.0 + gain) * step.u + err, self.period)
+        x4 = x_hat[:NX]
+        whip = self.safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
         if whip is not None and self.advanced is not None and step.path != 'solve':
             step = self.advanced.on_arrival(estimate)
-            whip = self.safety.whip_speed(x4, (1.0 + gain) * step.u + err, self.period)
+            whip = self.safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
         if self.safety.check_whip(whip):
             step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
         return step
