@@ -110,12 +110,16 @@ class ArmSettings:
     lc2: float = _p(0.5, 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
                     low=0.0, low_open=True)
     g: float = _p(9.81, 'float', 'm/s^2', 'gravity', low=0.0)
+    payload: float = _p(0.0, 'float', 'kg',
+                        'a known load at the tip of link 2 (a tool, a gripper), a point mass: '
+                        'the controller plans with it and the simulated arm carries it',
+                        low=0.0, high=100.0)
 
     def params(self):
-        """Return these values as the model's ArmParams."""
+        """Return these values as the model's ArmParams (the known payload folded in)."""
         from arm2dof_mpc.control.model import ArmParams
         return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
-                         lc2=self.lc2, g=self.g)
+                         lc2=self.lc2, g=self.g).with_payload(self.payload)
 
 
 @dataclass
@@ -405,7 +409,8 @@ class PlantSettings:
                                       param='plant.coulomb_friction', length=2, low=0.0,
                                       used_by='sim')
     plant_payload: float = _p(0.0, 'float', 'kg',
-                              'plant only: a point mass at the tip of link 2',
+                              'plant only: a point mass at the tip of link 2 (on top of '
+                              'payload)',
                               param='plant.payload', low=0.0, high=100.0, used_by='sim')
 
 

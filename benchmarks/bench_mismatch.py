@@ -52,6 +52,9 @@ HOLD = MISMATCH[:4]
 # the same controller told the true values (masses): no plant-only value left
 ORACLE = [('m2 0.8 (told)', ['m2=0.8']), ('m2 1.2 (told)', ['m2=1.2']),
           ('m1 0.8 (told)', ['m1=0.8']), ('m1 1.2 (told)', ['m1=1.2'])]
+# swing-up only: the rows that reach slowest, told what the arm carries and what it can give
+ORACLE_SWING = ORACLE + [('payload 0.2 kg (told)', ['payload=0.2']),
+                         ('torque limit 9 N m (told)', ['tau_max=9.0'])]
 STRESS = [('m2 x1.5', ['plant.m2=1.5']), ('viscous 0.5', ['plant.viscous_friction=[0.5,0.5]']),
           ('Coulomb 1.0', ['plant.coulomb_friction=[1.0,1.0]']),
           ('payload 0.5 kg', ['plant.payload=0.5'])]
@@ -175,7 +178,8 @@ def main() -> int:
             (label, 'default.yaml', mh, 'target', sets) for label, sets in HOLD + ORACLE]),
         'oracle': ('## the same controller told the true values, far, swing-up (what the '
                    'physics allows)', [
-                       (label, 'default.yaml', sw, 'hanging', sets) for label, sets in ORACLE]),
+                       (label, 'default.yaml', sw, 'hanging', sets)
+                       for label, sets in ORACLE_SWING]),
         'stress': ('## stress rows, far, swing-up', [
             (label, 'default.yaml', sw, 'hanging', sets) for label, sets in STRESS]),
         'mujoco': ('## through MuJoCo (plant_engine: mujoco, urdf/arm2dof.urdf), far, swing-up', [

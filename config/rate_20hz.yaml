@@ -10,6 +10,7 @@
     lc1: 0.5  # [m] pivot to centre of mass of link 1 (<= l1)
     lc2: 0.5  # [m] elbow to centre of mass of link 2 (<= l2)
     g: 9.81  # [m/s^2] gravity
+    payload: 0.0  # [kg] a known load at the tip of link 2 (a tool, a gripper), a point mass: the controller plans with it and the simulated arm carries it
     tau_max: 10.0  # [N m] torque limit of each joint
     omega_max: 2.5  # [rad/s] speed limit of each joint
     obstacle_x: [1.75, 1.75]  # [m] x of each circle centre
@@ -96,4 +97,4 @@
     #   input_delay: 0.0  # [s] plant only: a command acts this long after it arrives
     #   viscous_friction: [0.0, 0.0]  # [N m s/rad] plant only: viscous joint friction, a torque -b omega per joint
     #   coulomb_friction: [0.0, 0.0]  # [N m] plant only: Coulomb joint friction, a torque -c sign(omega) per joint
-    #   payload: 0.0  # [kg] plant only: a point mass at the tip of link 2
+    #   payload: 0.0  # [kg] plant only: a point mass at the tip of link 2 (on top of payload)

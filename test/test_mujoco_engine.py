@@ -193,11 +193,8 @@ OVERRIDES = [
 def test_overrides_and_payload_match_the_model(engine_cls, overrides, payload):
     """Overrides and a tip payload give the package model of the equivalent arm."""
     eng = engine_cls(URDF, overrides, payload=payload)
-    p = ArmParams(**overrides)   # the package's RK4 plant given the same plant.* values
-    m2 = p.m2 + payload
-    expected = ArmParams(m1=p.m1, m2=m2, l1=p.l1, l2=p.l2, lc1=p.lc1,
-                         lc2=(p.m2 * p.lc2 + payload * p.l2) / m2, g=p.g, I1=p.I1,
-                         I2=p.I2 + payload * p.l2 ** 2)
+    # the package's RK4 plant given the same plant.* values
+    expected = ArmParams(**overrides).with_payload(payload)
     for name in ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g', 'I1', 'I2'):
         assert getattr(eng.arm, name) == pytest.approx(getattr(expected, name), abs=1e-8), name
     for x, u in random_cases(100, seed=4):
@@ -285,3 +282,18 @@ def test_default_urdf_is_the_package_one():
     path = default_urdf()
     assert path.name == 'arm2dof.urdf'
     assert path.read_text() == URDF.read_text()
+
+
+def test_a_known_payload_is_on_the_package_urdfs_arm(engine_cls):
+    """A known payload loads the MuJoCo plant too: its arm is the controller's."""
+    from arm2dof_mpc.config import Settings
+    from arm2dof_mpc.control.plant import make_plant
+
+    s = Settings(plant_engine='mujoco').replace(payload=0.2)
+    eng = make_plant(s).engine
+    arm = s.arm.params()
+    for name in ('m2', 'lc2', 'I2'):
+        assert getattr(eng.arm, name) == pytest.approx(getattr(arm, name), abs=1e-8), name
+    for x, u in random_cases(20, seed=5):
+        np.testing.assert_allclose(eng.accelerations(x, u),
+                                   model.forward_dynamics(x, u, arm)[2:], atol=1e-6)

@@ -68,6 +68,25 @@ def test_payload_is_a_point_mass_at_the_tip():
     assert 'plant.payload' in s.mismatched
 
 
+def test_a_known_payload_is_the_controllers_model_and_the_plants_arm():
+    """A known payload: the controller plans with the loaded arm, the plant carries it too."""
+    s = Settings(**EXACT).replace(payload=0.2)
+    loaded = ArmParams().with_payload(0.2)
+    assert s.arm.params() == loaded
+    assert plant_arm(s) == loaded
+    assert s.mismatched == []
+    # the filter's one-step prediction is the plant's step (the same arm; plant RK4 at 1 ms)
+    s = s.replace(initial_state=[1.0, -0.5, 0.5, 0.0])
+    plant, est = make_plant(s), StateEstimator.from_settings(s)
+    plant.set_torque([1.0, -0.5])
+    x = plant.advance(0.1)
+    z = est.propagate(np.r_[s.initial_state, np.zeros(est.n - 4)], [1.0, -0.5], 0.1)[0]
+    np.testing.assert_allclose(z[:4], x, atol=1e-5)
+    # told on top of a plant-only payload: the plant carries both
+    both = plant_arm(s.replace(**{'plant.payload': 0.3}))
+    assert both.m2 == pytest.approx(1.5) and both.I2 == pytest.approx(1 / 3 + 0.5)
+
+
 def test_peak_speed_between_the_samples():
     """track_peak keeps the largest true speed between two reads, not only at the samples."""
     s = Settings(initial_state=[2.5, 0.0, 0.0, 0.0], **EXACT)

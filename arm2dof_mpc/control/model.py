@@ -65,6 +65,22 @@ class ArmParams:
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f'ArmParams.{name} = {v!r}: must be a finite number > 0')
 
+    def with_payload(self, mass: float) -> ArmParams:
+        """
+        Return this arm carrying a point mass `mass` [kg] at the tip of link 2.
+
+        Folded into link 2: mass m2 + m_p, centre of mass (m2 lc2 + m_p l2) / (m2 + m_p),
+        inertia about the elbow I2 + m_p l2^2 (`mass` 0: this arm).
+        """
+        if not (math.isfinite(mass) and mass >= 0):
+            raise ConfigError(f'payload = {mass!r}: must be a finite number >= 0')
+        if mass == 0:
+            return self
+        m2 = self.m2 + mass
+        return ArmParams(m1=self.m1, m2=m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
+                         lc2=(self.m2 * self.lc2 + mass * self.l2) / m2, g=self.g,
+                         I1=self.I1, I2=self.I2 + mass * self.l2 ** 2)
+
 
 # ---------------------------------------------------------------------------
 # dynamics: M(q) qdd + C(q, qd) + G(q) = tau, from the Lagrangian

@@ -203,19 +203,10 @@ def plant_arm(s: Settings) -> ArmParams:
     """
     Return the simulated arm's parameters: `plant.<name>` where set, else the controller's.
 
-    `plant.payload` (a point mass m_p at the tip of link 2) is folded into link 2: mass
-    m2 + m_p, centre of mass (m2 lc2 + m_p l2) / (m2 + m_p), inertia about the elbow
-    I2 + m_p l2^2.
+    It carries the controller's known `payload` and the plant-only `plant.payload` on top,
+    both point masses at the tip of link 2 (`ArmParams.with_payload`).
     """
-    values = s.plant_arm()
-    arm = ArmParams(**values)
-    mp = s.plant_payload
-    if mp <= 0:
-        return arm
-    m2 = arm.m2 + mp
-    return ArmParams(m1=arm.m1, m2=m2, l1=arm.l1, l2=arm.l2, lc1=arm.lc1,
-                     lc2=(arm.m2 * arm.lc2 + mp * arm.l2) / m2, g=arm.g,
-                     I2=arm.I2 + mp * arm.l2 ** 2)
+    return ArmParams(**s.plant_arm()).with_payload(s.payload + s.plant_payload)
 
 
 def _engine(s: Settings) -> Engine:
@@ -229,7 +220,8 @@ def _engine(s: Settings) -> Engine:
                      {n: v for n in ARM_NAMES if (v := s.get(f'plant.{n}')) is not None})
         return MujocoEngine(s.plant_urdf or default_urdf(), overrides,
                             viscous=tuple(s.plant_viscous_friction),
-                            coulomb=tuple(s.plant_coulomb_friction), payload=s.plant_payload,
+                            coulomb=tuple(s.plant_coulomb_friction),
+                            payload=s.plant_payload + (0.0 if s.plant_urdf else s.payload),
                             timestep=s.plant_dt)
     return Rk4Engine(plant_arm(s), s.plant_dt, tuple(s.plant_viscous_friction),
                      tuple(s.plant_coulomb_friction))
