@@ -19,7 +19,7 @@ import sys
 import time
 
 from arm2dof_mpc.ros.messages import arrays_to_joint_state, torque_to_command
-from arm2dof_mpc.ros.node_common import sample_qos
+from arm2dof_mpc.ros.node_common import output_qos, sample_qos
 from arm2dof_mpc.ros.stop_flag import install_stop_handlers, stop_requested
 from arm2dof_mpc.topics import COMMANDS, JOINT_STATES
 import numpy as np
@@ -63,7 +63,7 @@ class BareRelay(Node):
         super().__init__('bare_relay')
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE)
-        self.pub = self.create_publisher(Float64MultiArray, COMMANDS, 10)
+        self.pub = self.create_publisher(Float64MultiArray, COMMANDS, output_qos())
         self.create_subscription(JointState, JOINT_STATES, self.state_callback, qos)
 
     def state_callback(self, msg: JointState) -> None:

@@ -17,7 +17,8 @@ from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import plan_markers
 from arm2dof_mpc.ros.messages import (arrays_to_joint_state, ns_to_stamp, read_joint_state,
                                       torque_to_command)
-from arm2dof_mpc.ros.node_common import declare_settings, LogThrottle, spin_node
+from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos,
+                                         spin_node)
 from arm2dof_mpc.ros.publisher_watch import TopicWatch
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
                                 JOINT_STATES, MEASUREMENT_DIAG_NAME, MPC_NODE, MPC_READY,
@@ -66,11 +67,12 @@ class MpcNode(Node):
         # newest measurement only: a solve never works through a queue of stale samples
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE)
-        self.command_pub = self.create_publisher(Float64MultiArray, COMMANDS, 10)
-        self.estimate_pub = self.create_publisher(JointState, '~/estimated_state', 10)
-        self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', 10)
-        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
-        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', 10)
+        out = output_qos()   # a stalled recorder loses nothing within 10 s
+        self.command_pub = self.create_publisher(Float64MultiArray, COMMANDS, out)
+        self.estimate_pub = self.create_publisher(JointState, '~/estimated_state', out)
+        self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', out)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, out)
+        self.marker_pub = self.create_publisher(MarkerArray, '~/markers', out)
         self.arm = s.arm.params()
         self.state_sub = self.create_subscription(JointState, JOINT_STATES,
                                                   self.joint_state_callback, qos)

@@ -12,7 +12,8 @@ from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import sim_markers
 from arm2dof_mpc.ros.messages import arrays_to_joint_state, command_to_torque, ns_to_stamp
-from arm2dof_mpc.ros.node_common import declare_settings, LogThrottle, sample_qos, spin_node
+from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos,
+                                         sample_qos, spin_node)
 from arm2dof_mpc.ros.publisher_watch import TopicWatch
 from arm2dof_mpc.topics import (COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, MPC_NODE,
                                 SIM_COUNTERS, SIM_DIAG_NAME, SIM_NODE, SIM_READY)
@@ -47,7 +48,7 @@ class SimNode(Node):
         # with history for a late-matching recorder; the controller subscribes VOLATILE
         self.meas_pub = self.create_publisher(JointState, JOINT_STATES, sample_qos())
         self.truth_pub = self.create_publisher(JointState, GROUND_TRUTH, sample_qos())
-        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, output_qos())
         # with history like the samples: a recorder matched late still gets every pose
         self.marker_pub = self.create_publisher(MarkerArray, '~/markers', sample_qos())
         self.arm = plant_arm(s)  # the true arm (plant.* where set) for the markers
