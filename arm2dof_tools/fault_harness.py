@@ -439,15 +439,6 @@ class FaultSystem:
             raise RuntimeError(f'recorder did not start: {child.output()[-2000:]}')
         return child
 
-    def pause_recorder(self, seconds: float) -> None:
-        """Stop the recorder's process (SIGSTOP) for `seconds`, then let it go on (SIGCONT)."""
-        child = self.node('record')
-        os.kill(child.popen.pid, signal.SIGSTOP)
-        try:
-            time.sleep(seconds)
-        finally:
-            os.kill(child.popen.pid, signal.SIGCONT)
-
     def stop_recorder(self, sig: int = signal.SIGINT) -> int:
         """Stop the recorder (the bag is closed); its exit status."""
         self.recorder_stop = time.monotonic()

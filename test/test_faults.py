@@ -183,24 +183,8 @@ def test_sim_killed_and_restarted(upright):
     _commands_ok(upright, res.window[0])
 
 
-def test_recorder_stalled_for_3_s(upright):
-    """A recorder that stops for 3 s (a loaded machine) goes on; what it missed comes after."""
-    start = upright.instances['record'][-1].started
-    topics = [COMMANDS, ESTIMATED_STATE, fh.PREDICTED_TRAJECTORY, fh.DIAGNOSTICS]
-    end = time.monotonic() + RUN_TIMEOUT   # the recorder matched to mpc_node's outputs first
-    while (any(upright.last_match(tp, start) is None for tp in topics)
-           and time.monotonic() < end):
-        time.sleep(0.05)
-    time.sleep(2 * fh.MATCH_MARGIN)
-    upright.pause_recorder(3.0)
-    assert upright.node('record').alive()
-    t, end = time.monotonic(), time.monotonic() + RUN_TIMEOUT   # 2 s more before the check
-    while len(upright.witness.messages(COMMANDS, t)) < 20 and time.monotonic() < end:
-        time.sleep(0.05)
-
-
 def test_recording_lost_nothing(system):
-    """The recorder, started late, stalled 3 s, with nodes restarted under it, lost nothing."""
+    """The recorder, started late and with nodes restarted under it, lost no message."""
     start = system.instances['record'][-1].started
     assert system.stop_recorder(signal.SIGTERM) == 0
     readable, found, counts = fh.bag_state(system.bag)

@@ -56,8 +56,9 @@ def output_qos() -> Any:
 
     A reliable writer resends only what its history still holds: with the last 10 a
     recorder that stalls for more than a second (a loaded machine; measured with a recorder
-    stopped for 3 s: 21 messages lost per topic) loses messages; 100 are 10 s at 10 Hz.
-    Compatible with any subscriber (e.g. ros2_control's effort controller, `ros2 topic echo`).
+    stopped for 3 s: 21 messages lost per topic) loses messages; 100 are 10 s at 10 Hz
+    (doc/performance.md: fewer losses, not none in every run). Compatible with any
+    subscriber (e.g. ros2_control's effort controller, `ros2 topic echo`).
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
