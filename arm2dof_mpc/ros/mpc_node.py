@@ -67,7 +67,7 @@ class MpcNode(Node):
         # newest measurement only: a solve never works through a queue of stale samples
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE)
-        out = output_qos()   # a stalled recorder loses nothing within 10 s
+        out = output_qos()   # 100 kept for a reader that lags (a stalled recorder)
         self.command_pub = self.create_publisher(Float64MultiArray, COMMANDS, out)
         self.estimate_pub = self.create_publisher(JointState, '~/estimated_state', out)
         self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', out)
