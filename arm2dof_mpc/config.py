@@ -49,11 +49,12 @@ class ParamSpec:
     choices: tuple[str, ...] = ()
     used_by: str = 'both'        # 'sim', 'mpc' or 'both' (which node declares it)
     optional: bool = False       # None allowed: unset (plant.*: the controller's value)
+    unset: str = "the controller's value"   # what an unset optional value means
 
     def allowed(self) -> str:
         """Human-readable allowed range, used in messages and in the README."""
         if self.optional:
-            return self._allowed() + "; unset: the controller's value"
+            return self._allowed() + f'; unset: {self.unset}'
         return self._allowed()
 
     def _allowed(self) -> str:
@@ -110,6 +111,12 @@ class ArmSettings:
     lc2: float = _p(0.5, 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
                     low=0.0, low_open=True)
     g: float = _p(9.81, 'float', 'm/s^2', 'gravity', low=0.0)
+    I1: float | None = _p(None, 'float', 'kg m^2', 'moment of inertia of link 1 about its '
+                          'pivot (joint 1)', low=0.0, low_open=True, optional=True,
+                          unset='a uniform rod, m1 l1^2 / 3')
+    I2: float | None = _p(None, 'float', 'kg m^2', 'moment of inertia of link 2 about the '
+                          'elbow (joint 2)', low=0.0, low_open=True, optional=True,
+                          unset='a uniform rod, m2 l2^2 / 3')
     payload: float = _p(0.0, 'float', 'kg',
                         'a known load at the tip of link 2 (a tool, a gripper), a point mass: '
                         'the controller plans with it and the simulated arm carries it',
@@ -119,7 +126,8 @@ class ArmSettings:
         """Return these values as the model's ArmParams (the known payload folded in)."""
         from arm2dof_mpc.control.model import ArmParams
         return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
-                         lc2=self.lc2, g=self.g).with_payload(self.payload)
+                         lc2=self.lc2, g=self.g, I1=self.I1, I2=self.I2
+                         ).with_payload(self.payload)
 
 
 @dataclass
@@ -390,6 +398,10 @@ class PlantSettings:
     plant_lc2: float | None = _plant('lc2', 'm', 'elbow to centre of mass of link 2',
                                      low=0.0, low_open=True)
     plant_g: float | None = _plant('g', 'm/s^2', 'gravity', low=0.0)
+    plant_I1: float | None = _plant('I1', 'kg m^2', 'moment of inertia of link 1 about its '
+                                    'pivot', low=0.0, low_open=True)
+    plant_I2: float | None = _plant('I2', 'kg m^2', 'moment of inertia of link 2 about the '
+                                    'elbow', low=0.0, low_open=True)
     plant_tau_max: float | None = _plant('tau_max', 'N m', 'torque limit of each joint',
                                          low=0.0, low_open=True)
     plant_torque_disturbance: list = _p([0.0, 0.0], 'floats', 'N m',
@@ -572,6 +584,15 @@ class Settings:
                 raise ConfigError(f'plant.lc{link} = {arm[f"lc{link}"]:g} must be <= plant.l{link}'
                                   f' = {arm[f"l{link}"]:g} (m; unset plant values are the '
                                   "controller's)")
+        for prefix, values in (('', {n: getattr(self, n) for n in ARM_NAMES}), ('plant.', arm)):
+            for link in ('1', '2'):
+                inertia, m, lc = (values[f'{n}{link}'] for n in ('I', 'm', 'lc'))
+                if inertia is not None and inertia < m * lc ** 2 * (1 - 1e-9):
+                    raise ConfigError(
+                        f'{prefix}I{link} = {inertia:g} must be >= {prefix}m{link} '
+                        f'{prefix}lc{link}^2 = {m * lc ** 2:g} (kg m^2: the moment of inertia '
+                        'about the pivot includes the centre of mass term'
+                        + ("; unset plant values are the controller's)" if prefix else ')'))
 
     # ---- convenient views ----
     @property
@@ -622,7 +643,7 @@ class Settings:
             if any(np.atleast_1d(self.get(n)) != 0)]
 
 
-ARM_NAMES = ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g')
+ARM_NAMES = ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g', 'I1', 'I2')
 
 
 def _fields() -> list:

@@ -74,7 +74,12 @@ def render(title: str, changes: dict[str, Any]) -> str:
         if name.startswith('plant.'):
             plant.append((name, spec))
             continue
-        lines.append(f'    {name}: {_value(s.get(name))}  # [{spec.unit}] {spec.doc}')
+        v = s.get(name)
+        if v is None:   # an optional value left unset: shown, commented out
+            lines.append(f'    # {name}: <unset>  # [{spec.unit}] {spec.doc} (unset: '
+                         f'{spec.unset})')
+            continue
+        lines.append(f'    {name}: {_value(v)}  # [{spec.unit}] {spec.doc}')
     lines.append('    # plant-only values (model mismatch, disturbances; unset: the '
                  "controller's):")
     lines.append('    # plant:')

@@ -10,6 +10,8 @@
     lc1: 0.5  # [m] pivot to centre of mass of link 1 (<= l1)
     lc2: 0.5  # [m] elbow to centre of mass of link 2 (<= l2)
     g: 9.81  # [m/s^2] gravity
+    # I1: <unset>  # [kg m^2] moment of inertia of link 1 about its pivot (joint 1) (unset: a uniform rod, m1 l1^2 / 3)
+    # I2: <unset>  # [kg m^2] moment of inertia of link 2 about the elbow (joint 2) (unset: a uniform rod, m2 l2^2 / 3)
     payload: 0.0  # [kg] a known load at the tip of link 2 (a tool, a gripper), a point mass: the controller plans with it and the simulated arm carries it
     tau_max: 10.0  # [N m] torque limit of each joint
     omega_max: 2.5  # [rad/s] speed limit of each joint
@@ -92,6 +94,8 @@
     #   lc1: <unset>  # [m] plant only: pivot to centre of mass of link 1 (the controller keeps its own)
     #   lc2: <unset>  # [m] plant only: elbow to centre of mass of link 2 (the controller keeps its own)
     #   g: <unset>  # [m/s^2] plant only: gravity (the controller keeps its own)
+    #   I1: <unset>  # [kg m^2] plant only: moment of inertia of link 1 about its pivot (the controller keeps its own)
+    #   I2: <unset>  # [kg m^2] plant only: moment of inertia of link 2 about the elbow (the controller keeps its own)
     #   tau_max: <unset>  # [N m] plant only: torque limit of each joint (the controller keeps its own)
     #   torque_disturbance: [0.0, 0.0]  # [N m] plant only: constant torque added to each joint
     #   input_delay: 0.0  # [s] plant only: a command acts this long after it arrives

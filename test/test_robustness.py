@@ -14,6 +14,7 @@ from arm2dof_mpc.control.model import ArmParams
 from arm2dof_mpc.control.mpc import MpcController, nominal_problem
 from arm2dof_mpc.control.plant import make_plant, plant_arm
 from arm2dof_mpc.control.safety import SafetyLimits, SafetyMonitor
+from arm2dof_mpc.errors import ConfigError
 from conftest import CONFIG
 import numpy as np
 import pytest
@@ -85,6 +86,26 @@ def test_a_known_payload_is_the_controllers_model_and_the_plants_arm():
     # told on top of a plant-only payload: the plant carries both
     both = plant_arm(s.replace(**{'plant.payload': 0.3}))
     assert both.m2 == pytest.approx(1.5) and both.I2 == pytest.approx(1 / 3 + 0.5)
+
+
+def test_moments_of_inertia_are_the_controllers_and_the_plants():
+    """I1, I2 set the arm's inertias (unset: uniform rods); plant.I1 / I2 the plant's only."""
+    s = Settings(**EXACT).replace(I1=0.3, I2=0.45)
+    arm = s.arm.params()
+    assert (arm.I1, arm.I2) == (0.3, 0.45)
+    assert plant_arm(s) == arm and s.mismatched == []
+    x, u = np.array([0.3, -0.7, 1.0, 0.5]), np.array([1.0, -2.0])
+    assert not np.allclose(model.forward_dynamics(x, u, arm), model.forward_dynamics(x, u))
+    # unset: the rod of the plant's own mass; a plant-only inertia leaves the controller's
+    assert plant_arm(Settings().replace(**{'plant.m2': 1.2})).I2 == pytest.approx(0.4)
+    s = Settings().replace(**{'plant.I2': 0.5})
+    assert plant_arm(s).I2 == 0.5 and s.arm.params().I2 == pytest.approx(1 / 3)
+    assert 'plant.I2' in s.mismatched
+    # the pivot's inertia includes m lc^2: less is no arm
+    with pytest.raises(ConfigError, match=r'I2 = 0.2 must be >= m2 lc2\^2 = 0.25'):
+        Settings.from_dict({'I2': 0.2})
+    with pytest.raises(ConfigError, match=r'plant.I1 = 0.1 must be >= plant.m1'):
+        Settings.from_dict({'plant.I1': 0.1})
 
 
 def test_peak_speed_between_the_samples():

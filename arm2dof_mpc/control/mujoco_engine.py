@@ -43,7 +43,7 @@ import numpy as np
 
 __all__ = ['MujocoEngine', 'default_urdf', 'OVERRIDE_KEYS', 'INSTALL_HINT']
 
-OVERRIDE_KEYS = ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g')
+OVERRIDE_KEYS = ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g', 'I1', 'I2')
 INSTALL_HINT = ('MuJoCo is an optional extra of arm2dof_mpc: pip install "arm2dof_mpc[mujoco]" '
                 '(or pip install mujoco; ROS: rosdep key python3-mujoco-pip)')
 G_DEFAULT = 9.81      # [m/s^2] when overrides has no 'g'
@@ -211,6 +211,8 @@ class MujocoEngine:
       length: the URDF's own `I = m l^2 / 3` becomes `m l'^2 / 3`); neither moves a centre of
       mass.
     - `g` [m/s^2]: gravity along -y (default 9.81).
+    - `I1`, `I2` [kg m^2]: the link's moment of inertia about its joint axis, set outright
+      (instead of the scaling below; the centre of mass as above).
 
     A link's moment of inertia about its joint therefore becomes I_urdf (m'/m) (l'/l)^2,
     exactly the package model's `m l^2 / 3` on the package URDF, so an override here and the
@@ -375,7 +377,7 @@ class MujocoEngine:
                 body.pos = np.asarray(body.pos, float) + rot_parent.T @ shift
         # ---- link inertials ----
         for i, link in enumerate(zero['links']):
-            keys = (f'm{i + 1}', f'l{i + 1}', f'lc{i + 1}')
+            keys = (f'm{i + 1}', f'l{i + 1}', f'lc{i + 1}', f'I{i + 1}')
             if not any(k in o for k in keys):
                 continue
             m, com, inertia = link['mass'], link['com'], link['inertia']
@@ -384,7 +386,7 @@ class MujocoEngine:
             m_new = o.get(keys[0], m)
             length_ratio = o.get(keys[1], lengths[i]) / lengths[i]
             r_new = np.array([r[0], -o.get(keys[2], -r[1]), r[2]])
-            pivot_new = pivot * (m_new / m) * length_ratio ** 2
+            pivot_new = o.get(keys[3], pivot * (m_new / m) * length_ratio ** 2)
             izz = pivot_new - m_new * (r_new[0] ** 2 + r_new[1] ** 2)
             if izz <= 1e-9 * max(pivot_new, 1e-12):
                 raise ConfigError(
