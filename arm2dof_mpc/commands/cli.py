@@ -41,6 +41,7 @@ REGISTRY: tuple[str, ...] = (
     'arm2dof_mpc.commands.demo',        # demo
     'arm2dof_mpc.commands.plot',        # plot
     'arm2dof_mpc.commands.sweep',       # sweep
+    'arm2dof_mpc.commands.identify',    # identify
 )
 
 

@@ -17,7 +17,7 @@ from arm2dof_mpc.config import nested
 from arm2dof_mpc.errors import ConfigError
 
 __all__ = ['PARAMETERS_FILE', 'RUN_FILES', 'RUN_DIRS', 'prepare_out_dir', 'clear_run',
-           'write_run_parameters', 'find_run_parameters', 'run_failure']
+           'write_run_parameters', 'write_parameter_file', 'find_run_parameters', 'run_failure']
 
 PARAMETERS_FILE = 'parameters.yaml'  # the effective parameters, written into each run folder
 
@@ -70,12 +70,23 @@ def clear_run(out: Path) -> None:
 
 def write_run_parameters(out_dir: str | os.PathLike, settings: Any) -> Path:
     """Write the effective parameters as a ROS 2 parameter file into the run folder."""
+    return write_parameter_file(Path(out_dir) / PARAMETERS_FILE, settings,
+                                'arm2dof_mpc: the parameters this run used')
+
+
+def write_parameter_file(path: str | os.PathLike, settings: Any, header: str) -> Path:
+    """
+    Write settings as a ROS 2 parameter file (`header`: its comment lines).
+
+    Every parameter but the unset optional ones (a YAML null is no ROS 2 parameter value).
+    """
     import yaml
 
-    path = Path(out_dir) / PARAMETERS_FILE
-    body = {'/**': {'ros__parameters': nested(settings.to_dict())}}
-    path.write_text('# arm2dof_mpc: the parameters this run used\n'
-                    + yaml.safe_dump(body, sort_keys=False, default_flow_style=None))
+    path = Path(path)
+    values = {n: v for n, v in settings.to_dict().items() if v is not None}
+    body = {'/**': {'ros__parameters': nested(values)}}
+    comment = ''.join(f'# {line}\n' for line in header.splitlines())
+    path.write_text(comment + yaml.safe_dump(body, sort_keys=False, default_flow_style=None))
     return path
 
 
