@@ -67,7 +67,7 @@ def main() -> int:
     rows = [r for r in ROWS if args.only is None or r[0] in args.only.split(',')]
     print(f'# swing-ups (far, {args.seeds}) with the arm fitted to one run (seed '
           f'{args.id_seed}) of the unknowing controller; folders in {out}')
-    print(f'\n## fitted (parameter, file, fitted, std)', flush=True)
+    print('\n## fitted (parameter, file, fitted, std)', flush=True)
     files = {}
     for label, sets in rows:
         files[label] = identified_file(out / _folder(label), sets, args.id_seed)

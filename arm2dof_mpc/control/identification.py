@@ -35,6 +35,7 @@ import math
 import types
 from typing import Any, Mapping, Sequence
 
+from arm2dof_mpc.config import ARM_NAMES
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import ArmParams, NX
 from arm2dof_mpc.errors import ConfigError, SolverError
@@ -45,7 +46,7 @@ __all__ = ['FITTED', 'Segment', 'Identification', 'segments_of', 'identify', 'MI
 
 FITTED = ('m2', 'lc2', 'I1', 'I2')   # on the loaded arm; with the file's m1, lc1, l1, l2, g
 MIN_INTERVALS = 20                   # sample intervals needed (2 s at 10 Hz)
-MAX_STEP = 0.025                     # [s] the RK4 step over a sample interval at most
+MAX_STEP = 0.0125                    # [s] the RK4 step at most (at 25 ms fast swings bias I1)
 BOUNDS = (0.1, 10.0)                 # each fitted value relative to the file's
 CHI2_4_95 = 9.49                     # the 95 % point of chi-square with 4 degrees of freedom
 
@@ -75,7 +76,7 @@ class Identification:
 
     @property
     def contradicts_file(self) -> bool:
-        """True when the file's arm fits the data worse than chance allows (5 %)."""
+        """Say whether the file's arm fits the data worse than chance allows (at 5 %)."""
         return self.misfit_file - self.misfit > CHI2_4_95
 
 
@@ -110,7 +111,7 @@ def segments_of(columns: Mapping[str, Any]) -> list[Segment]:
             if end - start >= 2:
                 out.append(Segment(t[start:end], y[start:end], u[start:end - 1],
                                    x0[start:end]))
-            start = None if not inside or k == len(t) - 1 else k
+            start = None
     return out
 
 
@@ -129,16 +130,16 @@ def identify(segments: Sequence[Segment], settings: Any) -> Identification:
     std = problem.std(z) * np.array([getattr(file_arm, n) for n in FITTED])
     arm = _arm(file_arm, theta)
     values = _file_values(arm, settings.payload)
-    bare = {n: getattr(settings.arm.params().with_payload(0.0), n) for n in FITTED}
+    unloaded = ArmParams(**{n: getattr(settings, n) for n in ARM_NAMES})   # without payload
+    bare = {n: getattr(unloaded, n) for n in FITTED}
     return Identification(arm=arm, values=values, std=dict(zip(FITTED, map(float, std))),
                           file_values=bare, misfit=cost, misfit_file=cost_file,
                           intervals=n_int, segments=len(segments))
 
 
 def _arm(file_arm: ArmParams, theta: Sequence[float]) -> ArmParams:
-    """The file's arm with FITTED scaled by theta."""
-    values = {n: getattr(file_arm, n) for n in ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g',
-                                                 'I1', 'I2')}
+    """Return the file's arm with FITTED scaled by theta."""
+    values = {n: getattr(file_arm, n) for n in ARM_NAMES}
     values.update({n: float(f) * values[n] for n, f in zip(FITTED, theta)})
     return ArmParams(**values)
 
@@ -214,7 +215,7 @@ class _Problem:
         return np.asarray(sol['x'], float).ravel(), float(sol['f'])
 
     def std(self, z: np.ndarray) -> np.ndarray:
-        """Standard deviations of the parameters (relative) from the Gauss-Newton curvature."""
+        """Return the parameters' (relative) standard deviations: Gauss-Newton curvature."""
         info = self.information(z)             # sparse: J' J of the residuals
         e = ca.DM.zeros(info.size1(), self.n_th)
         e[-self.n_th:, :] = ca.DM.eye(self.n_th)
