@@ -133,6 +133,56 @@ def test_identify_writes_a_parameter_file_with_the_plant_kept(tmp_path):
     assert arm2dof('identify', run, '--out', out, '--force').returncode == 0
 
 
+def write_measured_bag(path, cols: dict, drop: int | None = None) -> None:
+    """A bag with /joint_states only (as a real arm records it): measurements, efforts."""
+    from arm2dof_mpc.runs.bag import BagSink, jazzy_typestore
+    from arm2dof_mpc.topics import JOINT_STATES
+
+    ts = jazzy_typestore()
+    types = ts.types
+    sink = BagSink(path)
+    sink.add_topic(JOINT_STATES, 'sensor_msgs/msg/JointState')
+    t0 = 1_700_000_000_000_000_000
+    for k, t in enumerate(cols['t']):
+        if k == drop:
+            continue
+        ns = t0 + int(round(t * 1e9))
+        effort = [0.0, 0.0] if k == 0 else [cols['tau1'][k - 1], cols['tau2'][k - 1]]
+        msg = types['sensor_msgs/msg/JointState'](
+            header=types['std_msgs/msg/Header'](stamp=types['builtin_interfaces/msg/Time'](
+                sec=ns // 10 ** 9, nanosec=ns % 10 ** 9), frame_id=''),
+            name=['joint1', 'joint2'],
+            position=np.array([cols['meas_theta1'][k], cols['meas_theta2'][k]]),
+            velocity=np.array([cols['meas_omega1'][k], cols['meas_omega2'][k]]),
+            effort=np.array(effort, float))
+        sink.write(JOINT_STATES, ns, bytes(ts.serialize_cdr(msg, 'sensor_msgs/msg/JointState')))
+    sink.close()
+
+
+def test_a_real_arms_bag_is_read_from_its_joint_states(tmp_path):
+    """A bag of /joint_states alone: the efforts are the torques; a lost sample ends a segment."""
+    from arm2dof_mpc.runs.bag import measured_run
+
+    s = Settings().replace(**{'plant.m2': 1.2})
+    cols = recorded(s)
+    write_measured_bag(tmp_path / 'bag', cols, drop=20)
+    got = measured_run(tmp_path / 'bag')
+    keep = np.arange(len(cols['t'])) != 20
+    np.testing.assert_allclose(got['t'], cols['t'][keep], atol=1e-9)
+    np.testing.assert_allclose(got['meas_theta2'], cols['meas_theta2'][keep])
+    tau = cols['tau1'][keep]
+    tau[19] = math.nan                        # the interval over the lost sample: unknown
+    np.testing.assert_allclose(got['tau1'], tau)
+    assert [len(seg.t) for seg in segments_of(got)] == [20, 30]
+    out = tmp_path / 'arm.yaml'
+    done = arm2dof('identify', tmp_path / 'bag', '--out', out, '--config', 'config/default.yaml')
+    assert done.returncode == 0, done.stderr
+    assert Settings.from_dict(load_parameter_file(out)).m2 == pytest.approx(1.2, abs=0.05)
+    # without a parameter file beside it: say so
+    done = arm2dof('identify', tmp_path / 'bag', '--out', tmp_path / 'b.yaml')
+    assert done.returncode == 2 and 'give the arm' in done.stderr
+
+
 def test_identify_names_a_source_it_cannot_use(tmp_path):
     """No such run, or a run without measurements: one error line."""
     done = arm2dof('identify', tmp_path / 'missing', '--out', tmp_path / 'x.yaml',

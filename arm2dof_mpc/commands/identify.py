@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `arm2dof identify`."""
     parser.add_argument('sources', nargs='+', metavar='SOURCE',
                         help='run folders (trajectory.csv), trajectory.csv files or rosbag2 '
-                             'bags of the arm; one arm is fitted to all of them')
+                             'bags (their /joint_states with efforts) of the arm; one arm is '
+                             'fitted to all of them')
     parser.add_argument('--out', required=True, metavar='FILE',
                         help='parameter file to write: the parameters with the fitted ones')
     parser.add_argument('--config', metavar='FILE', default=None,
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     settings = load_config(config, args.set)
     segments = []
     for source in args.sources:
-        segments += segments_of(load_source(source, config)[0])
+        segments += segments_of(_columns(source, config))
     print(f'identify: fitting {", ".join(FITTED)} to {len(args.sources)} run(s) with the arm '
           f'of {config}...', file=sys.stderr, flush=True)
     result = identify(segments, settings)
@@ -60,6 +61,15 @@ def run(args: argparse.Namespace) -> int:
     print(f'wrote {out}: the parameters with the fitted {", ".join(FITTED)} (use it: '
           f'arm2dof simulate --config {out} ..., or mpc_node --ros-args --params-file {out})')
     return 0
+
+
+def _columns(source: str, config: str) -> dict[str, Any]:
+    """A bag's measurements and efforts (as a real arm records them), or a run's columns."""
+    if (Path(source) / 'metadata.yaml').is_file():
+        from arm2dof_mpc.runs.bag import measured_run
+
+        return measured_run(source)
+    return load_source(source, config)[0]
 
 
 def _print_table(result: Any) -> None:

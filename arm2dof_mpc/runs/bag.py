@@ -6,6 +6,7 @@ rosbag2 bags with the rosbags library: writing (BagSink) and a run from a bag al
 Decoded with the rosbags typestore for ROS 2 Jazzy; needs neither rclpy nor a ROS graph.
 `read_run` gives the trajectory columns and the summary (README, Outputs): one row per
 ground-truth sample (`/ground_truth/joint_states`), t = 0 at the controller's first solve.
+`measured_run` gives what a real arm's bag has: the measurements and the efforts.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STAT
                                 SIM_DIAG_NAME, SIM_MARKERS)
 import numpy as np
 
-__all__ = ['BagSink', 'BAG_VERSION', 'replace_bag', 'rosbag_qos', 'read_run', 'topic_counts',
+__all__ = ['BagSink', 'BAG_VERSION', 'replace_bag', 'rosbag_qos', 'read_run', 'measured_run',
+           'topic_counts',
            'read_messages', 'jazzy_typestore',
            'objects_per_sample', 'read_overlays', 'markers_to_objects']
 
@@ -300,6 +302,38 @@ def read_run(bag_path: str | Path, settings: Settings | None = None,
     columns['tau1'], columns['tau2'] = run.tau[:, 0], run.tau[:, 1]
     columns.update(_sample_columns(run, msgs))
     return columns, _summary(run, msgs, settings)
+
+
+def measured_run(bag_path: str | Path) -> dict[str, Any]:
+    """
+    Columns t, meas_*, tau1 / tau2 (and est_*) of a bag's /joint_states: a real arm's bag.
+
+    Row k is measurement k (by its stamp); tau over [t_k, t_k+1) is the effort reported with
+    measurement k+1 (the torque that acted until then, as in `read_run`); NaN where the next
+    measurement is missing (a gap of more than 1.5 periods) or has no effort. est_* is
+    mpc_node's estimate of the same stamp, where recorded.
+    """
+    msgs = read_messages(bag_path, [JOINT_STATES, ESTIMATED_STATE])
+    meas = _by_stamp(msgs.get(JOINT_STATES, []))
+    if len(meas) < 2:
+        raise BagError(f'{bag_path}: {len(meas)} {JOINT_STATES} messages with joint1 and '
+                       'joint2; needs the measured positions, velocities and efforts')
+    stamps = np.array(sorted(meas), dtype=np.int64)
+    period = float(np.median(np.diff(stamps)))
+    effort = np.array([meas[int(s)][1] for s in stamps])
+    tau = np.vstack([effort[1:], np.full((1, 2), math.nan)])
+    tau[:-1][np.diff(stamps) > 1.5 * period] = math.nan
+    columns: dict[str, Any] = {'t': (stamps - stamps[0]) * 1e-9,
+                               'tau1': tau[:, 0], 'tau2': tau[:, 1]}
+    est = _by_stamp(msgs.get(ESTIMATED_STATE, []))
+    for prefix, found in (('meas_', meas), ('est_', est)):
+        if not found:
+            continue
+        rows = np.array([found[int(s)][0] if int(s) in found else np.full(4, math.nan)
+                         for s in stamps])
+        for j, name in enumerate(STATE_COLUMNS):
+            columns[prefix + name] = rows[:, j]
+    return columns
 
 
 @dataclass
