@@ -134,7 +134,7 @@ def test_identify_writes_a_parameter_file_with_the_plant_kept(tmp_path):
 
 
 def write_measured_bag(path, cols: dict, drop: int | None = None) -> None:
-    """A bag with /joint_states only (as a real arm records it): measurements, efforts."""
+    """Write a bag with /joint_states only (as a real arm records it): measurements, efforts."""
     from arm2dof_mpc.runs.bag import BagSink, jazzy_typestore
     from arm2dof_mpc.topics import JOINT_STATES
 

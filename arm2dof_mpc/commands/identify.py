@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _columns(source: str, config: str) -> dict[str, Any]:
-    """A bag's measurements and efforts (as a real arm records them), or a run's columns."""
+    """Return a bag's measurements and efforts (as a real arm records them), or a run's."""
     if (Path(source) / 'metadata.yaml').is_file():
         from arm2dof_mpc.runs.bag import measured_run
 
