@@ -9,9 +9,12 @@ noise seed --id-seed, outside the held-out seeds), `arm2dof identify` on that ru
 parameters.yaml: the simulated arm stays the row's, pinned in the written file), then an
 `arm2dof sweep` of the written file over the held-out seeds: the row's table of
 bench_mismatch.py, the fitted values, and with --against (an earlier bench_mismatch.py
---out) the run-by-run comparison with the unknowing controller on the same seeds.
-Usage: python benchmarks/bench_identify.py [--seeds 1000..1099] [--id-seed 900]
-       [--only LABEL,...] [--workers 2] [--out DIR] [--against BENCH_MISMATCH_OUT]
+--out) the run-by-run comparison with the unknowing controller on the same seeds. The
+first four rows (bench_mismatch.py's holding rows) are also held from the target with the
+fitted file (--hold-seeds; beside bench_mismatch.py's unknowing and told holding rows).
+Usage: python benchmarks/bench_identify.py [--seeds 1000..1099] [--hold-seeds 1000..1099]
+       [--id-seed 900] [--only LABEL,...] [--workers 2] [--out DIR]
+       [--against BENCH_MISMATCH_OUT]
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import sys
 import tempfile
 
 from arm2dof_mpc.ros.processes import script
-from bench_mismatch import HEADER, MISMATCH, paired, PAIRED_HEADER, row
+from bench_mismatch import HEADER, HOLD, MISMATCH, paired, PAIRED_HEADER, row
 from sweeps import CONFIG
 
 # the torque limit row is left out: the fit uses the applied torque and finds the arm exact
@@ -56,6 +59,7 @@ def main() -> int:
     """Print the tables."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument('--seeds', default='1000..1099')
+    ap.add_argument('--hold-seeds', default='1000..1099')
     ap.add_argument('--id-seed', type=int, default=900)
     ap.add_argument('--only', default=None, help='row labels, comma-separated')
     ap.add_argument('--workers', type=int, default=2)
@@ -78,11 +82,20 @@ def main() -> int:
     for label, _sets in rows:
         row(f'{label} (fitted)', out / _folder(label) / 'sweep', str(files[label]),
             args.seeds, 'hanging', [], args.workers)
+    holding = [label for label, _sets in rows if label in dict(HOLD)]
+    if holding:
+        print(f'\n## holding with the fitted arm\n{HEADER}', flush=True)
+    for label in holding:
+        row(f'{label} (fitted)', out / _folder(label) / 'hold', str(files[label]),
+            args.hold_seeds, 'target', [], args.workers)
     if args.against:
         print(f'\n## run by run: unknowing ({args.against}) -> fitted\n{PAIRED_HEADER}')
-        for label, _sets in rows:
-            group = 'exact-far,_swing-up' if label == 'exact' else f'mismatch-{_folder(label)}'
-            line = paired(label, Path(args.against) / group, out / _folder(label) / 'sweep')
+        pairs = [(label, 'exact-far,_swing-up' if label == 'exact' else
+                  f'mismatch-{_folder(label)}', 'sweep') for label, _sets in rows]
+        pairs += [(f'{label}, holding', f'hold-{_folder(label)}', 'hold') for label in holding]
+        for label, group, sub in pairs:
+            line = paired(label, Path(args.against) / group,
+                          out / _folder(label.split(',')[0]) / sub)
             print(line if line else f'| {label} | 0 | - | - | - | - | - |', flush=True)
     return 0
 
