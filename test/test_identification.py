@@ -97,6 +97,19 @@ def test_the_exact_arm_keeps_the_file():
                                                     abs=4 * result.std[name]), name
 
 
+def test_several_runs_fit_one_arm():
+    """Two recordings: one arm fitted to both, more certain than from either alone."""
+    s = Settings().replace(**{'plant.m2': 1.2})
+    first = segments_of(recorded(s, seconds=3.0, seed=3))
+    second = segments_of(recorded(s, seconds=3.0, seed=4))
+    one = identify(first, s)
+    both = identify(first + second, s)
+    assert both.segments == 2 and both.intervals == 2 * one.intervals
+    for name in FITTED:
+        assert both.std[name] < one.std[name], name
+    assert both.values['m2'] == pytest.approx(1.2, abs=3 * both.std['m2'])
+
+
 def test_a_known_payload_is_left_as_it_is():
     """The file's payload is kept: the fitted values are link 2 without it."""
     s = Settings().replace(payload=0.2)
