@@ -51,6 +51,13 @@ def test_segments_split_at_missing_samples():
     for s in seg:
         assert s.u.shape == (len(s.t) - 1, 2) and np.all(np.isfinite(s.u))
         np.testing.assert_array_equal(s.x0, s.y)           # no estimate: the measurements
+    # an encoder that wraps at +-pi: the same segments, continuous angles
+    # (measured from upright, so that the noisy start about 0 crosses the wrap)
+    raw = (cols['meas_theta1'] + 2 * math.pi) % (2 * math.pi) - math.pi
+    assert np.max(np.abs(np.diff(raw[np.isfinite(raw)]))) > math.pi   # it does wrap
+    for a, b in zip(segments_of(dict(cols, meas_theta1=raw)), seg):
+        np.testing.assert_allclose(np.diff(a.y[:, 0]), np.diff(b.y[:, 0]), atol=1e-9)
+        np.testing.assert_allclose(np.cos(a.y[:, 0] - b.y[:, 0]), -1.0)
     del cols['tau1']
     with pytest.raises(ConfigError, match='no tau1 column'):
         segments_of(cols)

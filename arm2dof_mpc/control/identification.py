@@ -85,7 +85,8 @@ def segments_of(columns: Mapping[str, Any]) -> list[Segment]:
     Split trajectory columns (`meas_*`, `tau1`, `tau2`, optionally `est_*`) into segments.
 
     A row without a finite measurement or torque ends a segment (its measurement still
-    closes the interval before it); segments shorter than 2 samples are dropped.
+    closes the interval before it); segments shorter than 2 samples are dropped. Measured
+    angles that wrap at +-pi are made continuous (steps below pi per sample).
     """
     names = ('theta1', 'theta2', 'omega1', 'omega2')
     missing = [c for c in ('t', 'tau1', 'tau2', *('meas_' + n for n in names))
@@ -95,6 +96,9 @@ def segments_of(columns: Mapping[str, Any]) -> list[Segment]:
                           'the measurements and the applied torques')
     t = np.asarray(columns['t'], float)
     y = np.stack([np.asarray(columns['meas_' + n], float) for n in names], 1)
+    for j in (0, 1):   # encoders that wrap at +-pi: continuous angles (where measured)
+        ok = np.isfinite(y[:, j])
+        y[ok, j] = np.unwrap(y[ok, j])
     u = np.stack([np.asarray(columns[c], float) for c in ('tau1', 'tau2')], 1)
     x0 = (np.stack([np.asarray(columns['est_' + n], float) for n in names], 1)
           if all('est_' + n in columns for n in names) else y)
