@@ -213,7 +213,9 @@ class _Problem:
         except RuntimeError as exc:
             raise SolverError(f'identification: IPOPT failed ({exc})') from None
         status = self.solver.stats().get('return_status', '?')
-        if status not in ('Solve_Succeeded', 'Solved_To_Acceptable_Level'):
+        converged = status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
+        # the file's check may end unconverged: its cost then only overstates the misfit
+        if not converged and (free or not math.isfinite(float(sol['f']))):
             raise SolverError(f'identification: IPOPT ended with {status} (too little motion '
                               'in the runs, or a torque that is not the one applied?)')
         return np.asarray(sol['x'], float).ravel(), float(sol['f'])
