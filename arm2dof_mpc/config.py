@@ -121,13 +121,22 @@ class ArmSettings:
                         'a known load at the tip of link 2 (a tool, a gripper), a point mass: '
                         'the controller plans with it and the simulated arm carries it',
                         low=0.0, high=100.0)
+    viscous_friction: list = _p([0.0, 0.0], 'floats', 'N m s/rad',
+                                'known viscous joint friction, a torque -b omega per joint: '
+                                'the controller plans with it and the simulated arm has it',
+                                length=2, low=0.0)
+    coulomb_friction: list = _p([0.0, 0.0], 'floats', 'N m',
+                                'known Coulomb joint friction, -c sign(omega) per joint (the '
+                                'model smooths the sign over 0.2 rad/s): planned with, '
+                                'simulated', length=2, low=0.0)
 
     def params(self):
         """Return these values as the model's ArmParams (the known payload folded in)."""
         from arm2dof_mpc.control.model import ArmParams
         return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
-                         lc2=self.lc2, g=self.g, I1=self.I1, I2=self.I2
-                         ).with_payload(self.payload)
+                         lc2=self.lc2, g=self.g, I1=self.I1, I2=self.I2,
+                         viscous=tuple(self.viscous_friction),
+                         coulomb=tuple(self.coulomb_friction)).with_payload(self.payload)
 
 
 @dataclass
@@ -413,11 +422,12 @@ class PlantSettings:
                                   param='plant.input_delay', low=0.0, high=1.0, used_by='sim')
     plant_viscous_friction: list = _p([0.0, 0.0], 'floats', 'N m s/rad',
                                       'plant only: viscous joint friction, a torque -b omega '
-                                      'per joint', param='plant.viscous_friction', length=2,
+                                      'per joint (on top of viscous_friction)',
+                                      param='plant.viscous_friction', length=2,
                                       low=0.0, used_by='sim')
     plant_coulomb_friction: list = _p([0.0, 0.0], 'floats', 'N m',
                                       'plant only: Coulomb joint friction, a torque '
-                                      '-c sign(omega) per joint',
+                                      '-c sign(omega) per joint (on top of coulomb_friction)',
                                       param='plant.coulomb_friction', length=2, low=0.0,
                                       used_by='sim')
     plant_payload: float = _p(0.0, 'float', 'kg',

@@ -8,7 +8,8 @@ tuning) of config/default.yaml (far objects) or near_obstacles.yaml, the plant d
 from the controller's model by plant-only values the controller is not told (`plant.*`):
 masses, link 2's length with its centre of mass, a tip payload, viscous and Coulomb joint
 friction, a lower torque limit. Holding rows start at the target; the oracle rows give the
-controller the true values. Through MuJoCo: `plant_engine=mujoco` (the package's URDF).
+controller the true values (masses, a payload, the torque limit, joint friction). Through
+MuJoCo: `plant_engine=mujoco` (the package's URDF).
 For each row: success (reached), reach <= 3 s and <= 4 s, falls, runs inside an object,
 the TRUE speed: share of samples above omega_max (and between the samples, looked at every
 25 ms), its largest value (runs without a fall within 2.75 rad/s; every run within 8 rad/s),
@@ -54,7 +55,11 @@ ORACLE = [('m2 0.8 (told)', ['m2=0.8']), ('m2 1.2 (told)', ['m2=1.2']),
           ('m1 0.8 (told)', ['m1=0.8']), ('m1 1.2 (told)', ['m1=1.2'])]
 # swing-up only: the rows that reach slowest, told what the arm carries and what it can give
 ORACLE_SWING = ORACLE + [('payload 0.2 kg (told)', ['payload=0.2']),
-                         ('torque limit 9 N m (told)', ['tau_max=9.0'])]
+                         ('torque limit 9 N m (told)', ['tau_max=9.0']),
+                         ('viscous 0.1 (told)', ['viscous_friction=[0.1,0.1]']),
+                         ('viscous 0.2 (told)', ['viscous_friction=[0.2,0.2]']),
+                         ('Coulomb 0.2 (told)', ['coulomb_friction=[0.2,0.2]']),
+                         ('Coulomb 0.5 (told)', ['coulomb_friction=[0.5,0.5]'])]
 STRESS = [('m2 x1.5', ['plant.m2=1.5']), ('viscous 0.5', ['plant.viscous_friction=[0.5,0.5]']),
           ('Coulomb 1.0', ['plant.coulomb_friction=[1.0,1.0]']),
           ('payload 0.5 kg', ['plant.payload=0.5'])]

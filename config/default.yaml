@@ -13,6 +13,8 @@
     # I1: <unset>  # [kg m^2] moment of inertia of link 1 about its pivot (joint 1) (unset: a uniform rod, m1 l1^2 / 3)
     # I2: <unset>  # [kg m^2] moment of inertia of link 2 about the elbow (joint 2) (unset: a uniform rod, m2 l2^2 / 3)
     payload: 0.0  # [kg] a known load at the tip of link 2 (a tool, a gripper), a point mass: the controller plans with it and the simulated arm carries it
+    viscous_friction: [0.0, 0.0]  # [N m s/rad] known viscous joint friction, a torque -b omega per joint: the controller plans with it and the simulated arm has it
+    coulomb_friction: [0.0, 0.0]  # [N m] known Coulomb joint friction, -c sign(omega) per joint (the model smooths the sign over 0.2 rad/s): planned with, simulated
     tau_max: 10.0  # [N m] torque limit of each joint
     omega_max: 2.5  # [rad/s] speed limit of each joint
     obstacle_x: [1.75, 1.75]  # [m] x of each circle centre
@@ -99,6 +101,6 @@
     #   tau_max: <unset>  # [N m] plant only: torque limit of each joint (the controller keeps its own)
     #   torque_disturbance: [0.0, 0.0]  # [N m] plant only: constant torque added to each joint
     #   input_delay: 0.0  # [s] plant only: a command acts this long after it arrives
-    #   viscous_friction: [0.0, 0.0]  # [N m s/rad] plant only: viscous joint friction, a torque -b omega per joint
-    #   coulomb_friction: [0.0, 0.0]  # [N m] plant only: Coulomb joint friction, a torque -c sign(omega) per joint
+    #   viscous_friction: [0.0, 0.0]  # [N m s/rad] plant only: viscous joint friction, a torque -b omega per joint (on top of viscous_friction)
+    #   coulomb_friction: [0.0, 0.0]  # [N m] plant only: Coulomb joint friction, a torque -c sign(omega) per joint (on top of coulomb_friction)
     #   payload: 0.0  # [kg] plant only: a point mass at the tip of link 2 (on top of payload)

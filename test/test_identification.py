@@ -104,6 +104,15 @@ def test_the_exact_arm_keeps_the_file():
                                                     abs=4 * result.std[name]), name
 
 
+def test_a_known_friction_is_part_of_the_fitted_model():
+    """The file's friction is the arm's: the fit finds the same link 2, not a heavier one."""
+    s = Settings().replace(viscous_friction=[0.1, 0.1])
+    result = identify(segments_of(recorded(s)), s)
+    assert result.arm.viscous == (0.1, 0.1)
+    assert result.values['m2'] == pytest.approx(1.0, abs=max(4 * result.std['m2'], 0.03))
+    assert not result.contradicts_file
+
+
 def test_several_runs_fit_one_arm():
     """Two recordings: one arm fitted to both, more certain than from either alone."""
     s = Settings().replace(**{'plant.m2': 1.2})

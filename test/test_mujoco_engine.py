@@ -285,6 +285,21 @@ def test_default_urdf_is_the_package_one():
     assert path.read_text() == URDF.read_text()
 
 
+def test_a_known_friction_is_on_the_package_urdfs_arm(engine_cls):
+    """Known friction acts in the MuJoCo plant too, plant.* on top; a user's URDF keeps its own."""
+    from arm2dof_mpc.config import Settings
+    from arm2dof_mpc.control.plant import make_plant
+
+    s = Settings(plant_engine='mujoco').replace(
+        viscous_friction=[0.1, 0.2], coulomb_friction=[0.3, 0.0],
+        **{'plant.viscous_friction': [0.05, 0.05]})
+    eng = make_plant(s).engine
+    np.testing.assert_allclose(eng.damping - eng.urdf_damping, [0.15, 0.25])
+    np.testing.assert_allclose(eng.friction - eng.urdf_friction, [0.3, 0.0])
+    own = make_plant(s.replace(plant_urdf=str(URDF))).engine
+    np.testing.assert_allclose(own.damping - own.urdf_damping, [0.05, 0.05])
+
+
 def test_a_known_payload_is_on_the_package_urdfs_arm(engine_cls):
     """A known payload loads the MuJoCo plant too: its arm is the controller's."""
     from arm2dof_mpc.config import Settings

@@ -88,6 +88,32 @@ def test_a_known_payload_is_the_controllers_model_and_the_plants_arm():
     assert both.m2 == pytest.approx(1.5) and both.I2 == pytest.approx(1 / 3 + 0.5)
 
 
+def test_a_known_friction_is_the_controllers_model_and_the_plants_arm():
+    """viscous_friction / coulomb_friction: planned and estimated with, simulated (sharp)."""
+    s = Settings(**EXACT).replace(viscous_friction=[0.2, 0.1], coulomb_friction=[0.3, 0.0])
+    arm = s.arm.params()
+    assert arm.viscous == (0.2, 0.1) and arm.coulomb == (0.3, 0.0)
+    plant = make_plant(s)
+    assert plant.engine.viscous == pytest.approx((0.2, 0.1))
+    assert plant.engine.coulomb == pytest.approx((0.3, 0.0))
+    assert plant_arm(s).viscous == (0.0, 0.0) and s.mismatched == []
+    # the model's friction torque: -b omega - c tanh(omega / 0.2) on each joint
+    x = np.array([0.3, -0.4, 1.5, -1.0])
+    f = model.friction_torques(x, arm, np)
+    assert f[0] == pytest.approx(0.2 * 1.5 + 0.3 * math.tanh(1.5 / 0.2))
+    assert f[1] == pytest.approx(0.1 * -1.0)
+    # the filter's one-step prediction is the plant's step (viscous: the same torque)
+    s = s.replace(coulomb_friction=[0.0, 0.0], initial_state=[1.0, -0.5, 0.5, 0.0])
+    plant, est = make_plant(s), StateEstimator.from_settings(s)
+    plant.set_torque([1.0, -0.5])
+    x = plant.advance(0.1)
+    z = est.propagate(np.r_[s.initial_state, np.zeros(est.n - 4)], [1.0, -0.5], 0.1)[0]
+    np.testing.assert_allclose(z[:4], x, atol=1e-5)
+    # plant-only friction comes on top of the known one
+    both = make_plant(s.replace(**{'plant.viscous_friction': [0.1, 0.1]})).engine
+    assert both.viscous == pytest.approx((0.3, 0.2))
+
+
 def test_moments_of_inertia_are_the_controllers_and_the_plants():
     """I1, I2 set the arm's inertias (unset: uniform rods); plant.I1 / I2 the plant's only."""
     s = Settings(**EXACT).replace(I1=0.3, I2=0.45)

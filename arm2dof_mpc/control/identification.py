@@ -22,8 +22,8 @@ deviations come from its Gauss-Newton curvature. The misfit with the file's own 
 states fitted again, the parameters held) says whether the data contradict the file: the
 drop is about chi-square with 4 degrees of freedom if they do not (> 9.5: at 5 %).
 
-Not modelled: joint friction (a viscous or Coulomb torque biases the fitted masses: fit a
-run without much of it, or leave the torque error to the controller's filter), the delay
+Not fitted: joint friction (the file's known `viscous_friction` and `coulomb_friction` are
+part of the model; an unknown one biases the fitted masses, see doc/performance.md), the delay
 from the sample to the torque (a feedback time of a few ms), a torque limit of the motor
 below the commanded torque (the fit uses the torque that was applied).
 """
@@ -143,7 +143,7 @@ def identify(segments: Sequence[Segment], settings: Any) -> Identification:
 
 def _arm(file_arm: ArmParams, theta: Sequence[float]) -> ArmParams:
     """Return the file's arm with FITTED scaled by theta."""
-    values = {n: getattr(file_arm, n) for n in ARM_NAMES}
+    values = {n: getattr(file_arm, n) for n in (*ARM_NAMES, 'viscous', 'coulomb')}
     values.update({n: float(f) * values[n] for n, f in zip(FITTED, theta)})
     return ArmParams(**values)
 
@@ -170,7 +170,7 @@ class _Problem:
         n_th = len(FITTED)
         theta = ca.SX.sym('theta', n_th)
         arm = types.SimpleNamespace(**{n: getattr(file_arm, n) for n in (
-            'm1', 'l1', 'l2', 'lc1', 'g')})
+            'm1', 'l1', 'l2', 'lc1', 'g', 'viscous', 'coulomb')})   # known friction kept
         for name, f in zip(FITTED, ca.vertsplit(theta)):
             setattr(arm, name, f * getattr(file_arm, name))
         x, u, h = ca.SX.sym('x', NX), ca.SX.sym('u', 2), ca.SX.sym('h')

@@ -22,13 +22,17 @@ from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
 
-__all__ = ['ArmParams', 'forward_dynamics', 'mass_matrix', 'bias_forces',
+__all__ = ['ArmParams', 'forward_dynamics', 'mass_matrix', 'bias_forces', 'friction_torques',
            'dynamics_expr', 'dynamics_function', 'rk4_step', 'rk4_expr', 'rk4_function',
            'elbow', 'tip', 'link2_points',
-           'energy', 'clearances', 'min_clearance', 'wrap_angle', 'angle_errors', 'NX', 'NU']
+           'energy', 'clearances', 'min_clearance', 'wrap_angle', 'angle_errors', 'NX', 'NU',
+           'COULOMB_SMOOTHING']
 
 NX = 4  # [theta1, theta2, omega1, omega2]
 NU = 2  # [tau1, tau2]
+# [rad/s] the model's Coulomb friction is c tanh(omega / COULOMB_SMOOTHING): smooth enough
+# for the plan's RK4 step of 0.1 s (slope c / 0.2 per rad/s); the simulated arm's is sharper
+COULOMB_SMOOTHING = 0.2
 
 
 @dataclass(frozen=True)
@@ -44,8 +48,19 @@ class ArmParams:
     g: float = 9.81     # [m/s^2]
     I1: float | None = None  # [kg m^2] default m1 l1^2 / 3 (uniform rod about its end)
     I2: float | None = None  # [kg m^2] default m2 l2^2 / 3
+    viscous: tuple = (0.0, 0.0)  # [N m s/rad] joint friction torque -b omega, per joint
+    coulomb: tuple = (0.0, 0.0)  # [N m] -c tanh(omega / COULOMB_SMOOTHING), per joint
 
     def __post_init__(self) -> None:
+        for name in ('viscous', 'coulomb'):
+            v = tuple(float(c) for c in np.ravel(getattr(self, name)))
+            if len(v) != 2 or not all(math.isfinite(c) and c >= 0 for c in v):
+                raise ConfigError(f'ArmParams.{name} = {getattr(self, name)!r}: must be two '
+                                  'finite numbers >= 0')
+            object.__setattr__(self, name, v)
+        self._check_inertial()
+
+    def _check_inertial(self) -> None:
         for name in ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2'):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -79,7 +94,8 @@ class ArmParams:
         m2 = self.m2 + mass
         return ArmParams(m1=self.m1, m2=m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
                          lc2=(self.m2 * self.lc2 + mass * self.l2) / m2, g=self.g,
-                         I1=self.I1, I2=self.I2 + mass * self.l2 ** 2)
+                         I1=self.I1, I2=self.I2 + mass * self.l2 ** 2, viscous=self.viscous,
+                         coulomb=self.coulomb)
 
 
 # ---------------------------------------------------------------------------
@@ -109,12 +125,26 @@ def bias_forces(x: Any, p: ArmParams, lib: Any = ca) -> tuple:
     return b1, b2
 
 
+def friction_torques(x: Any, p: ArmParams, lib: Any = ca) -> tuple:
+    """Joint friction torques (f1, f2) the model knows (0 without): u - b - f accelerates."""
+    out = []
+    for i in (0, 1):
+        w, f = x[2 + i], 0.0
+        if p.viscous[i]:
+            f = f + p.viscous[i] * w
+        if p.coulomb[i]:
+            f = f + p.coulomb[i] * lib.tanh(w / COULOMB_SMOOTHING)
+        out.append(f)
+    return out[0], out[1]
+
+
 def accelerations(x: Any, u: Any, p: ArmParams, lib: Any = ca) -> tuple:
-    """Return the joint accelerations [a1, a2] at state x under torques u (M a = u - b)."""
+    """Return the joint accelerations [a1, a2] at state x under torques u (M a = u - b - f)."""
     m11, m12, m22 = mass_matrix(x[1], p, lib)
     b1, b2 = bias_forces(x, p, lib)
-    r1 = u[0] - b1
-    r2 = u[1] - b2
+    f1, f2 = friction_torques(x, p, lib)
+    r1 = u[0] - b1 - f1
+    r2 = u[1] - b2 - f2
     det = m11 * m22 - m12 * m12
     return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
 

@@ -204,7 +204,8 @@ def plant_arm(s: Settings) -> ArmParams:
     Return the simulated arm's parameters: `plant.<name>` where set, else the controller's.
 
     It carries the controller's known `payload` and the plant-only `plant.payload` on top,
-    both point masses at the tip of link 2 (`ArmParams.with_payload`).
+    both point masses at the tip of link 2 (`ArmParams.with_payload`); no friction (the
+    engine adds the known and the plant-only friction, unsmoothed).
     """
     return ArmParams(**s.plant_arm()).with_payload(s.payload + s.plant_payload)
 
@@ -218,13 +219,20 @@ def _engine(s: Settings) -> Engine:
         # a user's URDF is the truth, changed only by the plant.* values that are set
         overrides = (s.plant_arm() if not s.plant_urdf else
                      {n: v for n in ARM_NAMES if (v := s.get(f'plant.{n}')) is not None})
+        known = 0.0 if s.plant_urdf else 1.0   # a user's URDF has its own friction, load
         return MujocoEngine(s.plant_urdf or default_urdf(), overrides,
-                            viscous=tuple(s.plant_viscous_friction),
-                            coulomb=tuple(s.plant_coulomb_friction),
-                            payload=s.plant_payload + (0.0 if s.plant_urdf else s.payload),
+                            viscous=tuple(_friction(s, 'viscous', known)),
+                            coulomb=tuple(_friction(s, 'coulomb', known)),
+                            payload=s.plant_payload + known * s.payload,
                             timestep=s.plant_dt)
-    return Rk4Engine(plant_arm(s), s.plant_dt, tuple(s.plant_viscous_friction),
-                     tuple(s.plant_coulomb_friction))
+    return Rk4Engine(plant_arm(s), s.plant_dt, tuple(_friction(s, 'viscous')),
+                     tuple(_friction(s, 'coulomb')))
+
+
+def _friction(s: Settings, kind: str, known: float = 1.0) -> np.ndarray:
+    """Return the simulated arm's friction of a kind: the known one (x `known`), plant.* on top."""
+    return (known * np.asarray(s.get(f'{kind}_friction'), float)
+            + np.asarray(s.get(f'plant.{kind}_friction'), float))
 
 
 def make_plant(s: Settings, seed: int | None = None, *, x0=None, noise: bool = True,
