@@ -20,11 +20,12 @@ the four parameters are the unknowns of one nonlinear least-squares problem,
 interval, process_std the filter's `ekf_process_std`), solved by IPOPT. The standard
 deviations come from its Gauss-Newton curvature. The misfit with the file's own arm (the
 states fitted again, the parameters held) says whether the data contradict the file: the
-drop is about chi-square with 4 degrees of freedom if they do not (> 9.5: at 5 %).
+drop is about chi-square with 4 degrees of freedom if they do not (> 9.5: at 5 %; on
+closed-loop runs of the exact arm it exceeded 9.5 in 15 % of them, doc/performance.md).
 
 Not fitted: joint friction (the file's known `viscous_friction` and `coulomb_friction` are
-part of the model; an unknown one biases the fitted masses, see doc/performance.md), the delay
-from the sample to the torque (a feedback time of a few ms), a torque limit of the motor
+part of the model; an unknown one biases the fitted masses, see doc/performance.md), the
+delay from the sample to the torque (a feedback time of a few ms), a torque limit of the motor
 below the commanded torque (the fit uses the torque that was applied).
 """
 
