@@ -26,7 +26,7 @@ import sys
 import tempfile
 
 from arm2dof_mpc.ros.processes import script
-from bench_mismatch import HEADER, HOLD, MISMATCH, paired, PAIRED_HEADER, row
+from bench_mismatch import folder_name, HEADER, HOLD, MISMATCH, paired, PAIRED_HEADER, row
 from sweeps import CONFIG
 
 # the torque limit row is left out: the fit uses the applied torque and finds the arm exact
@@ -90,9 +90,10 @@ def main() -> int:
             args.hold_seeds, 'target', [], args.workers)
     if args.against:
         print(f'\n## run by run: unknowing ({args.against}) -> fitted\n{PAIRED_HEADER}')
-        pairs = [(label, 'exact-far,_swing-up' if label == 'exact' else
-                  f'mismatch-{_folder(label)}', 'sweep') for label, _sets in rows]
-        pairs += [(f'{label}, holding', f'hold-{_folder(label)}', 'hold') for label in holding]
+        pairs = [(label, folder_name('exact', 'far, swing-up') if label == 'exact' else
+                  folder_name('mismatch', label), 'sweep') for label, _sets in rows]
+        pairs += [(f'{label}, holding', folder_name('hold', label), 'hold')
+                  for label in holding]
         for label, group, sub in pairs:
             line = paired(label, Path(args.against) / group,
                           out / _folder(label.split(',')[0]) / sub)

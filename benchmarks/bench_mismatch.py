@@ -111,6 +111,11 @@ def row(label: str, out: Path, cfg: str, seeds: str, start: str, sets: list[str]
           f'{int(np.sum(wb > RUNAWAY))} | {stops} |', flush=True)
 
 
+def folder_name(group: str, label: str) -> str:
+    """Return the sweep folder of a row (`group-label`, spaces and slashes as _)."""
+    return f'{group}-{label}'.replace(' ', '_').replace('/', '_')
+
+
 def _by_seed(folder: Path) -> dict:
     return {int(r['seed']): r for r in read_results(folder)}
 
@@ -196,7 +201,7 @@ def main() -> int:
         title, rows = groups[name]
         print(f'\n{title}\n{HEADER}', flush=True)
         for label, cfg, seeds, start, sets in rows:
-            folder = out / f'{name}-{label}'.replace(' ', '_').replace('/', '_')
+            folder = out / folder_name(name, label)
             row(label, folder, cfg, seeds, start, sets, args.workers)
             done.append((f'{name}: {label}', folder))
     if args.against:

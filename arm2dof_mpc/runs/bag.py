@@ -325,12 +325,21 @@ def measured_run(bag_path: str | Path) -> dict[str, Any]:
     tau[:-1][np.diff(stamps) > 1.5 * period] = math.nan
     columns: dict[str, Any] = {'t': (stamps - stamps[0]) * 1e-9,
                                'tau1': tau[:, 0], 'tau2': tau[:, 1]}
-    est = _by_stamp(msgs.get(ESTIMATED_STATE, []))
-    for prefix, found in (('meas_', meas), ('est_', est)):
-        if not found:
+    columns.update(_state_columns(stamps, {
+        'meas_': meas, 'est_': _by_stamp(msgs.get(ESTIMATED_STATE, []))}))
+    return columns
+
+
+def _state_columns(stamps: np.ndarray, found: dict[str, dict]) -> dict[str, np.ndarray]:
+    """Columns prefix + state of the states found by stamp (prefix -> stamp -> state), NaN else."""
+    columns: dict[str, np.ndarray] = {}
+    for prefix, states in found.items():
+        if not states:
             continue
-        rows = np.array([found[int(s)][0] if int(s) in found else np.full(4, math.nan)
-                         for s in stamps])
+        rows = np.full((len(stamps), 4), math.nan)
+        for i, s in enumerate(stamps):
+            if int(s) in states:
+                rows[i] = states[int(s)][0]
         for j, name in enumerate(STATE_COLUMNS):
             columns[prefix + name] = rows[:, j]
     return columns
@@ -385,18 +394,10 @@ class _Run:
 def _sample_columns(run: _Run, msgs: dict) -> dict[str, Any]:
     """meas_*, est_* of each sample, and solve_ms / solver_status / slack of its solve."""
     n, stamps = len(run.stamps), run.stamps
-    columns: dict[str, Any] = {}
     # ---- measurement and estimate of the same sample ----
-    for prefix, topic in (('meas_', JOINT_STATES), ('est_', ESTIMATED_STATE)):
-        found = _by_stamp(msgs.get(topic, []))
-        if not found:
-            continue
-        rows = np.full((n, 4), math.nan)
-        for i, s in enumerate(stamps):
-            if int(s) in found:
-                rows[i] = found[int(s)][0]
-        for j, name in enumerate(STATE_COLUMNS):
-            columns[prefix + name] = rows[:, j]
+    columns: dict[str, Any] = _state_columns(stamps, {
+        prefix: _by_stamp(msgs.get(topic, []))
+        for prefix, topic in (('meas_', JOINT_STATES), ('est_', ESTIMATED_STATE))})
     # ---- the solve on each sample ----
     if run.solves:
         numbers = {c: np.full(n, math.nan) for c in ('solve_ms', 'slack', 'feedback_ms',
