@@ -26,7 +26,8 @@ from typing import Any
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimate import Estimate
 from arm2dof_mpc.control.estimator import Segments, StateEstimator
-from arm2dof_mpc.control.model import NU, NX
+from arm2dof_mpc.control.model import NU
+from arm2dof_mpc.control.model_select import SelectingEstimator
 from arm2dof_mpc.control.mpc import MpcController, MpcStep
 from arm2dof_mpc.control.safety import SafetyMonitor
 from arm2dof_mpc.control.scheme import AdvancedStep
@@ -51,6 +52,8 @@ class LoopSample:
     step: MpcStep
     tau_error: np.ndarray = field(default_factory=lambda: np.zeros(NU))  # estimated [N m]
     nis: float = math.nan   # normalised innovation squared of the measurement (EKF)
+    # the plan took the plain filter of the file's arm (ekf_model_select; None: no choice)
+    file_model: bool | None = None
 
 
 @dataclass
@@ -101,7 +104,7 @@ class ControlLoop:
         self.settings = settings
         self.controller = controller if controller is not None else MpcController(settings)
         self.estimator = (estimator if estimator is not None
-                          else StateEstimator.from_settings(settings))
+                          else SelectingEstimator.from_settings(settings))
         self.compensate = settings.delay_compensation
         self.period = 1.0 / settings.rate_hz
         self.advanced = (AdvancedStep(self.controller, settings)
@@ -194,7 +197,8 @@ class ControlLoop:
         est = self.estimator
         nis = est.last_nis if est.last_nis is not None else math.nan
         return LoopSample(est.state_part(z_hat).copy(), est.state_part(z_solve).copy(),
-                          self.expected_delay, step, est.estimate_of(z_hat).tau_error, nis)
+                          self.expected_delay, step, est.estimate_of(z_hat).tau_error, nis,
+                          est.file_model)
 
     def sample(self, z, t: float, u_applied=None) -> LoopSample:
         """
@@ -221,7 +225,7 @@ class ControlLoop:
             self._restart()
         x_solve = self._solve_state(x_hat, t)
         estimate = self._estimate_at(x_solve)
-        step = self._guarded(self._step(estimate, t), estimate, x_hat, z, t0)
+        step = self._guarded(self._step(estimate, x_solve, t), estimate, x_hat, z, t0)
         return self._sample(x_hat, x_solve, step)
 
     def _guarded(self, step: MpcStep, estimate: Estimate, x_hat: np.ndarray, z,
@@ -233,7 +237,7 @@ class ControlLoop:
         estimated torque error and gain): a feedback correction beyond the safe-stop speed is
         solved again; a torque still beyond 1.5 x it is a safe stop (brake) now.
         """
-        x4 = x_hat[:NX]
+        x4 = self.estimator.state_part(x_hat)
         whip = self.safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
         if whip is not None and self.advanced is not None and step.path != 'solve':
             step = self.advanced.on_arrival(estimate)
@@ -248,19 +252,13 @@ class ControlLoop:
         if self.advanced is not None:
             self.advanced.forget()
 
-    def _step(self, estimate: Estimate, t: float) -> MpcStep:
-        """Return the step for an estimate at t: the prepared plan's feedback, or a solve."""
+    def _step(self, estimate: Estimate, z: np.ndarray, t: float) -> MpcStep:
+        """Return the step for the estimate (filter state z) at t: feedback, or a solve."""
         if self.advanced is not None:
             return self.advanced.feedback(estimate, t)
-        return self.controller.solve(self._with_next(estimate))
-
-    def _with_next(self, estimate: Estimate) -> Estimate:
-        """Return the estimate with its one-step covariance (under the torque acting)."""
-        if estimate.P is None:
-            return estimate
-        est = self.estimator
-        z = np.concatenate([estimate.x, estimate.tau_error, estimate.tau_gain])[:est.n]
-        return est.estimate_of(z, u_next=self.u_applied)
+        if estimate.P is not None:   # with its one-step covariance (under the torque acting)
+            estimate = self.estimator.estimate_of(z, u_next=self.u_applied)
+        return self.controller.solve(estimate)
 
     def prepare(self, t: float) -> float | None:
         """
@@ -329,7 +327,7 @@ class ControlLoop:
             return self._sample(x_hat, x_hat, step)
         d = self.expected_delay
         x_solve = est.propagate(x_hat, self.u_applied, d)[0] if d > 0 else x_hat
-        step = self._step(self._estimate_at(x_solve), t)   # the plan prepared for t, if any
+        step = self._step(self._estimate_at(x_solve), x_solve, t)   # the plan prepared for t
         return self._sample(x_hat, x_solve, step)
 
     def coast(self, t: float) -> np.ndarray | None:

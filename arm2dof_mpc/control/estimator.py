@@ -187,6 +187,10 @@ class StateEstimator:
     changes), `advance(segments)`, `correct(z)`, `innovation_nis(z, segments)`.
     """
 
+    # the plan gets a plain filter of the file's arm (model_select.SelectingEstimator); None:
+    # this estimator has no such choice
+    file_model: bool | None = None
+
     def __init__(self, arm: ArmParams, dt: float, mode: str = 'ekf', measurement_std=0.25,
                  process_std=(5e-4, 5e-4, 5e-3, 5e-3), rk4_steps: int = 10,
                  model_error: float = 0.0, measurement: MeasurementModel | None = None,
