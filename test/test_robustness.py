@@ -408,7 +408,7 @@ def test_loop_brakes_before_the_torque_whips_link_2():
     plan = loop.sample(x, 0.0).step            # this plan resists the fall: driven
     assert plan.path == 'solve' and loop.safety.stops == 0
     whip = dataclasses.replace(plan, u=np.array([-10.0, 10.0]))   # a plan that whips it
-    loop._step = lambda estimate, t: whip
+    loop._step = lambda estimate, z, t: whip
     out = loop.sample(x, 0.1)
     assert out.step.path == 'brake' and loop.safety.stops == 1, out.step.status
     assert 'within a sample' in out.step.status
