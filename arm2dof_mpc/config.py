@@ -332,13 +332,14 @@ class EstimationSettings:
     ekf_torque_limit: float = _p(5.0, 'float', 'N m',
                                  'EKF: the torque error estimate is kept within this',
                                  low=0.0, low_open=True, used_by='mpc')
-    ekf_model_select: float = _p(3.0, 'float', '-',
+    ekf_model_select: float = _p(0.0, 'float', '-',
                                  'EKF (with ekf_torque_error): beside the torque-error filter '
                                  "a plain filter of this file's arm runs; the plan takes the "
                                  "plain one's estimate while the log-likelihood of its "
                                  'innovations (over ekf_select_window samples) is no more '
-                                 "than this below the torque-error filter's (nats); 0: off "
-                                 '(the torque-error filter always)',
+                                 "than this below the torque-error filter's (nats; 3 "
+                                 "measured: for a file that is the arm's exactly, see "
+                                 'doc/performance.md); 0: off (the torque-error filter always)',
                                  low=0.0, used_by='mpc')
     ekf_select_window: float = _p(10.0, 'float', 'samples',
                                   'EKF: time constant of the log-likelihood sums '

@@ -17,7 +17,7 @@ on-arrival scheme's solve time next to it, from the same run of this script.
 (config/rate_50hz.yaml compiles its functions on the first start: minutes, then cached.)
 Usage: python benchmarks/bench_feedback.py [--configs default,near_obstacles] [--seeds 10]
     [--solvers ipopt,rti] [--schemes advanced-step,on-arrival] [--duration 10]
-    [--start hanging|target] [--deterministic] [--estimators selecting,torque-error,plain]
+    [--start hanging|target] [--deterministic] [--estimators torque-error,selecting,plain]
 """
 
 from __future__ import annotations
@@ -73,10 +73,10 @@ def _config(name: str) -> Path:
     return path if path.suffix else ROOT / 'config' / f'{name}.yaml'
 
 
-# --estimators: the default (the torque-error filter beside a plain one of the file's arm,
-# ekf_model_select), the torque-error filter alone, and the plain state filter alone
-ESTIMATORS = {'selecting': {},
-              'torque-error': {'ekf_model_select': 0.0},
+# --estimators: the default (the torque-error filter), the option ekf_model_select (a plain
+# filter of the file's arm beside it), and the plain state filter alone
+ESTIMATORS = {'torque-error': {},
+              'selecting': {'ekf_model_select': 3.0},
               'plain': {'ekf_torque_error': False, 'omega_backoff': 0.0}}
 
 
@@ -134,11 +134,10 @@ def main() -> int:
     ap.add_argument('--solvers', default='ipopt,rti')
     ap.add_argument('--schemes', default='advanced-step,on-arrival')
     ap.add_argument('--duration', type=float, default=10.0)
-    ap.add_argument('--estimators', default='selecting',
-                    help='selecting (the default: the torque-error filter beside a plain one, '
-                         'ekf_model_select), torque-error (that filter alone), plain (the '
-                         'state filter alone): e.g. selecting,torque-error for the cost of '
-                         'the pair')
+    ap.add_argument('--estimators', default='torque-error',
+                    help='torque-error (the default filter and back-off), selecting (with '
+                         "ekf_model_select 3: a plain filter of the file's arm beside it), "
+                         'plain (the state filter alone): e.g. torque-error,selecting')
     ap.add_argument('--start', choices=('hanging', 'target'), default='hanging')
     ap.add_argument('--deterministic', action='store_true',
                     help='solves limited by iterations only (no wall-time cut): their full '

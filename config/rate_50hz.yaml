@@ -67,7 +67,7 @@
     ekf_torque_prior_std: 1.0  # [N m] EKF: std of the torque error at the first measurement
     ekf_torque_revert: 10.0  # [s] EKF: the torque error relaxes to 0 with this time constant where nothing observes it (0: never)
     ekf_torque_limit: 5.0  # [N m] EKF: the torque error estimate is kept within this
-    ekf_model_select: 3.0  # [-] EKF (with ekf_torque_error): beside the torque-error filter a plain filter of this file's arm runs; the plan takes the plain one's estimate while the log-likelihood of its innovations (over ekf_select_window samples) is no more than this below the torque-error filter's (nats); 0: off (the torque-error filter always)
+    ekf_model_select: 0.0  # [-] EKF (with ekf_torque_error): beside the torque-error filter a plain filter of this file's arm runs; the plan takes the plain one's estimate while the log-likelihood of its innovations (over ekf_select_window samples) is no more than this below the torque-error filter's (nats; 3 measured: for a file that is the arm's exactly, see doc/performance.md); 0: off (the torque-error filter always)
     ekf_select_window: 10.0  # [samples] EKF: time constant of the log-likelihood sums ekf_model_select compares
     ekf_select_backoff: 0.6  # [-] EKF: while the plan takes the plain filter (ekf_model_select), its covariance is the torque-error filter's with the standard deviations times this (the back-offs of an arm that is probably the file's)
     ekf_gain_std: 0.005  # [-] EKF (with ekf_torque_error): std per sample of the input gain error g, the arm getting (1 + g) u + d (a heavier arm, a weaker motor); 0: no gain states
