@@ -91,7 +91,6 @@ class SelectingEstimator:
         self.plain.reset(prior, prior_std)
         self.score = 0.0        # forgetting sum of log-likelihood plain - robust
         self.plain_chosen = True
-        self.switches = 0
 
     # ---- the chosen filter ----
     @property
@@ -179,22 +178,10 @@ class SelectingEstimator:
         za, zp = self._parts(z)
         return zp.copy() if self.plain_chosen else za[:NX].copy()
 
-    # ---- the robust filter's innovation bookkeeping (the safety checks, loudness) ----
+    # ---- the torque-error filter's innovations (the safety check, the samples' nis) ----
     @property
     def last_nis(self) -> float | None:
         return self.robust.last_nis
-
-    @property
-    def last_innovation(self) -> np.ndarray:
-        return self.robust.last_innovation
-
-    @property
-    def nis_mean(self) -> float:
-        return self.robust.nis_mean
-
-    @property
-    def prior_used(self) -> bool:
-        return self.robust.prior_used
 
     # ---- the model, both filters ----
     def propagate(self, z, u, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -258,9 +245,7 @@ class SelectingEstimator:
         self.plain.correct(z)
         if score is not None and math.isfinite(score):
             self.score = self.forget * self.score + score
-            plain = bool(self.score >= -self.threshold)
-            self.switches += plain != self.plain_chosen
-            self.plain_chosen = plain
+            self.plain_chosen = bool(self.score >= -self.threshold)
         return self.z
 
     def update(self, z, u_prev=None, dt: float | None = None) -> np.ndarray:
@@ -273,12 +258,3 @@ class SelectingEstimator:
         """Return the torque-error filter's normalised innovation squared of z (its prediction)."""
         (za, _), (Pa, _) = self._parts(prediction[0]), self._cov_parts(prediction[1])
         return self.robust.innovation_nis(z, (za, Pa), components)
-
-    @property
-    def loudness(self) -> float:
-        return self.robust.loudness
-
-    @property
-    def tau_error_robust(self) -> np.ndarray:
-        """Return the torque-error filter's own estimate (2,), chosen or not."""
-        return self.robust.tau_error if self.robust.initialised else np.zeros(NU)
