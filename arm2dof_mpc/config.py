@@ -249,6 +249,12 @@ class TimingSettings:
     rate_hz: float = _p(10.0, 'float', 'Hz',
                         'sample rate: the sensor (sim_node, simulate), the controller period '
                         'and the EKF step', low=0.0, low_open=True, high=10000.0)
+    sensor_rate_hz: float = _p(0.0, 'float', 'Hz',
+                               "the sensor's own rate, an integer multiple of rate_hz: sim_node "
+                               'and simulate measure this often, the EKF fuses every '
+                               'measurement and the controller still solves at rate_hz (a '
+                               'faster encoder than the controller; 0: rate_hz)', low=0.0,
+                               high=10000.0)
     scheme: str = _p('advanced-step', 'str', '-',
                      'advanced-step: the plan is solved for the predicted next state between '
                      'samples, a measurement gets the sensitivity (or QP) correction at once; '
@@ -603,9 +609,13 @@ class Settings:
         if self.terminal_nodes > self.open_loop_steps:
             raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= '
                               f'open_loop_steps = {self.open_loop_steps}')
-        if self.plant_dt > 1.0 / self.rate_hz:
-            raise ConfigError(f'plant_dt = {self.plant_dt:g} must be <= 1/rate_hz = '
-                              f'{1.0 / self.rate_hz:g} (s)')
+        k = self.sensor_rate_hz / self.rate_hz
+        if self.sensor_rate_hz and not (k >= 1 - 1e-9 and abs(k - round(k)) < 1e-6):
+            raise ConfigError(f'sensor_rate_hz = {self.sensor_rate_hz:g} must be an integer '
+                              f'multiple of rate_hz = {self.rate_hz:g} (Hz; 0: rate_hz)')
+        if self.plant_dt > 1.0 / self.sensor_rate:
+            raise ConfigError(f'plant_dt = {self.plant_dt:g} must be <= the sensor period '
+                              f'{1.0 / self.sensor_rate:g} (s; 1 / sensor_rate_hz or rate_hz)')
         arm = self.plant_arm()
         for link in ('1', '2'):
             if arm[f'lc{link}'] > arm[f'l{link}']:
@@ -638,6 +648,16 @@ class Settings:
     def xf(self) -> np.ndarray:
         """Return the target state as an array."""
         return np.array(self.target, float)
+
+    @property
+    def sensor_rate(self) -> float:
+        """[Hz] how often the sensor measures: sensor_rate_hz, 0 resolved to rate_hz."""
+        return self.sensor_rate_hz or self.rate_hz
+
+    @property
+    def measurements_per_sample(self) -> int:
+        """Return how many measurements the sensor takes per controller period (>= 1)."""
+        return max(1, int(round(self.sensor_rate / self.rate_hz)))
 
     @property
     def preparation_time(self) -> float:

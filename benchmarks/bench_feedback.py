@@ -18,6 +18,7 @@ on-arrival scheme's solve time next to it, from the same run of this script.
 Usage: python benchmarks/bench_feedback.py [--configs default,near_obstacles] [--seeds 10]
     [--solvers ipopt,rti] [--schemes advanced-step,on-arrival] [--duration 10]
     [--start hanging|target] [--deterministic] [--estimators torque-error,selecting,plain]
+    [--sensor-rates 0,20]
 """
 
 from __future__ import annotations
@@ -81,12 +82,14 @@ ESTIMATORS = {'torque-error': {},
 
 
 def run(cfgs: list[str], solver: str, scheme: str, seeds: range, duration: float,
-        start: str, deterministic: bool = False, estimator: str = 'torque-error') -> dict:
-    """All samples of the seeds x configs runs of one back-end, scheme and estimator."""
+        start: str, deterministic: bool = False, estimator: str = 'torque-error',
+        sensor_rate: float = 0.0) -> dict:
+    """All samples of the seeds x configs runs of one back-end, scheme, estimator, sensor."""
     fb, prep, iters, paths, overruns, n = [], [], [], {}, 0, 0
     with QpMethods() as qp:
         for cfg in cfgs:
-            over = {'solver': solver, 'scheme': scheme, **ESTIMATORS[estimator]}
+            over = {'solver': solver, 'scheme': scheme, 'sensor_rate_hz': sensor_rate,
+                    **ESTIMATORS[estimator]}
             if deterministic:        # no wall-time limit: how long the solves take uncut
                 over['deterministic'] = True
             if start == 'target':
@@ -107,7 +110,7 @@ def run(cfgs: list[str], solver: str, scheme: str, seeds: range, duration: float
     return {'feedback': np.concatenate(fb), 'preparation': np.concatenate(prep),
             'iterations': np.concatenate(iters) if iters else np.array([]),
             'paths': paths, 'qp': dict(qp.counts), 'overruns': overruns, 'runs': n,
-            'rate': s.rate_hz, 'N': s.horizon, 'jit': s.jit}
+            'rate': s.rate_hz, 'sensor': s.sensor_rate, 'N': s.horizon, 'jit': s.jit}
 
 
 def _row(solver: str, scheme: str, estimator: str, r: dict) -> str:
@@ -119,7 +122,8 @@ def _row(solver: str, scheme: str, estimator: str, r: dict) -> str:
     it = r['iterations'][np.isfinite(r['iterations'])]
     its = f'{np.median(it):.0f} / {np.percentile(it, 95):.0f} / {it.max():.0f}' if it.size \
         else '-'
-    return (f'| {solver} | {scheme} | {estimator} | {r["rate"]:g} Hz, N = {r["N"]}, '
+    sensor = f', sensor {r["sensor"]:g} Hz' if r['sensor'] != r['rate'] else ''
+    return (f'| {solver} | {scheme} | {estimator} | {r["rate"]:g} Hz{sensor}, N = {r["N"]}, '
             f'jit {r["jit"]} | '
             f'{_stats(r["feedback"], 99)} | {paths} | {qp} | {prep} | '
             f'{r["overruns"] if adv else "-"} of {total} | {its} |')
@@ -139,6 +143,9 @@ def main() -> int:
                          "ekf_model_select 3: a plain filter of the file's arm beside it), "
                          'plain (the state filter alone): e.g. torque-error,selecting')
     ap.add_argument('--start', choices=('hanging', 'target'), default='hanging')
+    ap.add_argument('--sensor-rates', default='0',
+                    help='sensor_rate_hz values, comma separated (0: the rate_hz of the file; '
+                         'e.g. 0,20: a row each with a sensor twice as fast)')
     ap.add_argument('--deterministic', action='store_true',
                     help='solves limited by iterations only (no wall-time cut): their full '
                          'times; the overruns still count preparations beyond the budget')
@@ -157,9 +164,10 @@ def main() -> int:
     for solver in args.solvers.split(','):
         for scheme in args.schemes.split(','):
             for est in args.estimators.split(','):
-                r = run(cfgs, solver, scheme, seeds, args.duration, args.start,
-                        args.deterministic, est)
-                print(_row(solver, scheme, est, r), flush=True)
+                for sensor in (float(v) for v in args.sensor_rates.split(',')):
+                    r = run(cfgs, solver, scheme, seeds, args.duration, args.start,
+                            args.deterministic, est, sensor)
+                    print(_row(solver, scheme, est, r), flush=True)
     print(f'(load average at the end: {", ".join(f"{v:.2f}" for v in os.getloadavg())})')
     return 0
 

@@ -18,7 +18,9 @@ safe stops. Rates with binomial 95 % intervals. Figures only from the sweep file
 Usage: python benchmarks/bench_mismatch.py [--swing-seeds 1000..1099] [--hold-seeds
        1000..1199] [--mismatch-hold-seeds 1000..1099] [--mujoco-seeds 1000..1019]
        [--only exact,mismatch,hold,oracle,stress,mujoco] [--workers 2] [--out DIR]
-       [--against EARLIER_OUT]
+       [--against EARLIER_OUT] [--set KEY=VALUE ...]
+--set (repeatable, the sweep's syntax) applies to every row, e.g. --set sensor_rate_hz=20 for
+the same tables with a sensor twice as fast as the controller.
 With --against (the --out of an earlier run, e.g. before a change), a last table compares
 each row run by run on the seeds both have: runs that reach within 4 s only before (lost) or
 only after (won), and before -> after of the mean reach time, the runs with a fall, the runs
@@ -171,12 +173,15 @@ def main() -> int:
     ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     ap.add_argument('--against', default=None,
                     help='an earlier --out: compare every row run by run with it')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='a parameter over every row (repeatable), e.g. sensor_rate_hz=20')
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_mismatch_'))
     only = args.only.split(',')
     sw, hd, mh = args.swing_seeds, args.hold_seeds, args.mismatch_hold_seeds
     print(f'# the controller on arms unlike its model; sweeps in {out}; 10 s runs, 10 Hz, '
-          'noise std 0.25, default configuration (advanced-step, torque-error EKF)')
+          'noise std 0.25, default configuration (advanced-step, torque-error EKF)'
+          + (f'; over every row: {" ".join(args.set)}' if args.set else ''))
     groups = {
         'exact': ('## exact model', [
             ('far, swing-up', 'default.yaml', sw, 'hanging', []),
@@ -202,7 +207,7 @@ def main() -> int:
         print(f'\n{title}\n{HEADER}', flush=True)
         for label, cfg, seeds, start, sets in rows:
             folder = out / folder_name(name, label)
-            row(label, folder, cfg, seeds, start, sets, args.workers)
+            row(label, folder, cfg, seeds, start, [*sets, *args.set], args.workers)
             done.append((f'{name}: {label}', folder))
     if args.against:
         print(f'\n## run by run against {args.against} (before -> after)\n{PAIRED_HEADER}')

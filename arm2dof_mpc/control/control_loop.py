@@ -294,6 +294,20 @@ class ControlLoop:
         self.pending.append((max(t_published, self.t_est),
                              np.asarray(sample.step.u, float).copy()))
 
+    def observe(self, z, t: float, u_applied=None) -> np.ndarray | None:
+        """
+        Fuse a measurement taken between the controller's samples (a faster sensor); no solve.
+
+        The estimate is predicted to t [s] under the torques in force and corrected with z;
+        the next sample starts from it. `u_applied` as in `sample`. Returns the corrected arm
+        state; None (nothing fused) before the first sample.
+        """
+        est = self.estimator
+        if self.t_est is None or not est.initialised:
+            return None
+        self._advance(t, None if u_applied is None else np.asarray(u_applied, float).reshape(NU))
+        return est.state_part(est.correct(z)).copy()
+
     def innovation_nis(self, z, t: float, u_applied=None, components=None) -> float | None:
         """
         Return the normalised innovation squared of z at t against the prediction.

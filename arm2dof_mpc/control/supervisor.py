@@ -91,9 +91,15 @@ class MeasurementSupervisor:
     """
 
     def __init__(self, loop: ControlLoop, rate_hz: float, max_gap: float,
-                 jump_samples: int = JUMP_SAMPLES, nis_threshold: float = NIS_THRESHOLD) -> None:
+                 jump_samples: int = JUMP_SAMPLES, nis_threshold: float = NIS_THRESHOLD,
+                 per_sample: int = 1) -> None:
         self.loop = loop
         self.period_ns = int(round(1e9 / rate_hz))
+        # a sensor faster than the controller: `per_sample` measurements per period, the
+        # ones between the solves fused without solving (ControlLoop.observe)
+        self.sensor_ns = self.period_ns // max(int(per_sample), 1)
+        self.next_solve_ns: int | None = None   # stamp from which a measurement is solved on
+        self.fused_between = 0
         self.max_gap_ns = int(round(max_gap * 1e9))
         self.jump_samples = int(jump_samples)
         self.nis_threshold = float(nis_threshold)
@@ -115,7 +121,8 @@ class MeasurementSupervisor:
     @classmethod
     def from_settings(cls, loop: ControlLoop, settings: Settings) -> MeasurementSupervisor:
         """Supervise `loop` at the sample rate and gap of a parameter file."""
-        return cls(loop, settings.timing.rate_hz, settings.supervisor.max_measurement_gap)
+        return cls(loop, settings.timing.rate_hz, settings.supervisor.max_measurement_gap,
+                   per_sample=settings.measurements_per_sample)
 
     # ------------------------------------------------------------------
     def reject(self, kind: str, text: str, now_ns: int) -> MessageError:
@@ -130,8 +137,14 @@ class MeasurementSupervisor:
                else 'not controlling')))
         return MessageError(kind, text)
 
-    def measurement(self, x: Any, effort: Any, stamp_ns: int, arrival_ns: int) -> Solved:
-        """Check a parsed measurement and solve on it; MessageError (counted) if rejected."""
+    def measurement(self, x: Any, effort: Any, stamp_ns: int, arrival_ns: int
+                    ) -> Solved | None:
+        """
+        Check a parsed measurement and solve on it; MessageError (counted) if rejected.
+
+        With a sensor faster than the controller, a measurement before the next solve is due
+        is fused without a solve (None: nothing to publish).
+        """
         x = np.asarray(x, float).reshape(-1)
         if effort is not None:
             effort = np.asarray(effort, float).reshape(-1)
@@ -152,7 +165,7 @@ class MeasurementSupervisor:
         if reason is not None:
             self._reset(reason, arrival_ns)
         elif self.mode in (MEASURED, COASTING):
-            missing = round((stamp_ns - self.last_stamp_ns) / self.period_ns) - 1
+            missing = round((stamp_ns - self.last_stamp_ns) / self.sensor_ns) - 1
             lost = max(0, missing - self._rejected_since_valid)
             if lost:
                 self.dropped += lost
@@ -166,7 +179,17 @@ class MeasurementSupervisor:
         self.last_valid_ns = arrival_ns
         self._rejected_since_valid = 0
         self._outlier_run = 0
+        if not self._solve_due(stamp_ns):
+            self.loop.observe(x, stamp_ns * 1e-9, effort)
+            self.fused_between += 1
+            return None
+        self.next_solve_ns = stamp_ns + self.period_ns
         return Solved(self.loop.sample(x, stamp_ns * 1e-9, effort), stamp_ns, False)
+
+    def _solve_due(self, stamp_ns: int) -> bool:
+        """Tell whether a measurement (or a coast) at stamp_ns is the controller's sample."""
+        return (self.next_solve_ns is None
+                or stamp_ns >= self.next_solve_ns - self.sensor_ns // 2)
 
     def _check_continuity(self, x: np.ndarray, effort: np.ndarray | None, stamp_ns: int,
                           arrival_ns: int) -> str | None:
@@ -199,6 +222,7 @@ class MeasurementSupervisor:
                     '(the arm was reset or moved)',
         }[reason]
         self.loop.reset()
+        self.next_solve_ns = None
         self.resets[reason] += 1
         self.events.append(Event('reset-' + reason, 'warn' if reason != 'resume' else 'info',
                                  f'{why}: estimator and warm start re-initialised, '
@@ -225,7 +249,8 @@ class MeasurementSupervisor:
                                      f'{since * 1e-9:.2f} s (max_measurement_gap '
                                      f'{self.max_gap_ns * 1e-9:g} s): commands stopped'))
             return None
-        if since <= after_periods * self.period_ns:
+        if since <= after_periods * self.period_ns or not self._solve_due(
+                self.last_stamp_ns + since):
             return None
         if (self.last_solve_end_ns is not None
                 and now_ns - self.last_solve_end_ns < COAST_SPACING_PERIODS * self.period_ns):
@@ -286,6 +311,7 @@ class MeasurementSupervisor:
         out['rejected_total'] = sum(self.rejected.values())
         out['measurements_dropped'] = self.dropped
         out['coast_solves'] = self.coast_solves
+        out['measurements_fused_between'] = self.fused_between
         out['outages'] = self.outages
         out.update({f'resets_{k}': v for k, v in self.resets.items()})
         gap = self.gap_s(now_ns)

@@ -103,7 +103,8 @@ class MpcNode(Node):
             self._coast(t_arrival, now_ns, COAST_ON_REJECT_PERIODS)
             return
         self._log_events(now_ns)
-        self._publish(solved, t_arrival, now_ns)
+        if solved is not None:   # None: fused between the solves (a faster sensor)
+            self._publish(solved, t_arrival, now_ns)
 
     def watchdog_callback(self) -> None:
         """Coast on the prediction while a measurement is overdue; ERROR once stopped."""

@@ -60,12 +60,12 @@ class SimNode(Node):
         self.sim_ns = self._now_ns()     # the plant state is the true state at this instant
         self._ahead: tuple | None = None  # (plant snapshot, sim_ns) before integrating ahead
         self.command_ns: int | None = None  # arrival of the last valid command
-        self.timer = self.create_timer(1.0 / s.rate_hz, self.tick_callback)
+        self.timer = self.create_timer(1.0 / s.sensor_rate, self.tick_callback)
         # the objects can move at run time (markers; the bag's clearance reads them back)
         self.add_on_set_parameters_callback(parameters_callback(self, 'sim'))
         self.diag_timer = self.create_timer(DIAG_PERIOD, self.diag_callback)
         self.get_logger().info(
-            f'{SIM_READY} {s.rate_hz:g} Hz from x0 = {list(s.initial_state)}, '
+            f'{SIM_READY} {s.sensor_rate:g} Hz from x0 = {list(s.initial_state)}, '
             f'noise std {list(s.noise_std)}, seed {s.seed}, command timeout '
             f'{s.command_timeout:g} s, physics {s.plant_engine}' + _mismatch(s))
 

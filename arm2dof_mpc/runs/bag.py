@@ -530,8 +530,8 @@ def _nearest(stamps: np.ndarray, stamp: int, tol: float) -> int | None:
 
 
 def period_half(settings: Settings) -> float:
-    """Half a sample period [ns]: how far a solve's measurement stamp may be from a sample."""
-    return 0.5e9 / settings.rate_hz
+    """Half a sensor period [ns]: how far a solve's measurement stamp may be from a sample."""
+    return 0.5e9 / settings.sensor_rate
 
 
 def _run_settings(bag_path: Path) -> Settings:

@@ -41,7 +41,10 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     Run the closed loop for `duration` seconds of simulated time (deterministic per seed).
 
     At each sample t_k = k / rate_hz: measure (true state + noise), update the estimator with
-    the torque applied since t_{k-1}, compute the torque and apply it until t_{k+1}.
+    the torque applied since t_{k-1}, compute the torque and apply it until t_{k+1}. With a
+    faster sensor (`sensor_rate_hz`), the measurements between the samples are fused too
+    (`ControlLoop.observe`), after the plan for the next sample was prepared (as mpc_node,
+    which prepares right after publishing).
     On-arrival: the torque is the solve's, acting from t_k + compute_delay. Advanced-step:
     the torque is the feedback on the plan prepared for t_k, acting from t_k + the measured
     feedback time + compute_delay (with `deterministic`: t_k + compute_delay); then the plan
@@ -80,14 +83,32 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         loop.prepare(t + T)   # advanced-step: the plan for the next sample (no delay)
         _record_sample(cols, sample.x_hat, step, u, feedback, sample.tau_error, sample.nis,
                        sample.file_model)
-        plant.advance(T - d)
-        cols['omega_peak'].append(float(np.max(plant.take_peak())))
+        peak = _between_samples(plant, loop, t, d, T, s.measurements_per_sample)
+        cols['omega_peak'].append(peak)
         if progress is not None and t + T >= next_report - 1e-9:
             progress(f'simulate: t = {t + T:4.1f} s  theta = ({plant.x[0]:+.2f}, '
                      f'{plant.x[1]:+.2f}) rad  feedback {feedback * 1e3:5.2f} ms  '
                      f'{step.status}')
             next_report += 1.0
     return SimulationResult(*_result(cols, s, loop, plant.seed, n * T))
+
+
+def _between_samples(plant, loop: ControlLoop, t: float, d: float, T: float, k: int) -> float:
+    """
+    Advance the plant from t + d (the torque switch) to the next sample t + T.
+
+    With k measurements per sample the sensor measures at t + j T / k (j = 1 .. k - 1, not
+    before the switch) and the loop fuses them. Returns the largest true joint speed over
+    the period.
+    """
+    done = d   # [s] since t
+    for j in range(1, k):
+        at = max(j * T / k, done)
+        plant.advance(at - done)
+        done = at
+        loop.observe(plant.measure(), t + at, plant.u)
+    plant.advance(T - done)
+    return float(np.max(plant.take_peak()))
 
 
 def _record_state(cols: dict, t: float, x_true: np.ndarray, z: np.ndarray) -> None:
