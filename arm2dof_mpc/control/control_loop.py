@@ -272,18 +272,24 @@ class ControlLoop:
                 or self.safety.tripped):
             return None
         t0 = time.perf_counter()
+        look = self._look_ahead(t)
+        x = look.x_delayed if look.x_delayed is not None else look.x
+        self.advanced.prepare(est.estimate_of(x, look.P, u_next=look.u), t)
+        return time.perf_counter() - t0
+
+    def _look_ahead(self, t: float) -> Lookahead:
+        """Predict the estimate to the sample at t (and on by the delay) for its feedback."""
+        est = self.estimator
         self._lookahead = None
         x_t, P_t = self._predicted(t)
         u = np.asarray(self._segments(t)[1], float).ravel()
         d = self.expected_delay
         look = Lookahead(t, x_t, P_t, u.copy(), est.rate(x_t, u), d, self._basis())
-        x = x_t
         if d > 0:
             x, look.A_delayed = est.propagate(x_t, u, d)
             look.x_delayed, look.rate_delayed = x, est.rate(x, u)
         self._lookahead = look  # the measurement at (about) t reuses this
-        self.advanced.prepare(est.estimate_of(x, P_t, u_next=u), t)
-        return time.perf_counter() - t0
+        return look
 
     def published(self, sample: LoopSample, t_published: float) -> None:
         """Note that the torque of `sample` acts from t_published [s] (integrated later)."""
@@ -306,7 +312,10 @@ class ControlLoop:
         if self.t_est is None or not est.initialised:
             return None
         self._advance(t, None if u_applied is None else np.asarray(u_applied, float).reshape(NU))
-        return est.state_part(est.correct(z)).copy()
+        x = est.state_part(est.correct(z)).copy()
+        if self._lookahead is not None and self._lookahead.t > t:
+            self._look_ahead(self._lookahead.t)   # the next sample's prediction, from here
+        return x
 
     def innovation_nis(self, z, t: float, u_applied=None, components=None) -> float | None:
         """
