@@ -9,7 +9,8 @@ This script linearises the arm at the target (sample-and-hold over 1 / rate_hz),
 
 1. the unstable modes and their growth per sample;
 2. the steady-state Kalman filter error std per state, with the configured process noise and
-   with none (the plant has none: the floor of any estimator on these measurements);
+   with none (the plant has none: the floor of any estimator on these measurements), and that
+   floor with a sensor 2 and 4 times faster than the controller (sensor_rate_hz);
 3. the linear LQG closed loop (Kalman filter + LQR with the MPC's Q and R times a factor),
    simulated without any torque limit: angle RMS (as rms_error_after_reach_rad), torque std,
    and how often the torque would exceed tau_max.
@@ -32,6 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = 50000        # simulated samples of the linear closed loop
 R_FACTORS = (1.0, 10.0, 100.0, 1000.0)
+SENSOR_FACTORS = (2, 4)  # a sensor this many times faster than the controller (sensor_rate_hz)
 
 
 def linearise(est: StateEstimator, x0: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -88,7 +90,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     s = load_settings(args.config)
     h = 1.0 / s.rate_hz
-    est = StateEstimator.from_settings(s)
+    # the arm's state alone (no torque-error states): the floor of the state itself
+    est = StateEstimator.from_settings(load_settings(args.config, ekf_torque_error=False))
     A, B = linearise(est, s.xf, h)
     noise = np.broadcast_to(np.asarray(s.noise_std, float), (NX,))
     Rm = np.diag(np.maximum(noise, 1e-9) ** 2)
@@ -108,6 +111,11 @@ def main(argv=None) -> int:
         _, post = kalman(A, Qw + 1e-14 * np.eye(NX), Rm)
         print(f'   {name:28s} {np.round(np.sqrt(np.diag(post)), 3).tolist()}')
     print(f'   raw measurement              {[float(v) for v in noise]}')
+    for k in SENSOR_FACTORS:   # sensor_rate_hz = k rate_hz: k measurements of std `noise`
+        A_k, _ = linearise(est, s.xf, h / k)
+        _, post = kalman(A_k, 1e-14 * np.eye(NX), Rm)
+        label = f'sensor {k} x rate_hz (floor)'
+        print(f'   {label:28s} {np.round(np.sqrt(np.diag(post)), 3).tolist()}')
 
     print('\n3. linear LQG without torque limit (Kalman filter + LQR on Q, R x factor)')
     print('   R factor  angle_rms_rad  tau_std_Nm        |tau| > tau_max')
