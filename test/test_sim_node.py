@@ -88,6 +88,17 @@ def test_rate_stamps_and_names(sim):
     assert 0.1 < float(np.std(xm)) < 0.5
 
 
+@pytest.mark.parametrize('sim', [['-p', 'sensor_rate_hz:=20.0']], indirect=True)
+def test_a_faster_sensor_publishes_at_its_own_rate(sim):
+    """sensor_rate_hz 20 beside rate_hz 10: samples 0.05 s apart, as many as ground truth."""
+    child, probe, meas, truth, _ = sim
+    n0 = len(truth)
+    assert probe.spin_until(lambda: len(truth) >= n0 + 30, STARTUP), child.output()
+    stamps = np.array([_state(m)[2] for _, m in truth[n0:]], float) * 1e-9
+    assert np.median(np.diff(stamps)) == pytest.approx(0.05, rel=0.1), np.diff(stamps)
+    assert '20 Hz' in child.output()
+
+
 def _effort_is(truth: list, since: int, effort) -> bool:
     return len(truth) > since and np.allclose(_state(truth[-1][1])[1], effort)
 
