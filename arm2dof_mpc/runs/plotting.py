@@ -68,9 +68,10 @@ def _state_figure(plt, columns, t, names, ylabels, title, limit=None, target=Non
             ax.plot(t, meas, '.', color='0.6', markersize=3, label='measured')
         ax.plot(t, _around(_col(columns, name), centre), color='tab:blue', linewidth=1.6,
                 label='true')
-        if est is not None:
-            ax.plot(t, est, color='tab:orange', linewidth=1.0, linestyle='-.',
-                    label='estimate')
+        if est is not None:   # (a bag of a faster sensor: estimates on the solved samples)
+            ok = np.isfinite(est)
+            ax.plot(np.asarray(t)[ok], est[ok], color='tab:orange', linewidth=1.0,
+                    linestyle='-.', label='estimate')
         if target is not None:
             ax.axhline(target[j], color='tab:green', linestyle=':', linewidth=1.0,
                        label='target')
