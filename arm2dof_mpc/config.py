@@ -247,8 +247,9 @@ class TimingSettings:
     """When things happen: sample rate, scheme, budgets, deadline, delays."""
 
     rate_hz: float = _p(10.0, 'float', 'Hz',
-                        'sample rate: the sensor (sim_node, simulate), the controller period '
-                        'and the EKF step', low=0.0, low_open=True, high=10000.0)
+                        'sample rate: the controller period and the EKF step, and the '
+                        "sensor's (sim_node, simulate) unless sensor_rate_hz is set",
+                        low=0.0, low_open=True, high=10000.0)
     sensor_rate_hz: float = _p(0.0, 'float', 'Hz',
                                "the sensor's own rate, an integer multiple of rate_hz: sim_node "
                                'and simulate measure this often, the EKF fuses every '

@@ -46,7 +46,7 @@
     solve_budget: 0.06  # [s] wall-time limit of one solve (<= deadline); then fall back
     fallback_cold_start: 3  # [-] cold-start the solver after this many failures in a row
     jit: false  # [-] compile the CasADi functions with the C compiler
-    rate_hz: 10.0  # [Hz] sample rate: the sensor (sim_node, simulate), the controller period and the EKF step
+    rate_hz: 10.0  # [Hz] sample rate: the controller period and the EKF step, and the sensor's (sim_node, simulate) unless sensor_rate_hz is set
     sensor_rate_hz: 0.0  # [Hz] the sensor's own rate, an integer multiple of rate_hz: sim_node and simulate measure this often, the EKF fuses every measurement and the controller still solves at rate_hz (a faster encoder than the controller; 0: rate_hz)
     scheme: advanced-step  # [-] advanced-step: the plan is solved for the predicted next state between samples, a measurement gets the sensitivity (or QP) correction at once; on-arrival: the solve runs when the measurement arrives
     preparation_budget: 0.0  # [s] advanced-step: wall-time limit of the preparation solve (0: 0.6 / rate_hz); beyond it the shifted previous plan
