@@ -98,3 +98,24 @@ def test_supervisor_solves_once_a_period_and_fuses_the_rest(loop):
     solved = sup.measurement(rng.normal(0.0, 0.25, 4), ZERO, T0 + 11 * half,
                              T0 + 11 * half + 2_000_000)
     assert solved is not None and sup.dropped == 1
+
+
+def test_a_sensor_faster_than_the_parameters_say(loop):
+    """Measurements at 40 Hz to a 10 Hz supervisor: solved once a period, the rest fused, said."""
+    loop.reset()
+    sup = MeasurementSupervisor.from_settings(loop, Settings())
+    rng = np.random.default_rng(1)
+    quarter = T_NS // 4
+    solved = []
+    for k in range(24):
+        stamp = T0 + k * quarter
+        out = sup.measurement(rng.normal(0.0, 0.25, 4), ZERO, stamp, stamp + 2_000_000)
+        solved.append(out is not None)
+        if out is not None:
+            sup.published(out, stamp + 5_000_000)
+    # once its stamps have shown the sensor's period (8 spacings), one solve per 0.1 s
+    first = solved.index(True, 9)
+    assert solved[first:] == ([True, False, False, False] * 6)[:24 - first]
+    assert sup.dropped == 0 and sum(solved) <= 9
+    events = [e for e in sup.take_events() if e.key == 'fast-sensor']
+    assert len(events) == 1 and 'sensor_rate_hz' in events[0].text

@@ -15,6 +15,7 @@ what it returns.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 import math
 from typing import Any
@@ -52,6 +53,8 @@ COAST_AFTER_PERIODS = 1.5   # coast when no valid measurement arrived for this l
 COAST_ON_REJECT_PERIODS = 0.5  # a rejected measurement is replaced by a coast solve at once
 COAST_SPACING_PERIODS = 0.5  # at least this long after the end of the previous solve
 JUMP_SAMPLES = 3            # outliers in a row that mean the arm jumped
+FAST_SAMPLES = 5            # spacings in a row below half the sensor period: say so (once)
+SPACING_WINDOW = 8          # stamp spacings whose median tells a sensor's real period
 # The consistency test looks at the two angles only: a reset or restarted plant moves them by
 # up to pi (chi-square ~ 150), while the speeds' innovations also grow with every error in
 # the torque timing (a late solve on a loaded machine), which is no reason to reject.
@@ -100,6 +103,10 @@ class MeasurementSupervisor:
         self.sensor_ns = self.period_ns // max(int(per_sample), 1)
         self.next_solve_ns: int | None = None   # stamp from which a measurement is solved on
         self.fused_between = 0
+        self.per_sample = max(int(per_sample), 1)
+        self._fast_run = 0      # measurements in a row closer than half the sensor's period
+        self.fast_warned = False
+        self._spacings: deque[int] = deque(maxlen=SPACING_WINDOW)   # between stamps [ns]
         self.max_gap_ns = int(round(max_gap * 1e9))
         self.jump_samples = int(jump_samples)
         self.nis_threshold = float(nis_threshold)
@@ -165,6 +172,7 @@ class MeasurementSupervisor:
         if reason is not None:
             self._reset(reason, arrival_ns)
         elif self.mode in (MEASURED, COASTING):
+            self._note_spacing(stamp_ns - self.last_stamp_ns)
             missing = round((stamp_ns - self.last_stamp_ns) / self.sensor_ns) - 1
             lost = max(0, missing - self._rejected_since_valid)
             if lost:
@@ -186,10 +194,29 @@ class MeasurementSupervisor:
         self.next_solve_ns = stamp_ns + self.period_ns
         return Solved(self.loop.sample(x, stamp_ns * 1e-9, effort), stamp_ns, False)
 
+    def _note_spacing(self, spacing_ns: int) -> None:
+        """Say once when the measurements come much faster than the parameters say."""
+        self._spacings.append(spacing_ns)
+        self._fast_run = self._fast_run + 1 if spacing_ns < self.sensor_ns // 2 else 0
+        if self._fast_run >= FAST_SAMPLES and not self.fast_warned:
+            self.fast_warned = True
+            self.events.append(Event(
+                'fast-sensor', 'info',
+                f'measurements arrive every {spacing_ns * 1e-6:.1f} ms, more often than the '
+                f'{self.sensor_ns * 1e-6:g} ms of rate_hz / sensor_rate_hz: solving once per '
+                f'{self.period_ns * 1e-6:g} ms and fusing the others; set sensor_rate_hz to '
+                "the sensor's rate (lost measurements are counted by it)"))
+
     def _solve_due(self, stamp_ns: int) -> bool:
         """Tell whether a measurement (or a coast) at stamp_ns is the controller's sample."""
-        return (self.next_solve_ns is None
-                or stamp_ns >= self.next_solve_ns - self.sensor_ns // 2)
+        if self.next_solve_ns is None:
+            return True
+        # half the sensor's period early is still the sample (jitter); the period the stamps
+        # show when a sensor is faster than the parameters say
+        spacing = self.sensor_ns
+        if len(self._spacings) == self._spacings.maxlen:
+            spacing = min(spacing, int(np.median(self._spacings)))
+        return stamp_ns >= self.next_solve_ns - spacing // 2
 
     def _check_continuity(self, x: np.ndarray, effort: np.ndarray | None, stamp_ns: int,
                           arrival_ns: int) -> str | None:
