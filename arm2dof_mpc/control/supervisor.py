@@ -103,7 +103,6 @@ class MeasurementSupervisor:
         self.sensor_ns = self.period_ns // max(int(per_sample), 1)
         self.next_solve_ns: int | None = None   # stamp from which a measurement is solved on
         self.fused_between = 0
-        self.per_sample = max(int(per_sample), 1)
         self._fast_run = 0      # measurements in a row closer than half the sensor's period
         self.fast_warned = False
         self._spacings: deque[int] = deque(maxlen=SPACING_WINDOW)   # between stamps [ns]
