@@ -471,6 +471,10 @@ class TestHooks:
     inject_failures_after: int = _p(0, 'int', 'solves',
                                     'TEST HOOK: the injected failures start after this many '
                                     'solves', low=0, used_by='mpc')
+    inject_solve_delay: float = _p(0.0, 'float', 's',
+                                   'TEST HOOK: every solve takes this much longer (overload '
+                                   'made on demand; 0: off)', low=0.0, high=10.0,
+                                   used_by='mpc')
 
 
 @dataclass

@@ -290,9 +290,11 @@ def test_injected_solver_failures_then_recovery(tmp_path):
 
 
 def test_load_solves_on_the_newest_measurement_only(tmp_path):
-    """50 Hz with N = 100: slower than the sample rate; drops counted, no queue builds up."""
-    s = SETTINGS.replace(rate_hz=50.0, horizon=100, dt=0.02, deadline=0.02, solve_budget=0.02,
-                         preparation_budget=0.0)
+    """Every solve slower than the 50 Hz period: drops counted, no queue builds up."""
+    # the overload is the test's own (each solve made 30 ms longer than it is, on-arrival so
+    # that it lies on the measurement -> command path): a fast machine and a slow one alike
+    s = SETTINGS.replace(rate_hz=50.0, horizon=20, dt=0.02, deadline=0.02, solve_budget=0.02,
+                         preparation_budget=0.0, scheme='on-arrival', inject_solve_delay=0.03)
     system = _system(tmp_path, settings=s)
     try:
         t0 = _start(system)

@@ -12,6 +12,7 @@ cold starts, how they share the time budget, and the test hook that reports fail
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings, SOLVERS
@@ -104,14 +105,17 @@ class FailureInjector:
     TEST HOOK: make solves after+1 .. after+count report failure (`inject_solver_failures`).
 
     The real solve still runs (its time counts), only its result is marked failed, so the
-    controller takes its fallback path exactly as on a real IPOPT failure.
+    controller takes its fallback path exactly as on a real IPOPT failure. With `delay`
+    (`inject_solve_delay`) every solve also takes that much longer: overload made by the
+    test, whatever the machine's speed.
     """
 
     STATUS = 'Injected_Failure (test hook)'
 
-    def __init__(self, count: int, after: int = 0) -> None:
+    def __init__(self, count: int, after: int = 0, delay: float = 0.0) -> None:
         self.count = int(count)
         self.after = int(after)
+        self.delay = float(delay)  # [s]
         self.calls = 0
         self.injected = 0
 
@@ -119,12 +123,13 @@ class FailureInjector:
     def from_settings(cls, settings: Settings) -> FailureInjector:
         """Return the injector that `inject_solver_failures` / `inject_failures_after` set."""
         hooks = settings.hooks
-        return cls(hooks.inject_solver_failures, hooks.inject_failures_after)
+        return cls(hooks.inject_solver_failures, hooks.inject_failures_after,
+                   hooks.inject_solve_delay)
 
     @property
     def active(self) -> bool:
-        """Tell whether any failure is configured."""
-        return self.count > 0
+        """Tell whether any failure or delay is configured."""
+        return self.count > 0 or self.delay > 0.0
 
     def next_fails(self) -> bool:
         """Count one solve; tell whether it is to fail."""
@@ -145,6 +150,8 @@ class _FailingSolver:
     def solve(self, *args: Any, **kwargs: Any) -> SolveResult:
         """Solve with the real back-end, then maybe mark the result failed."""
         res = self.inner.solve(*args, **kwargs)
+        if self.injector.delay > 0.0:
+            time.sleep(self.injector.delay)
         if self.injector.next_fails():
             return replace(res, success=False, status=FailureInjector.STATUS)
         return res
