@@ -4,6 +4,7 @@
 
 import os
 from pathlib import Path
+import subprocess
 import sys
 
 import pytest
@@ -36,6 +37,26 @@ def venv_bin(name: str) -> str:
 
 
 os.environ.setdefault('MPLBACKEND', 'Agg')
+
+
+@pytest.fixture
+def cli(capfd, monkeypatch):
+    """`arm2dof ARGS` as `cli.main(ARGS)` in this process: a CompletedProcess of its output."""
+    from arm2dof_mpc.commands import cli as cli_module
+
+    monkeypatch.chdir(ROOT)  # relative paths from the repository, as test_cli.arm2dof runs
+
+    def run(*args) -> subprocess.CompletedProcess:
+        argv = [str(a) for a in args]
+        capfd.readouterr()  # what came before is not this command's
+        try:
+            code = cli_module.main(argv)
+        except SystemExit as exc:  # argparse's --help
+            code = exc.code
+        out, err = capfd.readouterr()
+        return subprocess.CompletedProcess(['arm2dof', *argv], code, out, err)
+
+    return run
 
 
 # markers: `pytest -m "not ros and not slow"` runs the library tests alone (README)

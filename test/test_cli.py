@@ -1,6 +1,12 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The installed `arm2dof` console script, run as a user runs it (subprocess)."""
+"""
+The `arm2dof` command line: `cli.main([...])` in this process, its output captured.
+
+The installed console script itself is run as a subprocess where that is what is tested:
+one open-loop run (`far_run`), `arm2dof record` (it installs signal handlers), and
+test_install.py's `--help`.
+"""
 
 from __future__ import annotations
 
@@ -21,7 +27,7 @@ FIGURES = ['angles.png', 'speeds.png', 'torques.png', 'snapshots.png']
 
 
 def arm2dof(*args, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run the console script; text output captured."""
+    """Run the installed console script as a subprocess; text output captured."""
     env = dict(os.environ, MPLBACKEND='Agg')
     return subprocess.run([venv_bin('arm2dof'), *map(str, args)], capture_output=True,
                           text=True, timeout=timeout, env=env, cwd=ROOT)
@@ -66,19 +72,19 @@ def test_open_loop_writes_the_run_folder(far_run):
 
 
 @pytest.mark.slow
-def test_plot_remakes_the_figures_from_a_run_folder(far_run, tmp_path):
+def test_plot_remakes_the_figures_from_a_run_folder(cli, far_run, tmp_path):
     """`arm2dof plot RUN --out DIR` writes the figures and prints their paths."""
     _, out = far_run
-    proc = arm2dof('plot', out, '--out', tmp_path / 'figs')
+    proc = cli('plot', out, '--out', tmp_path / 'figs')
     assert proc.returncode == 0, proc.stderr
     for name in FIGURES:
         assert (tmp_path / 'figs' / name).is_file()
         assert name in proc.stdout
 
 
-def test_help_lists_the_subcommands():
+def test_help_lists_the_subcommands(cli):
     """`arm2dof --help` lists open-loop and plot."""
-    proc = arm2dof('--help')
+    proc = cli('--help')
     assert proc.returncode == 0
     assert 'open-loop' in proc.stdout and 'plot' in proc.stdout
 
@@ -102,35 +108,35 @@ def _assert_one_line_error(proc, *needles):
     ('lc1 > l1', 'lc1', '2.0', ['params.yaml', 'lc1']),
     ('not a number', 'tau_max', 'lots', ['params.yaml', 'tau_max']),
 ])
-def test_bad_parameter_file(tmp_path, case, key, value, needles):
+def test_bad_parameter_file(cli, tmp_path, case, key, value, needles):
     """Each bad value: one line naming the file and the key, exit 2, no traceback."""
     extra = '    mass_1: 1.0\n' if case == 'unknown key' else ''
     path = edited(tmp_path, key, value, extra)
-    _assert_one_line_error(arm2dof('open-loop', '--config', path, '--out', tmp_path / 'o'),
+    _assert_one_line_error(cli('open-loop', '--config', path, '--out', tmp_path / 'o'),
                            *needles)
     assert not (tmp_path / 'o' / 'summary.json').exists()
 
 
-def test_missing_parameter_file(tmp_path):
+def test_missing_parameter_file(cli, tmp_path):
     """A parameter file that does not exist is named."""
     _assert_one_line_error(
-        arm2dof('open-loop', '--config', tmp_path / 'nothere.yaml', '--out', tmp_path / 'o'),
+        cli('open-loop', '--config', tmp_path / 'nothere.yaml', '--out', tmp_path / 'o'),
         'nothere.yaml', 'not found')
 
 
-def test_malformed_yaml(tmp_path):
+def test_malformed_yaml(cli, tmp_path):
     """Broken YAML: file and line, one line."""
     path = tmp_path / 'broken.yaml'
     path.write_text('/**:\n  ros__parameters:\n    m1: [1.0\n')
-    _assert_one_line_error(arm2dof('open-loop', '--config', path, '--out', tmp_path / 'o'),
+    _assert_one_line_error(cli('open-loop', '--config', path, '--out', tmp_path / 'o'),
                            'broken.yaml', 'YAML')
 
 
-def test_unwritable_out(tmp_path):
+def test_unwritable_out(cli, tmp_path):
     """--out below a regular file cannot be created: named, one line."""
     blocker = tmp_path / 'a_file'
     blocker.write_text('')
-    _assert_one_line_error(arm2dof('open-loop', '--config', DEFAULT, '--out', blocker / 'run'),
+    _assert_one_line_error(cli('open-loop', '--config', DEFAULT, '--out', blocker / 'run'),
                            '--out', 'a_file')
 
 
@@ -140,23 +146,23 @@ def test_unwritable_out(tmp_path):
     (['no-such-command'], 'no-such-command'),
     (['plot', 'no/such/run', '--out', 'x'], 'no/such/run'),
 ])
-def test_bad_command_line(args, needle):
+def test_bad_command_line(cli, args, needle):
     """Missing or wrong arguments: one line, exit 2."""
-    _assert_one_line_error(arm2dof(*args), needle)
+    _assert_one_line_error(cli(*args), needle)
 
 
-def test_plot_of_a_folder_without_a_run(tmp_path):
+def test_plot_of_a_folder_without_a_run(cli, tmp_path):
     """A folder with neither trajectory.csv nor a bag is named."""
-    _assert_one_line_error(arm2dof('plot', tmp_path, '--out', tmp_path / 'figs'),
+    _assert_one_line_error(cli('plot', tmp_path, '--out', tmp_path / 'figs'),
                            str(tmp_path), 'trajectory.csv')
 
 
 @pytest.mark.slow
-def test_every_guess_failing_still_writes_the_summary(tmp_path):
+def test_every_guess_failing_still_writes_the_summary(cli, tmp_path):
     """Iteration limit too small for any guess: exit 1, success false, status, one line."""
     out = tmp_path / 'run'
-    proc = arm2dof('open-loop', '--config', DEFAULT, '--out', out, '--max-iter', '2',
-                   '--no-plots')
+    proc = cli('open-loop', '--config', DEFAULT, '--out', out, '--max-iter', '2',
+               '--no-plots')
     assert proc.returncode == 1
     assert 'Traceback' not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -167,25 +173,25 @@ def test_every_guess_failing_still_writes_the_summary(tmp_path):
 
 
 @pytest.mark.slow
-def test_infeasible_near_objects_from_the_linear_guess(tmp_path):
+def test_infeasible_near_objects_from_the_linear_guess(cli, tmp_path):
     """Only the linear guess on the near objects: IPOPT fails, exit 1, summary written."""
     out = tmp_path / 'run'
-    proc = arm2dof('open-loop', '--config', NEAR, '--out', out, '--guess', 'linear',
-                   '--no-plots')
+    proc = cli('open-loop', '--config', NEAR, '--out', out, '--guess', 'linear',
+               '--no-plots')
     assert proc.returncode == 1, proc.stderr
     s = json.loads((out / 'summary.json').read_text())
     assert s['success'] is False and s['status'] not in CONVERGED
     assert (out / 'trajectory.csv').is_file()
 
 
-def test_object_over_the_target(tmp_path):
+def test_object_over_the_target(cli, tmp_path):
     """An object covering the target tip: exit 1 with the reason, no solve needed."""
     path = tmp_path / 'p.yaml'
     text = DEFAULT.read_text()
     text = re.sub(r'^    obstacle_x: .*$', '    obstacle_x: [0.0, 1.75]', text, flags=re.M)
     text = re.sub(r'^    obstacle_y: .*$', '    obstacle_y: [2.0, -1.75]', text, flags=re.M)
     path.write_text(text)
-    proc = arm2dof('open-loop', '--config', path, '--out', tmp_path / 'run', '--no-plots')
+    proc = cli('open-loop', '--config', path, '--out', tmp_path / 'run', '--no-plots')
     assert proc.returncode == 1
     assert 'target' in proc.stderr and 'inside an object' in proc.stderr
     s = json.loads((tmp_path / 'run' / 'summary.json').read_text())
@@ -193,19 +199,19 @@ def test_object_over_the_target(tmp_path):
 
 
 @pytest.mark.slow
-def test_run_commands_refuse_a_non_empty_out_unless_forced(tmp_path):
+def test_run_commands_refuse_a_non_empty_out_unless_forced(cli, tmp_path):
     """A folder holding files is refused (one line, exit 2, untouched); --force runs there."""
     out = tmp_path / 'run'
     out.mkdir()
     (out / 'summary.json').write_text('{"from": "an earlier run"}')
     (out / 'notes.txt').write_text('mine')
     args = ['simulate', '--config', DEFAULT, '--duration', '0.5', '--no-plots', '--out', out]
-    _assert_one_line_error(arm2dof(*args), '--out', 'not empty', '--force')
+    _assert_one_line_error(cli(*args), '--out', 'not empty', '--force')
     assert (out / 'summary.json').read_text() == '{"from": "an earlier run"}'
     for verb in (['open-loop', '--config', DEFAULT, '--no-plots'],
                  ['demo', '--config', DEFAULT, '--duration', '1']):
-        _assert_one_line_error(arm2dof(*verb, '--out', out), '--out', 'not empty')
-    proc = arm2dof(*args, '--force')
+        _assert_one_line_error(cli(*verb, '--out', out), '--out', 'not empty')
+    proc = cli(*args, '--force')
     assert proc.returncode in (0, 1), proc.stderr
     s = json.loads((out / 'summary.json').read_text())
     assert 'reach_time_s' in s and (out / 'notes.txt').read_text() == 'mine'
@@ -230,12 +236,12 @@ def test_record_refuses_an_existing_bag_unless_forced(tmp_path):
 
 
 @pytest.mark.slow
-def test_failed_open_loop_is_marked_and_consistent(tmp_path):
+def test_failed_open_loop_is_marked_and_consistent(cli, tmp_path):
     """An infeasible solve: every figure title says FAILED, no trajectory metric claims success."""
     from PIL import Image
 
     out = tmp_path / 'run'
-    proc = arm2dof('open-loop', '--config', NEAR, '--out', out, '--guess', 'linear')
+    proc = cli('open-loop', '--config', NEAR, '--out', out, '--guess', 'linear')
     assert proc.returncode == 1, proc.stderr
     s = json.loads((out / 'summary.json').read_text())
     assert s['success'] is False and s['reach_time_s'] is None
@@ -245,11 +251,11 @@ def test_failed_open_loop_is_marked_and_consistent(tmp_path):
         title = Image.open(out / name).info['Title']
         assert title.startswith(f'FAILED ({s["status"]})'), (name, title)
     figs = tmp_path / 'figs'
-    assert arm2dof('plot', out, '--out', figs).returncode == 0
+    assert cli('plot', out, '--out', figs).returncode == 0
     assert Image.open(figs / 'angles.png').info['Title'].startswith('FAILED')
 
 
-def test_simulate_set_over_the_file(tmp_path):
+def test_simulate_set_over_the_file(cli, tmp_path):
     """--set KEY=VALUE over the file: parameters.yaml, summary.json and the run change."""
     from arm2dof_mpc.config import load_parameter_file, Settings
 
@@ -259,7 +265,7 @@ def test_simulate_set_over_the_file(tmp_path):
     runs = {}
     for name, sets in (('file', []), ('set', sets)):
         out = tmp_path / name
-        proc = arm2dof(*base, *[a for s in sets for a in ('--set', s)], '--out', out)
+        proc = cli(*base, *[a for s in sets for a in ('--set', s)], '--out', out)
         assert proc.returncode in (0, 1) and 'Traceback' not in proc.stderr, proc.stderr
         with open(out / 'trajectory.csv', newline='') as fh:
             rows = list(csv.DictReader(fh))
@@ -287,10 +293,10 @@ def test_simulate_set_over_the_file(tmp_path):
     (['horizon=30', 'horizon=40'], ['--set horizon', 'given twice']),
     (['lc2=1.5'], ['--set lc2=1.5', 'lc2 = 1.5 must be <= l2']),
 ])
-def test_bad_set_is_one_line(tmp_path, command, sets, needles):
+def test_bad_set_is_one_line(cli, tmp_path, command, sets, needles):
     """A bad --set key or value: one line naming the parameter and its range, exit 2."""
     out = tmp_path / 'run'
-    proc = arm2dof(command, '--config', DEFAULT, '--duration', '1', '--out', out,
-                   *[a for s in sets for a in ('--set', s)], timeout=120)
+    proc = cli(command, '--config', DEFAULT, '--duration', '1', '--out', out,
+               *[a for s in sets for a in ('--set', s)])
     _assert_one_line_error(proc, *needles)
     assert not out.exists()

@@ -4,7 +4,6 @@
 
 import math
 import re
-import subprocess
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
@@ -14,7 +13,7 @@ from arm2dof_mpc.control.ocp import weight_matrix
 from arm2dof_mpc.control.plant import make_plant
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.simulation import simulate
-from conftest import CONFIG, venv_bin
+from conftest import CONFIG
 import numpy as np
 import pytest
 
@@ -203,14 +202,12 @@ def test_weight_matrix_errors(kw, match):
     ('estimator', 'ukf', 'estimator'),
     ('noise_std', [0.25, -0.1, 0.25, 0.25], 'noise_std'),
 ])
-def test_simulate_bad_parameter_exits_with_one_line(tmp_path, key, value, match):
+def test_simulate_bad_parameter_exits_with_one_line(cli, tmp_path, key, value, match):
     """`arm2dof simulate` with a bad parameter: non-zero exit, one line naming it."""
     import yaml
     cfg = tmp_path / 'bad.yaml'
     cfg.write_text(yaml.safe_dump({'/**': {'ros__parameters': {key: value}}}))
-    p = subprocess.run([venv_bin('arm2dof'), 'simulate', '--config', str(cfg), '--duration',
-                        '1', '--out', str(tmp_path / 'out')], capture_output=True, text=True,
-                       timeout=120)
+    p = cli('simulate', '--config', cfg, '--duration', '1', '--out', tmp_path / 'out')
     assert p.returncode != 0
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and match in lines[0] and str(cfg) in lines[0], p.stderr
@@ -218,7 +215,7 @@ def test_simulate_bad_parameter_exits_with_one_line(tmp_path, key, value, match)
 
 
 @pytest.mark.slow
-def test_simulate_cli_writes_run_folder(tmp_path):
+def test_simulate_cli_writes_run_folder(cli, tmp_path):
     """`arm2dof simulate` writes summary, trajectory with all column groups, and figures."""
     out = tmp_path / 'run'
     # deterministic: exit 0 means the arm reached the target, which a wall-time budget cut
@@ -227,9 +224,7 @@ def test_simulate_cli_writes_run_folder(tmp_path):
     cfg.write_text(re.sub(r'^    deterministic: .*$', '    deterministic: true',
                           (CONFIG / 'default.yaml').read_text(), flags=re.M))
     assert '    deterministic: true' in cfg.read_text()
-    p = subprocess.run([venv_bin('arm2dof'), 'simulate', '--config', str(cfg), '--seed', '1',
-                        '--duration', '5', '--out', str(out)], capture_output=True, text=True,
-                       timeout=300)
+    p = cli('simulate', '--config', cfg, '--seed', '1', '--duration', '5', '--out', out)
     assert p.returncode == 0, p.stderr
     assert 'simulate: t =  1.0 s' in p.stderr and 'simulate: t =  3.0 s' in p.stderr
     import json

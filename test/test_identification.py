@@ -15,7 +15,6 @@ from arm2dof_mpc.runs.results import write_trajectory
 from arm2dof_mpc.runs.run_folder import write_run_parameters
 import numpy as np
 import pytest
-from test_cli import arm2dof
 
 NAMES = ('theta1', 'theta2', 'omega1', 'omega2')
 
@@ -139,7 +138,7 @@ def test_a_known_payload_is_left_as_it_is():
         _file_values(result.arm, 1.5)
 
 
-def test_identify_writes_a_parameter_file_with_the_plant_kept(tmp_path):
+def test_identify_writes_a_parameter_file_with_the_plant_kept(cli, tmp_path):
     """`arm2dof identify RUN --out FILE`: the fitted values, the simulated arm unchanged."""
     s = Settings().replace(**{'plant.m2': 1.2, 'plant.tau_max': 9.0})
     run = tmp_path / 'run'
@@ -147,7 +146,7 @@ def test_identify_writes_a_parameter_file_with_the_plant_kept(tmp_path):
     write_trajectory(run / 'trajectory.csv', recorded(s))
     write_run_parameters(run, s)
     out = tmp_path / 'fitted.yaml'
-    done = arm2dof('identify', run, '--out', out)
+    done = cli('identify', run, '--out', out)
     assert done.returncode == 0, done.stderr
     assert 'the runs contradict the file' in done.stdout and f'wrote {out}' in done.stdout
     fitted = Settings.from_dict(load_parameter_file(out))
@@ -157,9 +156,9 @@ def test_identify_writes_a_parameter_file_with_the_plant_kept(tmp_path):
     assert fitted.plant_tau_max == 9.0
     assert fitted.mismatched   # the plant-only values now set outright
     # an existing file is not overwritten without --force
-    again = arm2dof('identify', run, '--out', out)
+    again = cli('identify', run, '--out', out)
     assert again.returncode == 2 and 'exists' in again.stderr
-    assert arm2dof('identify', run, '--out', out, '--force').returncode == 0
+    assert cli('identify', run, '--out', out, '--force').returncode == 0
 
 
 def write_measured_bag(path, cols: dict, drop: int | None = None) -> None:
@@ -188,7 +187,7 @@ def write_measured_bag(path, cols: dict, drop: int | None = None) -> None:
     sink.close()
 
 
-def test_a_real_arms_bag_is_read_from_its_joint_states(tmp_path):
+def test_a_real_arms_bag_is_read_from_its_joint_states(cli, tmp_path):
     """A bag of /joint_states alone: the efforts are the torques; a lost sample ends a segment."""
     from arm2dof_mpc.runs.bag import measured_run
 
@@ -204,18 +203,18 @@ def test_a_real_arms_bag_is_read_from_its_joint_states(tmp_path):
     np.testing.assert_allclose(got['tau1'], tau)
     assert [len(seg.t) for seg in segments_of(got)] == [20, 30]
     out = tmp_path / 'arm.yaml'
-    done = arm2dof('identify', tmp_path / 'bag', '--out', out, '--config', 'config/default.yaml')
+    done = cli('identify', tmp_path / 'bag', '--out', out, '--config', 'config/default.yaml')
     assert done.returncode == 0, done.stderr
     assert Settings.from_dict(load_parameter_file(out)).m2 == pytest.approx(1.2, abs=0.05)
     # without a parameter file beside it: say so
-    done = arm2dof('identify', tmp_path / 'bag', '--out', tmp_path / 'b.yaml')
+    done = cli('identify', tmp_path / 'bag', '--out', tmp_path / 'b.yaml')
     assert done.returncode == 2 and 'give the arm' in done.stderr
 
 
-def test_identify_names_a_source_it_cannot_use(tmp_path):
+def test_identify_names_a_source_it_cannot_use(cli, tmp_path):
     """No such run, or a run without measurements: one error line."""
-    done = arm2dof('identify', tmp_path / 'missing', '--out', tmp_path / 'x.yaml',
-                   '--config', 'config/default.yaml')
+    done = cli('identify', tmp_path / 'missing', '--out', tmp_path / 'x.yaml',
+               '--config', 'config/default.yaml')
     assert done.returncode == 2 and 'no such run folder' in done.stderr
     assert 'Traceback' not in done.stderr
     seg = Segment(np.zeros(1), np.zeros((1, 4)), np.zeros((0, 2)), np.zeros((1, 4)))

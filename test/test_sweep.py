@@ -7,13 +7,12 @@ from __future__ import annotations
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 import multiprocessing
 from pathlib import Path
-import subprocess
 
 from arm2dof_mpc.config import load_parameter_file
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.sweep import (parse_set, plan_sweep, read_results, run_case, run_sweep,
                                     TIMING_COLUMNS, wilson)
-from conftest import CONFIG, venv_bin
+from conftest import CONFIG
 import pytest
 
 SMALL = {'sets': ['r_diag=[0.01,0.01],[1,1]'], 'seeds': '3..4', 'start': 'target',
@@ -117,11 +116,10 @@ def test_reused_controller_gives_the_rows_of_a_new_one():
     ('horizon=20,x', "horizon = 'x': not an integer"),
     ('rate_hz+dt=[20,0.05],[50]', 'each value must be a list of 2'),
 ])
-def test_bad_set_gives_one_line_and_exit_2(tmp_path, option, needle):
+def test_bad_set_gives_one_line_and_exit_2(cli, tmp_path, option, needle):
     """A bad --set key or value: one line naming it, exit status 2, nothing written."""
-    out = subprocess.run([venv_bin('arm2dof'), 'sweep', '--config', str(CONFIG / 'default.yaml'),
-                          '--seeds', '0..1', '--set', option, '--out', str(tmp_path / 's')],
-                         capture_output=True, text=True, timeout=120)
+    out = cli('sweep', '--config', CONFIG / 'default.yaml', '--seeds', '0..1', '--set', option,
+              '--out', tmp_path / 's')
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
