@@ -25,8 +25,6 @@ DEMO_TIMEOUT = 300.0  # [s] a 10 s run plus start-up and stop on a loaded 2-core
 DEMO_SETS = ('--set', 'deadline=0.12', '--set', 'command_timeout=0.6')  # mpc, sim
 DURATION = 10.0      # [s] of samples the demo runs for
 
-pytestmark = pytest.mark.ros
-
 
 @pytest.fixture(scope='module')
 def demo_run(tmp_path_factory):  # noqa: D103 (a fixture)
@@ -51,6 +49,7 @@ def demo_run(tmp_path_factory):  # noqa: D103 (a fixture)
     return code, child.output(), out
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_demo_exits_cleanly(demo_run):
     """Status 0, every child ended with 0, progress up to the end, where the outputs are."""
@@ -68,6 +67,7 @@ def test_demo_exits_cleanly(demo_run):
     assert progress[-1] >= DURATION - 0.5 / Settings().rate_hz, log
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_swing_up_quality(demo_run):
     """The true arm reaches the target within the run and stays clear of the objects."""
@@ -90,6 +90,7 @@ def test_swing_up_quality(demo_run):
     assert s['max_abs_tau'] <= 10.0 + 1e-9
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_bag_opens_and_matches_recorder(demo_run):
     """The bag holds every topic, and its counts are the ones the recorder reported."""
@@ -104,6 +105,7 @@ def test_bag_opens_and_matches_recorder(demo_run):
     assert {t: len(v) for t, v in msgs.items()} == counts
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_rate_and_one_command_per_measurement(demo_run):
     """/joint_states at 10 Hz; each solve of the run on its own measurement, none twice."""
@@ -127,6 +129,7 @@ def test_rate_and_one_command_per_measurement(demo_run):
     assert set(measured) <= set(stamps.tolist())
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_diagnostics_keys(demo_run):
     """One controller status per command, each with the documented diagnostics keys."""
@@ -142,6 +145,7 @@ def test_diagnostics_keys(demo_run):
         assert set(DIAG_KEYS) <= keys, set(DIAG_KEYS) - keys
 
 
+@pytest.mark.ros
 def test_set_values_reach_both_nodes(demo_run):
     """--set over the file: in parameters.yaml, mpc_node's diagnostics and sim_node's log."""
     from arm2dof_mpc.config import load_parameter_file
@@ -156,6 +160,7 @@ def test_set_values_reach_both_nodes(demo_run):
     assert 'command timeout 0.6 s' in (out / 'logs' / 'sim_node.log').read_text()
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_run_folder(demo_run):
     """trajectory.csv starts with the true columns; measurement, estimate, solve columns; PNGs."""
@@ -175,35 +180,29 @@ def test_run_folder(demo_run):
     assert (out / 'parameters.yaml').is_file()
 
 
-def test_demo_bad_config_is_one_line(tmp_path):
+# the two refusals below happen before anything starts: in this process, without the ros
+# marker (conftest makes a ROS child process started from them an error)
+
+def test_demo_bad_config_is_one_line(cli, tmp_path):
     """A bad parameter file: one line naming the parameter, status 2, nothing started."""
     bad = tmp_path / 'bad.yaml'
     bad.write_text(CONFIG.read_text().replace('tau_max: 10.0', 'tau_max: -1.0'))
-    child = ChildProcess('demo', [script('arm2dof'), 'demo', '--config', str(bad), '--out',
-                                  str(tmp_path / 'run')], isolated_env(private_domain()),
-                         tmp_path / 'demo.log')
-    code = child.wait(120.0)
-    child.kill()
-    child.close()
-    lines = child.output().strip().splitlines()
-    assert code == 2 and len(lines) == 1 and 'tau_max' in lines[0], lines
+    done = cli('demo', '--config', bad, '--out', tmp_path / 'run')
+    lines = (done.stdout + done.stderr).strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and 'tau_max' in lines[0], lines
     assert not (tmp_path / 'run' / 'bag').exists()
 
 
-def test_demo_refuses_existing_bag(tmp_path):
+def test_demo_refuses_existing_bag(cli, tmp_path):
     """A run folder that already holds a bag is not overwritten."""
     (tmp_path / 'run' / 'bag').mkdir(parents=True)
-    child = ChildProcess('demo', [script('arm2dof'), 'demo', '--config', str(CONFIG), '--out',
-                                  str(tmp_path / 'run')], isolated_env(private_domain()),
-                         tmp_path / 'demo.log')
-    code = child.wait(120.0)
-    child.kill()
-    child.close()
-    lines = child.output().strip().splitlines()
-    assert code == 2 and len(lines) == 1 and 'not empty' in lines[0], lines
+    done = cli('demo', '--config', CONFIG, '--out', tmp_path / 'run')
+    lines = (done.stdout + done.stderr).strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and 'not empty' in lines[0], lines
     assert list((tmp_path / 'run' / 'bag').iterdir()) == []
 
 
+@pytest.mark.ros
 def test_demo_refuses_a_domain_with_another_system(tmp_path):
     """A foreign /joint_states publisher in the domain: one line, exit 2, no result written."""
     from ros_probe import Probe
