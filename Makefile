@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.yaml
 RUN    := runs/$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: venv demo test bench docs clean
+.PHONY: venv demo test durations bench docs clean
 
 venv: $(STAMP)
 
@@ -37,6 +37,15 @@ test: venv
 	$(COLCON) --log-base $$ws/log test --paths . $$bases --return-code-on-test-failure \
 	  --event-handlers console_direct+ console_stderr- console_start_end- summary-; \
 	rc=$$?; rm -rf $$ws; exit $$rc
+
+# Where the suite's time goes: every test's setup, call and teardown time, slowest first
+# (pytest --durations=0), then the wall time; on the workers test/conftest.py chooses
+# (`make durations PYTEST_ARGS='-n 0'`: in one process).
+PYTEST_ARGS ?=
+durations: venv
+	@start=$$(date +%s); uptime; \
+	$(PY) -m pytest -q -p no:cacheprovider --durations=0 --durations-min=0 $(PYTEST_ARGS) test; \
+	rc=$$?; echo "wall $$(( $$(date +%s) - start )) s"; uptime; exit $$rc
 
 # The README's parameter reference and config/*.yaml (generated from arm2dof_mpc/config.py),
 # and the figures in

@@ -68,17 +68,47 @@ MARKERS = {
     'slow': 'takes more than a few seconds (an MPC built and run, a solve through the '
             'command line, the linters)',
 }
+# pytest-xdist, when installed (requirements.txt; package.xml's python3-pytest-xdist): this
+# many worker processes unless the command line says (`-n 0`: the suite in one process);
+# with --dist loadgroup, so that the tests of one xdist_group never run at the same time
+WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '2')
+# the tests that swing the arm up in real time on ROS processes: in one group, so that at most
+# one of them runs at a time (beside at most one other worker)
+REALTIME = 'realtime'
 CONVERGED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')  # IPOPT statuses of a solution
 _RUNNING: list = [None]  # the test item being set up, run or torn down
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """Run the suite on WORKERS xdist workers, --dist loadgroup, unless told otherwise."""
+    if os.environ.get('PYTEST_XDIST_WORKER') or not config.pluginmanager.hasplugin('xdist'):
+        return  # a worker itself, or no xdist (a bare `colcon test`): one process
+    opt = config.option
+    if (opt.numprocesses is None and not opt.tx and not opt.usepdb and not opt.collectonly
+            and opt.dist == 'no'):
+        opt.numprocesses = 'auto' if WORKERS == 'auto' else int(WORKERS)
+    if opt.numprocesses and opt.dist == 'no':
+        opt.dist = 'loadgroup'  # `-n N` alone would be --dist load, which ignores the groups
 
 
 def pytest_configure(config):
     """Register the markers; silence a third-party warning (lark, imported by the ROS wheels)."""
     for name, doc in MARKERS.items():
         config.addinivalue_line('markers', f'{name}: {doc}')
+    if not config.pluginmanager.hasplugin('xdist'):  # the mark is xdist's: known without it
+        config.addinivalue_line('markers', 'xdist_group(name): tests never run at the same time')
     config.addinivalue_line(
         'filterwarnings', 'ignore:module .sre_(parse|constants). is deprecated:DeprecationWarning')
     _refuse_processes_outside_ros_tests()
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items):
+    """Put each test without an xdist_group in its module's: a module's fixtures built once."""
+    for item in items:
+        if item.get_closest_marker('xdist_group') is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split('::')[0]))
 
 
 @pytest.hookimpl(tryfirst=True)
