@@ -69,19 +69,32 @@ MARKERS = {
             'command line, the linters)',
 }
 # pytest-xdist, when installed (requirements.txt; package.xml's python3-pytest-xdist): this
-# many worker processes unless the command line says (`-n 0`: the suite in one process);
-# with --dist loadgroup, so that the tests of one xdist_group never run at the same time
+# many worker processes unless the command line says (`-n 0`: the suite in one process)
 WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '2')
-# the tests that swing the arm up in real time on ROS processes: in one group, so that at most
-# one of them runs at a time (beside at most one other worker)
-REALTIME = 'realtime'
+# the tests that swing the arm up in real time on ROS processes, per file (None: all of it;
+# else the names of its tests that do NOT): one work unit, so that at most one of them runs
+# at a time; every other file is a work unit of its own (its module fixtures built once)
+REALTIME = {
+    'test_animation.py': None,
+    'test_demo.py': None,
+    'test_faults.py': ('test_recorder_',),  # the recorder's cases: sim_node alone, no control
+}
 CONVERGED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')  # IPOPT statuses of a solution
 _RUNNING: list = [None]  # the test item being set up, run or torn down
 
 
+def work_unit(nodeid: str) -> str:
+    """Name the work unit of a test: 'realtime', or its file."""
+    path, _, name = nodeid.partition('::')
+    file = path.rsplit('/', 1)[-1]
+    if file in REALTIME and not name.startswith(REALTIME[file] or ('\0',)):
+        return 'realtime'
+    return path
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_cmdline_main(config):
-    """Run the suite on WORKERS xdist workers, --dist loadgroup, unless told otherwise."""
+    """Run the suite on WORKERS xdist workers in work units (work_unit), unless told otherwise."""
     if os.environ.get('PYTEST_XDIST_WORKER') or not config.pluginmanager.hasplugin('xdist'):
         return  # a worker itself, or no xdist (a bare `colcon test`): one process
     opt = config.option
@@ -89,15 +102,43 @@ def pytest_cmdline_main(config):
             and opt.dist == 'no'):
         opt.numprocesses = 'auto' if WORKERS == 'auto' else int(WORKERS)
     if opt.numprocesses and opt.dist == 'no':
-        opt.dist = 'loadgroup'  # `-n N` alone would be --dist load, which ignores the groups
+        opt.dist = 'loadgroup'  # `-n N` alone would be --dist load: no work units
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """Under --dist loadgroup: scope scheduling by work_unit, the real-time unit first."""
+    if config.getvalue('dist') != 'loadgroup':
+        return None
+    from collections import OrderedDict
+
+    from xdist.scheduler import LoadScopeScheduling
+
+    class RealtimeFirst(OrderedDict):
+        """The scheduler's queue of work units: the real-time one (the longest) at its head."""
+
+        def __setitem__(self, key, value):
+            super().__setitem__(key, value)
+            if key == 'realtime':
+                self.move_to_end(key, last=False)
+
+    class WorkUnits(LoadScopeScheduling):
+        """Whole work units to a worker (xdist's documented way: its _split_scope)."""
+
+        def __init__(self, config, log=None):
+            super().__init__(config, log)
+            self.workqueue = RealtimeFirst()
+
+        def _split_scope(self, nodeid: str) -> str:
+            return work_unit(nodeid)
+
+    return WorkUnits(config, log)
 
 
 def pytest_configure(config):
     """Register the markers; silence a third-party warning (lark, imported by the ROS wheels)."""
     for name, doc in MARKERS.items():
         config.addinivalue_line('markers', f'{name}: {doc}')
-    if not config.pluginmanager.hasplugin('xdist'):  # the mark is xdist's: known without it
-        config.addinivalue_line('markers', 'xdist_group(name): tests never run at the same time')
     config.addinivalue_line(
         'filterwarnings', 'ignore:module .sre_(parse|constants). is deprecated:DeprecationWarning')
     _refuse_processes_outside_ros_tests()

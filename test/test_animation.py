@@ -12,7 +12,6 @@ from arm2dof_mpc.ros.messages import ns_to_stamp
 from arm2dof_mpc.ros.processes import ChildProcess, script
 from arm2dof_mpc.runs.bag import objects_per_sample, read_messages, read_overlays, read_run
 from arm2dof_mpc.topics import DIAG_NAME, DIAGNOSTICS, MPC_MARKERS, SIM_MARKERS
-import conftest
 import numpy as np
 from PIL import Image, ImageSequence
 import pytest
@@ -20,8 +19,6 @@ from ros_probe import CONFIG, isolated_env, private_domain
 
 DURATION = 4.0
 TIMEOUT = 240.0  # [s] start-up, 4 s of control and the stop on a loaded 2-core machine
-# a swing-up in real time: in the real-time group (conftest.REALTIME: one at a time)
-pytestmark = pytest.mark.xdist_group(conftest.REALTIME)
 
 
 @pytest.fixture(scope='module')

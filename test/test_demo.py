@@ -17,7 +17,6 @@ from arm2dof_mpc.runs.bag import read_messages, topic_counts
 from arm2dof_mpc.runs.results import TRUE_COLUMNS
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH,
                                 JOINT_STATES, RECORDED_TOPICS)
-import conftest
 import numpy as np
 import pytest
 from ros_probe import CONFIG, isolated_env, private_domain
@@ -25,8 +24,6 @@ from ros_probe import CONFIG, isolated_env, private_domain
 DEMO_TIMEOUT = 300.0  # [s] a 10 s run plus start-up and stop on a loaded 2-core machine
 DEMO_SETS = ('--set', 'deadline=0.12', '--set', 'command_timeout=0.6')  # mpc, sim
 DURATION = 10.0      # [s] of samples the demo runs for
-# a swing-up in real time: in the real-time group (conftest.REALTIME: one at a time)
-pytestmark = pytest.mark.xdist_group(conftest.REALTIME)
 
 
 @pytest.fixture(scope='module')

@@ -17,7 +17,6 @@ from arm2dof_mpc.runs.run_folder import write_run_parameters
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, ESTIMATED_STATE, JOINT_STATES,
                                 MEASUREMENT_DIAG_NAME)
 from arm2dof_tools import fault_harness as fh
-import conftest
 import numpy as np
 import pytest
 from ros_probe import CONFIG
@@ -35,10 +34,7 @@ RUN_TIMEOUT = 120.0   # [s] generous bound of a wait for solves of a freshly sta
 PAUSE_SAMPLES = 10    # good samples solved on between two faults (about 1 s at 10 Hz)
 WARN, ERROR = bytes([1]), bytes([2])
 
-# the swing-ups, restarts and solver trouble in the real-time group (conftest.REALTIME: one
-# at a time); the recorder's cases (sim_node alone, no control) in the module's own group
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
-REALTIME = pytest.mark.xdist_group(conftest.REALTIME)
 
 
 def _system(out: Path, settings=SETTINGS, **kw) -> fh.FaultSystem:
@@ -77,7 +73,6 @@ def upright(system):
     return system
 
 
-@REALTIME
 def test_bad_measurements_rejected_per_kind(upright):
     """Each bad /joint_states kind is rejected and counted exactly; reordered ones are used."""
     system = upright
@@ -127,7 +122,6 @@ def test_bad_measurements_rejected_per_kind(upright):
     assert system.wait_upright(UPRIGHT_WAIT, since=end) is not None, system.describe('not up')
 
 
-@REALTIME
 def test_flood_of_bad_measurements(upright):
     """200 NaN measurements at 1 kHz on top of the real ones: rejected, no pile-up of solves."""
     res = fh.flood_case(upright)
@@ -136,7 +130,6 @@ def test_flood_of_bad_measurements(upright):
     _commands_ok(upright, res.window[0])
 
 
-@REALTIME
 def test_short_gap_coasts_on_the_prediction(upright):
     """0.2 s without measurements (+ a period < max_measurement_gap): coast, no stop."""
     # 0.2 s leaves 0.3 s to max_measurement_gap (0.5 s) for the samples a loaded machine
@@ -146,7 +139,6 @@ def test_short_gap_coasts_on_the_prediction(upright):
     assert res.bad_commands == 0
 
 
-@REALTIME
 def test_long_gap_stops_reports_error_and_resumes(upright):
     """1.5 s without measurements: coast, then no commands and ERROR; resume re-initialised."""
     res = fh.gap_case(upright, 1.5, SETTINGS.max_measurement_gap)
@@ -156,7 +148,6 @@ def test_long_gap_stops_reports_error_and_resumes(upright):
     assert res.recovered_s is not None, res.line()
 
 
-@REALTIME
 def test_bad_commands_to_sim(upright):
     """Wrong length and NaN/Inf torques are rejected, 1e9 N m saturated; the plant stays finite."""
     res = fh.command_case(upright)
@@ -166,7 +157,6 @@ def test_bad_commands_to_sim(upright):
         upright.describe('not up after the bad commands')
 
 
-@REALTIME
 def test_sim_reset_detected_as_a_jump(upright):
     """~/reset puts the arm at x0: two outliers, then a re-initialisation and a new swing-up."""
     res = fh.reset_case(upright)
@@ -176,7 +166,6 @@ def test_sim_reset_detected_as_a_jump(upright):
     _commands_ok(upright, res.window[0])
 
 
-@REALTIME
 def test_mpc_killed_and_restarted(upright):
     """SIGKILL mpc_node: zero torque after the timeout; the new one cold-starts and swings up."""
     res = fh.mpc_restart_case(upright, SETTINGS.command_timeout)
@@ -185,7 +174,6 @@ def test_mpc_killed_and_restarted(upright):
     _commands_ok(upright, res.window[0])
 
 
-@REALTIME
 def test_sim_killed_and_restarted(upright):
     """SIGKILL sim_node: mpc_node stops and reports ERROR, then resumes on the new sim."""
     res = fh.sim_restart_case(upright)
@@ -195,7 +183,6 @@ def test_sim_killed_and_restarted(upright):
     _commands_ok(upright, res.window[0])
 
 
-@REALTIME
 def test_recording_lost_nothing(system):
     """The recorder, started late and with nodes restarted under it, lost no message."""
     start = system.instances['record'][-1].started
@@ -231,8 +218,6 @@ def _statuses(system: fh.FaultSystem, t0: float, done) -> tuple[list, float]:
     return st, time.monotonic()
 
 
-@REALTIME
-@REALTIME
 @pytest.mark.parametrize('args, status', [
     (['-p', 'max_iter:=1'], 'Maximum_Iterations_Exceeded'),
     (['-p', 'solve_budget:=0.0001'], 'Maximum_WallTime_Exceeded'),
@@ -263,7 +248,6 @@ def test_solver_failures_fall_back_never_crash(tmp_path, args, status):
     assert codes == {'sim_node': 0, 'mpc_node': 0}, codes
 
 
-@REALTIME
 def test_injected_solver_failures_then_recovery(tmp_path):
     """The test hook fails solves 41..50: ten fallbacks with WARN, then OK solves again."""
     system = _system(tmp_path, mpc_args=['-p', 'inject_solver_failures:=10',
@@ -305,7 +289,6 @@ def test_injected_solver_failures_then_recovery(tmp_path):
         system.close()
 
 
-@REALTIME
 def test_load_solves_on_the_newest_measurement_only(tmp_path):
     """Every solve slower than the 50 Hz period: drops counted, no queue builds up."""
     # the overload is the test's own (each solve made 30 ms longer than it is, on-arrival so
