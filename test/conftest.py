@@ -145,14 +145,6 @@ def pytest_configure(config):
 
 
 @pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(items):
-    """Put each test without an xdist_group in its module's: a module's fixtures built once."""
-    for item in items:
-        if item.get_closest_marker('xdist_group') is None:
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split('::')[0]))
-
-
-@pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):
     """Note the test whose fixtures and body run now (module fixtures included)."""
     _RUNNING[0] = item
