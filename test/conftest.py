@@ -75,7 +75,6 @@ WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '2')
 # else the names of its tests that do NOT): one work unit, so that at most one of them runs
 # at a time; every other file is a work unit of its own (its module fixtures built once)
 REALTIME = {
-    'test_animation.py': None,
     'test_demo.py': None,
     'test_faults.py': ('test_recorder_',),  # the recorder's cases: sim_node alone, no control
 }

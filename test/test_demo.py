@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""`arm2dof demo` end to end: three real ROS 2 processes, the bag, the run folder from it."""
+"""`arm2dof demo` end to end: three ROS 2 processes, the bag, the run folder, its animation."""
 
 from __future__ import annotations
 
@@ -13,11 +13,12 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.ros.messages import stamp_to_ns
 from arm2dof_mpc.ros.processes import ChildProcess, script
 from arm2dof_mpc.ros.recorder import parse_counts
-from arm2dof_mpc.runs.bag import read_messages, topic_counts
+from arm2dof_mpc.runs.bag import read_messages, read_overlays, read_run, topic_counts
 from arm2dof_mpc.runs.results import TRUE_COLUMNS
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, GROUND_TRUTH,
-                                JOINT_STATES, RECORDED_TOPICS)
+                                JOINT_STATES, MPC_MARKERS, RECORDED_TOPICS, SIM_MARKERS)
 import numpy as np
+from PIL import Image, ImageSequence
 import pytest
 from ros_probe import CONFIG, isolated_env, private_domain
 
@@ -178,6 +179,70 @@ def test_run_folder(demo_run):
     pngs = sorted(p.name for p in out.glob('*.png'))
     assert {'angles.png', 'torques.png'} <= set(pngs), pngs
     assert (out / 'parameters.yaml').is_file()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_bag_holds_the_markers(demo_run):
+    """Both marker topics are in the bag, in frame world, with the documented entries."""
+    demo_bag = demo_run[2]
+    msgs = read_messages(demo_bag / 'bag', [SIM_MARKERS, MPC_MARKERS, DIAGNOSTICS])
+    s = Settings()
+    n = len(read_run(demo_bag / 'bag')[0]['t'])
+    assert len(msgs[SIM_MARKERS]) >= n  # with history: from the first sample on
+    # one plan marker per solve (a solve publishes its markers before its status)
+    solves = sum(st.name == DIAG_NAME for _, arr in msgs[DIAGNOSTICS] for st in arr.status)
+    assert solves > 0 and 0 <= len(msgs[MPC_MARKERS]) - solves <= 1, (
+        len(msgs[MPC_MARKERS]), solves)
+    for _, arr in msgs[SIM_MARKERS]:
+        assert len(arr.markers) == 2 + len(s.obstacle_r)
+        assert {m.header.frame_id for m in arr.markers} == {'world'}
+    drawn = 0
+    for _, arr in msgs[MPC_MARKERS]:
+        assert [m.ns for m in arr.markers] == ['plan']
+        assert arr.markers[0].header.frame_id == 'world'
+        # the plan's tip path, or (a sample without a plan: the safe stop braking, a loaded
+        # machine's fallbacks) the plan marker deleted
+        if arr.markers[0].action == 2:   # Marker.DELETE
+            assert len(arr.markers[0].points) == 0
+        else:
+            assert len(arr.markers[0].points) == s.horizon + 1
+            drawn += 1
+    assert drawn > 0
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_animation_from_the_bag(demo_run, cli, tmp_path):
+    """`arm2dof plot BAG --animate`: one frame per sample from t = 0 to the end, with plans."""
+    demo_bag = demo_run[2]
+    figs = tmp_path / 'figs'
+    done = cli('plot', demo_bag / 'bag', '--out', figs, '--animate')
+    assert done.returncode == 0, done.stderr
+    gif = figs / 'animation.gif'
+    assert str(gif) in done.stdout
+    columns, summary = read_run(demo_bag / 'bag')
+    with Image.open(gif) as im:
+        frames = list(ImageSequence.Iterator(im))
+        assert len(frames) == len(columns['t'])  # every sample of the run: the whole swing-up
+        total_ms = sum(f.info.get('duration', 0) for f in frames)
+    t = np.asarray(columns['t'])
+    assert t[0] == 0.0 and t[-1] >= DURATION - 0.2
+    assert total_ms == pytest.approx(t[-1] * 1e3, rel=0.15)  # played in real time
+    # (test_swing_up_quality asserts the reach; the animation the frames of whatever happened)
+    overlays = read_overlays(demo_bag / 'bag', summary, t, Settings())
+    # a predicted path on every frame of a sample the controller solved on (a sample it
+    # dropped on a loaded machine has none); the last plan may lack its status (mpc_node
+    # stopped in between)
+    with_plan = [p is not None for p in overlays['plans']]
+    # every sample answered from a prepared plan (the linear or QP feedback) shows that plan;
+    # a sample braked by the safe stop or left without a usable plan (a loaded machine's
+    # failed solves) has its plan marker deleted, and no frame shows a plan that was not sent
+    solved = [bool(v) for v in columns['solver_status']]
+    prepared = [p in ('linear', 'qp') for p in columns['path']]
+    assert sum(with_plan) > 0
+    assert not [k for k, v in enumerate(prepared) if v and not with_plan[k]]
+    assert sum(p and not v for p, v in zip(with_plan, solved)) <= 1
 
 
 # the two refusals below happen before anything starts: in this process, without the ros
