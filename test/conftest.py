@@ -76,7 +76,9 @@ WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '2')
 # at a time; every other file is a work unit of its own (its module fixtures built once)
 REALTIME = {
     'test_demo.py': None,
-    'test_faults.py': ('test_recorder_',),  # the recorder's cases: sim_node alone, no control
+    # not: the recorder's cases (sim_node alone, no control); the solvers that fail every
+    # time (they assert the fallbacks, not a swing-up)
+    'test_faults.py': ('test_recorder_', 'test_solver_failures_'),
 }
 CONVERGED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')  # IPOPT statuses of a solution
 _RUNNING: list = [None]  # the test item being set up, run or torn down

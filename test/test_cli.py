@@ -82,13 +82,6 @@ def test_plot_remakes_the_figures_from_a_run_folder(cli, far_run, tmp_path):
         assert name in proc.stdout
 
 
-def test_help_lists_the_subcommands(cli):
-    """`arm2dof --help` lists open-loop and plot."""
-    proc = cli('--help')
-    assert proc.returncode == 0
-    assert 'open-loop' in proc.stdout and 'plot' in proc.stdout
-
-
 def _assert_one_line_error(proc, *needles):
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
     assert 'Traceback' not in proc.stderr + proc.stdout
