@@ -45,6 +45,19 @@ def _reference_settings(cfg: str):
                          ekf_torque_error=False, omega_backoff=0.0, **DETERMINISTIC)
 
 
+@pytest.fixture(scope='module')
+def reference_run():
+    """Simulate each reference case (cfg, seed) once per module: its columns."""
+    runs = {}
+
+    def run(cfg: str, seed: int) -> dict:
+        if (cfg, seed) not in runs:
+            runs[cfg, seed] = simulate(_reference_settings(cfg), seed, REFERENCE_SECONDS).columns
+        return runs[cfg, seed]
+
+    return run
+
+
 def _solve_on_arrival(s, seed: int, duration: float) -> dict[str, np.ndarray]:
     """
     Run the plain loop of the public classes: measure, filter, solve, apply for a period.
@@ -85,10 +98,10 @@ def _est(cols) -> np.ndarray:
 
 @pytest.mark.slow
 @pytest.mark.parametrize('cfg, seed', REFERENCE_CASES)
-def test_on_arrival_is_the_plain_solve_on_arrival_loop(cfg, seed):
+def test_on_arrival_is_the_plain_solve_on_arrival_loop(reference_run, cfg, seed):
     """The on-arrival scheme of ControlLoop gives the plain loop's states, torques, estimates."""
     s = _reference_settings(cfg)
-    got = simulate(s, seed, REFERENCE_SECONDS).columns
+    got = reference_run(cfg, seed)
     plain = _solve_on_arrival(s, seed, REFERENCE_SECONDS)
     # the same arithmetic in the same process: the same numbers (1e-9 only spares the last
     # bits a different summation order would give; any behaviour change is >= 2.6e-4 rad)
@@ -101,10 +114,10 @@ def test_on_arrival_is_the_plain_solve_on_arrival_loop(cfg, seed):
 
 @pytest.mark.slow
 @pytest.mark.parametrize('cfg, seed', REFERENCE_CASES)
-def test_on_arrival_reproduces_the_trajectory_of_before(cfg, seed):
+def test_on_arrival_reproduces_the_trajectory_of_before(reference_run, cfg, seed):
     """The on-arrival scheme follows the trajectory recorded before the scheme existed."""
     ref = results.read_trajectory(ROOT / 'test' / 'data' / f'on_arrival_{cfg}_seed{seed}.csv')
-    cols = simulate(_reference_settings(cfg), seed, REFERENCE_SECONDS).columns
+    cols = reference_run(cfg, seed)
     np.testing.assert_array_equal(np.asarray(cols['t'], float), ref['t'])
     for c in results.TRUE_COLUMNS[1:]:
         tol = REFERENCE_TOL[c.rstrip('12')]

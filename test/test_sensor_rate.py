@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control.control_loop import ControlLoop
+from arm2dof_mpc.control.mpc import MpcController
 from arm2dof_mpc.control.supervisor import MeasurementSupervisor
 from arm2dof_mpc.errors import ConfigError, MessageError
 from arm2dof_mpc.runs.simulation import simulate
@@ -30,10 +31,10 @@ def test_sensor_rate_must_be_a_multiple_of_the_rate():
 def _estimate_error(sensor_rate_hz: float) -> tuple[np.ndarray, dict]:
     """RMS of the estimate's error per state over three 3 s swing-ups (seeds 3..5)."""
     rms = []
+    s = load_settings('config/default.yaml', deterministic=True, sensor_rate_hz=sensor_rate_hz)
+    mpc = MpcController(s)  # one for the three runs (test_sweep: a reused one is a new one)
     for seed in (3, 4, 5):
-        s = load_settings('config/default.yaml', deterministic=True,
-                          sensor_rate_hz=sensor_rate_hz)
-        c = simulate(s, seed=seed, duration=3.0).columns
+        c = simulate(s, seed=seed, duration=3.0, controller=mpc).columns
         err = np.array([np.asarray(c['est_' + n]) - np.asarray(c[n])
                         for n in ('theta1', 'theta2', 'omega1', 'omega2')])
         rms.append(np.sqrt(np.mean(err ** 2, axis=1)))
