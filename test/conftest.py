@@ -69,8 +69,11 @@ MARKERS = {
             'command line, the linters)',
 }
 # pytest-xdist, when installed (requirements.txt; package.xml's python3-pytest-xdist): this
-# many worker processes unless the command line says (`-n 0`: the suite in one process)
-WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '2')
+# many worker processes unless the command line says (`-n 0`: the suite in one process).
+# Three on a 2-core machine: one runs the real-time unit (its ROS processes mostly wait for
+# the clock), two the rest, at a lower CPU priority (NICE) than the real-time tests' processes
+WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '3')
+NICE = 10  # added to a worker's niceness at its first test outside the real-time unit
 # the tests that swing the arm up in real time on ROS processes, per file (None: all of it;
 # else the names of its tests that do NOT): one work unit, so that at most one of them runs
 # at a time; every other file is a work unit of its own (its module fixtures built once)
@@ -82,6 +85,7 @@ REALTIME = {
 }
 CONVERGED = ('Solve_Succeeded', 'Solved_To_Acceptable_Level')  # IPOPT statuses of a solution
 _RUNNING: list = [None]  # the test item being set up, run or torn down
+_NICED: list = []         # [True] once this worker runs at the lower priority
 
 
 def work_unit(nodeid: str) -> str:
@@ -147,8 +151,14 @@ def pytest_configure(config):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):
-    """Note the test whose fixtures and body run now (module fixtures included)."""
+    """Note the test whose fixtures and body run now; lower a worker's priority (NICE)."""
     _RUNNING[0] = item
+    if (os.environ.get('PYTEST_XDIST_WORKER') and not _NICED
+            and work_unit(item.nodeid) != 'realtime'):
+        # for good: the real-time unit is one work unit, done by then if this worker had it;
+        # the ROS processes the other tests start inherit it (nothing real-time among them)
+        os.nice(NICE)
+        _NICED.append(True)
 
 
 def _refuse_processes_outside_ros_tests() -> None:
