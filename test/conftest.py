@@ -73,7 +73,7 @@ MARKERS = {
 # Three on a 2-core machine: one runs the real-time unit (its ROS processes mostly wait for
 # the clock), two the rest, at a lower CPU priority (NICE) than the real-time tests' processes
 WORKERS = os.environ.get('ARM2DOF_TEST_WORKERS', '3')
-NICE = 10  # added to a worker's niceness at its first test outside the real-time unit
+NICE = 5  # added to a worker's niceness at its first test outside the real-time unit
 # the tests that swing the arm up in real time on ROS processes, per file (None: all of it;
 # else the names of its tests that do NOT): one work unit, so that at most one of them runs
 # at a time; every other file is a work unit of its own (its module fixtures built once)
