@@ -103,8 +103,9 @@ def pytest_cmdline_main(config):
     if os.environ.get('PYTEST_XDIST_WORKER') or not config.pluginmanager.hasplugin('xdist'):
         return  # a worker itself, or no xdist (a bare `colcon test`): one process
     opt = config.option
+    # (pytest-cov chose its mode before this hook: with --cov, `-n N` on the command line)
     if (opt.numprocesses is None and not opt.tx and not opt.usepdb and not opt.collectonly
-            and opt.dist == 'no'):
+            and opt.dist == 'no' and not getattr(opt, 'cov_source', None)):
         opt.numprocesses = 'auto' if WORKERS == 'auto' else int(WORKERS)
     if opt.numprocesses and opt.dist == 'no':
         opt.dist = 'loadgroup'  # `-n N` alone would be --dist load: no work units
