@@ -126,7 +126,11 @@ def test_flood_of_bad_measurements(upright):
     """200 NaN measurements at 1 kHz on top of the real ones: rejected, no pile-up of solves."""
     res = fh.flood_case(upright)
     assert res.ok, res.line()
-    assert res.counts.get('coast_solves', 0) <= 10, res.line()  # not one solve per bad message
+    # not one solve per bad message: at most one coast solve per period the flood lasted (200
+    # messages take 0.2-0.3 s on a quiet machine, seconds on a loaded one: a fixed 10 failed
+    # with 15 there), and a few for the samples around it
+    periods = math.ceil((res.window[1] - res.window[0]) * SETTINGS.rate_hz)
+    assert res.counts.get('coast_solves', 0) <= periods + 8, (periods, res.line())
     _commands_ok(upright, res.window[0])
 
 
