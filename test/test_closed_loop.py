@@ -7,10 +7,10 @@ import re
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.estimator import StateEstimator
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.ocp import weight_matrix
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.problem.transcription import weight_matrix
+from arm2dof_mpc.sim.plant import make_plant
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.simulation import simulate
 from conftest import CONFIG

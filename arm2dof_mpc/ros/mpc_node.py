@@ -9,9 +9,9 @@ import math
 import time
 from typing import Sequence
 
-from arm2dof_mpc.control.control_loop import ControlLoop, LoopSample
-from arm2dof_mpc.control.mpc import MpcStep
-from arm2dof_mpc.control.supervisor import COAST_ON_REJECT_PERIODS, MeasurementSupervisor, Solved
+from arm2dof_mpc.control.loop.control_loop import ControlLoop, LoopSample
+from arm2dof_mpc.control.mpc.controller import MpcStep
+from arm2dof_mpc.control.loop.supervisor import COAST_ON_REJECT_PERIODS, MeasurementSupervisor, Solved
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import plan_markers
@@ -55,7 +55,7 @@ class MpcNode(Node):
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
         self.deadline_misses = 0
         self.throttle = LogThrottle(period=5.0)
-        # bad, missing and jumping measurements (control/supervisor.py); coasting runs on the timer
+        # bad, missing and jumping measurements (loop/supervisor.py); coasting runs on the timer
         self.supervisor = MeasurementSupervisor.from_settings(self.loop, s)
         self.status_ns: int | None = None  # last measurement status published
         self.stop_reported = False  # the ERROR status went out since commanding stopped

@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections import deque
 from typing import Any, Sequence
 
-from arm2dof_mpc.control.plant import make_plant, plant_arm
+from arm2dof_mpc.sim.plant import make_plant, plant_arm
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import sim_markers

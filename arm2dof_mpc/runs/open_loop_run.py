@@ -13,7 +13,7 @@ from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import NU
 from arm2dof_mpc.control.open_loop import (DEFAULT_MAX_ITER, final_errors, OpenLoopResult, replay,
                                            REPLAY_SEEDS, solve_open_loop)
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.sim.plant import make_plant
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.run_folder import write_run_parameters
 import numpy as np
