@@ -18,14 +18,28 @@ DESIGN = ROOT / 'doc' / 'design.md'
 # which layer may import which (the top-level modules config, errors, topics, model: anyone)
 LAYERS = {
     'control': {'control'},
-    'runs': {'control', 'runs'},
-    'ros': {'control', 'runs', 'ros'},
-    'commands': {'control', 'runs', 'ros', 'commands'},
+    'sim': {'control', 'sim'},
+    'runs': {'control', 'sim', 'runs'},
+    'ros': {'control', 'sim', 'runs', 'ros'},
+    'commands': {'control', 'sim', 'runs', 'ros', 'commands'},
 }
 TOP = {'arm2dof_mpc', 'arm2dof_mpc.config', 'arm2dof_mpc.errors', 'arm2dof_mpc.topics',
        'arm2dof_mpc.model'}
-# ... except the model itself (Settings.arm.params() builds ArmParams; model.py is its alias)
+# ... except the model itself (model.py is its public alias)
 FOUNDATION = {'arm2dof_mpc.control.model'}
+# the subsystems of control/ (doc/design.md): which others each may import; the arm model
+# (control/model.py) is everyone's, the simulated plant (sim/) may import nothing else of it
+SUBSYSTEMS = {
+    'model': set(),
+    'problem': {'model'},
+    'solvers': {'model', 'problem'},
+    'estimation': {'model', 'solvers'},
+    'feedback': {'model', 'problem', 'solvers'},
+    'open_loop': {'model', 'problem', 'solvers'},
+    'mpc': {'model', 'problem', 'solvers', 'estimation', 'feedback'},
+    'loop': {'model', 'problem', 'solvers', 'estimation', 'feedback', 'mpc'},
+}
+SIM_MAY_IMPORT = {'model'}
 
 
 def _modules() -> dict[str, Path]:
@@ -108,7 +122,31 @@ def test_layers_import_only_downwards():
     assert not bad, bad
 
 
-@pytest.mark.parametrize('layer', ['control', 'runs'])
+def _subsystem(name: str) -> str | None:
+    """Return the control subsystem of a module (`arm2dof_mpc.control.mpc.variants`: mpc)."""
+    parts = name.split('.')
+    return parts[2] if len(parts) > 2 and parts[1] == 'control' else None
+
+
+def test_control_subsystems_import_only_downwards():
+    """Each control subsystem imports only those below it (doc/design.md); sim: the model."""
+    bad = []
+    for name, deps in _graph().items():
+        if name.startswith('arm2dof_mpc.sim'):
+            allowed, own = SIM_MAY_IMPORT, None
+        elif (own := _subsystem(name)) is not None:
+            allowed = SUBSYSTEMS[own]
+        else:
+            continue
+        for dep in deps:
+            sub = _subsystem(dep)
+            if sub is not None and sub != own and sub not in allowed:
+                bad.append(f'{name} -> {dep}')
+    assert set(SUBSYSTEMS) == {_subsystem(n) for n in _modules() if _subsystem(n)}
+    assert not bad, bad
+
+
+@pytest.mark.parametrize('layer', ['control', 'sim', 'runs'])
 def test_layer_imports_without_rclpy(layer):
     """Every module of the control core (and of the run files) imports without rclpy."""
     names = sorted(n for n in _modules() if _layer(n) == layer) + sorted(TOP)
@@ -145,9 +183,9 @@ def test_installed_package_has_no_development_tooling(tmp_path):
 # one home each: the problem's parameter layout, plant construction; function size
 # ---------------------------------------------------------------------------
 
-LAYOUT_HOME = 'arm2dof_mpc/control/problem.py'
-LAYOUT_OWNER = 'arm2dof_mpc/control/ocp.py'      # the transcription builds the one layout
-PLANT_FACTORY = 'arm2dof_mpc/control/plant.py'
+LAYOUT_HOME = 'arm2dof_mpc/control/problem/parameters.py'
+LAYOUT_OWNER = 'arm2dof_mpc/control/problem/transcription.py'  # builds the one layout
+PLANT_FACTORY = 'arm2dof_mpc/sim/plant.py'
 PLANT_CLASSES = ('SimulatedArm',)                 # nowhere but in the factory
 ENGINE_CLASSES = ('Rk4Engine', 'MujocoEngine')    # in the package: only in the factory too
 MAX_FUNCTION_LINES = 60
@@ -173,8 +211,8 @@ def _called(node: ast.AST) -> str | None:
 
 
 def layout_violations(name: str, source: str) -> list[str]:
-    """Places in one file that define the NLP's parameter layout outside control/problem.py."""
-    from arm2dof_mpc.control.problem import FIELDS
+    """Places in one file that define the NLP's parameter layout outside its home module."""
+    from arm2dof_mpc.control.problem.parameters import FIELDS
 
     if name == LAYOUT_HOME:
         return []
@@ -205,7 +243,7 @@ def plant_violations(name: str, source: str) -> list[str]:
 
 
 def test_parameter_layout_lives_in_one_module():
-    """Only control/problem.py lays out the NLP's parameters (ocp.py builds its one layout)."""
+    """Only problem/parameters.py lays out the NLP's parameters (transcription.py builds one)."""
     bad = [v for name, src in _sources().items() for v in layout_violations(name, src)]
     assert not bad, bad
     # the check itself finds the ways the layout was once defined elsewhere
@@ -215,7 +253,7 @@ def test_parameter_layout_lives_in_one_module():
 
 
 def test_plants_are_built_by_the_factory():
-    """Check that SimulatedArm (and the package's engines) are built by control/plant.py only."""
+    """Check that SimulatedArm (and the package's engines) are built by sim/plant.py only."""
     bad = [v for name, src in _sources().items() for v in plant_violations(name, src)]
     assert not bad, bad
     assert plant_violations('x.py', 'p = SimulatedArm(engine, x0, 10.0, std)')

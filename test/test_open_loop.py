@@ -174,7 +174,7 @@ def test_check_solution_catches_a_broken_plan(far_solution):
 def test_replay_with_the_controller_step_reproduces_the_plan(far_solution):
     """Replayed at plant_dt = dt the plant is the OCP's model: same states until drift grows."""
     settings, res = far_solution
-    Xr = open_loop.replay(settings.replace(plant_dt=DT), res.U)
+    Xr = open_loop_run.replay(settings.replace(plant_dt=DT), res.U)
     np.testing.assert_allclose(Xr[:21], res.X[:21], atol=1e-7)
 
 

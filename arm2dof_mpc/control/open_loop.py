@@ -3,8 +3,8 @@
 """
 The paper's open-loop optimal control problem (section III-A): transcription, guesses, solve.
 
-The problem is the shared multiple-shooting transcription of `arm2dof_mpc.control.ocp` with the
-open-loop settings: N = `open_loop_steps` intervals of `dt`, unweighted cost, hard state
+The problem is the shared multiple-shooting transcription of `control/problem/transcription.py`
+with the open-loop settings: N = `open_loop_steps` intervals of `dt`, unweighted cost, hard state
 constraints on every node, x_k = target for the last `terminal_nodes` + 1 nodes.
 
 The NLP is non-convex (two local optima for the paper's setting: link 2 folded back, cost
@@ -37,14 +37,14 @@ from typing import Any, Callable, Sequence
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import ArmParams, NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims, reachable_points
-from arm2dof_mpc.control.problem import ProblemParameters
-from arm2dof_mpc.control.solvers import NlpSolver, SolveResult
+from arm2dof_mpc.control.problem.parameters import ProblemParameters
+from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims, reachable_points
+from arm2dof_mpc.control.solvers.factory import NlpSolver, SolveResult
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
 __all__ = ['Guess', 'GUESSES', 'GUESS_NAMES', 'OpenLoopProblem', 'Attempt', 'OpenLoopResult',
-           'build_problem', 'solve_open_loop', 'check_solution', 'replay', 'final_errors',
+           'build_problem', 'solve_open_loop', 'check_solution', 'final_errors',
            'CHECK_TOL', 'DEFAULT_MAX_ITER', 'HOMOTOPY_STEPS', 'INFEASIBLE_ENDPOINT',
            'REPLAY_SEEDS']
 
@@ -377,7 +377,7 @@ def solve_open_loop(settings: Settings, guesses: Sequence[str] | None = None,
 
 
 # ---------------------------------------------------------------------------
-# replay on the finely integrated plant (model-plant mismatch, paper III-A)
+# the goal's errors of a state (the replay of runs/open_loop_run.py)
 # ---------------------------------------------------------------------------
 
 def final_errors(x: np.ndarray, settings: Settings) -> tuple[float, float]:
@@ -387,20 +387,3 @@ def final_errors(x: np.ndarray, settings: Settings) -> tuple[float, float]:
     tip = np.array(model.tip(x[0], x[1], arm), float)
     goal = np.array(model.tip(settings.xf[0], settings.xf[1], arm), float)
     return float(np.linalg.norm(e)), float(np.linalg.norm(tip - goal))
-
-
-def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
-    """
-    States at the sample times when the torques U (N, 2) drive the plant open loop.
-
-    The plant integrates the true model with RK4 at `plant_dt` (finer than the
-    controller's one step of `dt`), holding each torque for `dt`.
-    """
-    from arm2dof_mpc.control.plant import make_plant
-
-    plant = make_plant(settings, x0=x0, noise=False, model_arm=True)
-    X = [plant.x.copy()]
-    for u in U:
-        plant.set_torque(u)
-        X.append(plant.advance(settings.dt).copy())
-    return np.array(X)

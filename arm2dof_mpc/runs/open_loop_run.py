@@ -11,19 +11,34 @@ from typing import Any, Sequence
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import NU
-from arm2dof_mpc.control.open_loop import (DEFAULT_MAX_ITER, final_errors, OpenLoopResult, replay,
+from arm2dof_mpc.control.open_loop import (DEFAULT_MAX_ITER, final_errors, OpenLoopResult,
                                            REPLAY_SEEDS, solve_open_loop)
-from arm2dof_mpc.control.plant import make_plant
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.sim.plant import make_plant
 import numpy as np
 
-__all__ = ['run_open_loop', 'replay_summary', 'trajectory_columns', 'TRAJECTORY_KEYS']
+__all__ = ['run_open_loop', 'replay', 'replay_summary', 'trajectory_columns', 'TRAJECTORY_KEYS']
 
 # summary keys computed from the trajectory: null for a failed solve (see run_open_loop)
 TRAJECTORY_KEYS = ('reach_time_s', 'rms_error_after_reach_rad', 'min_clearance_m',
                    'max_abs_omega', 'max_abs_tau', 'omega_excess_share', 'torque_saturation',
                    'held', 'falls', 'time_in_box')
+
+
+def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+    """
+    States at the sample times when the torques U (N, 2) drive the plant open loop.
+
+    The plant integrates the true model with RK4 at `plant_dt` (finer than the
+    controller's one step of `dt`), holding each torque for `dt`.
+    """
+    plant = make_plant(settings, x0=x0, noise=False, model_arm=True)
+    X = [plant.x.copy()]
+    for u in U:
+        plant.set_torque(u)
+        X.append(plant.advance(settings.dt).copy())
+    return np.array(X)
 
 
 def replay_summary(settings: Settings, U: np.ndarray,
