@@ -20,7 +20,8 @@ from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
-           'nested', 'check_value', 'ARM_NAMES', 'SOLVERS', 'SCHEMES', 'ESTIMATORS', 'HESSIANS',
+           'nested', 'check_value', 'check_retired', 'RETIRED', 'ARM_NAMES', 'SOLVERS',
+           'SCHEMES', 'ESTIMATORS', 'HESSIANS',
            'PLANT_ENGINES',
            'GAUSS_NEWTON_MAX_HORIZON']
 
@@ -33,6 +34,23 @@ HESSIANS = ('gauss-newton', 'exact')
 GAUSS_NEWTON_MAX_HORIZON = 40
 ESTIMATORS = ('ekf', 'none')
 PLANT_ENGINES = ('rk4', 'mujoco')
+
+# parameters that were tried and retired (doc/performance.md, "Tried, not kept"): name -> why
+# and what replaced it. A file or --set that still names one is an error, not a silent ignore.
+RETIRED: dict[str, str] = {
+    'ekf_model_select': 'a plain EKF beside the torque-error one helped only for a file that is '
+                        'the arm exactly and lost on an arm a few percent off; the torque-error '
+                        'EKF is the estimator',
+    'ekf_select_window': 'belonged to ekf_model_select (retired)',
+    'ekf_select_backoff': 'belonged to ekf_model_select (retired)',
+    'ekf_torque_quiet_std': 'the innovation-chosen quiet torque-error noise did not help; '
+                            'ekf_torque_std and ekf_torque_hold_std set that noise',
+    'ekf_nis_window': 'belonged to ekf_torque_quiet_std (retired)',
+    'ekf_torque_rel': 'never measured to help; ekf_torque_std and ekf_gain_std (the input gain '
+                      'error) cover a torque-proportional error',
+    'ekf_model_error': 'the acceleration-proportional process noise did not help once the EKF '
+                       'estimates the torque error (ekf_torque_error) and gain (ekf_gain_std)',
+}
 
 
 @dataclass(frozen=True)
@@ -284,19 +302,18 @@ class TimingSettings:
 
 @dataclass
 class EstimationSettings:
-    """The state estimator (its measurement model is noise_std)."""
+    """The state estimator (its measurement model: ekf_measurement_std, unset noise_std)."""
 
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')
+    ekf_measurement_std: list | None = _p(None, 'floats', 'rad, rad, rad/s, rad/s',
+                                          'the measurement noise std per state the estimator '
+                                          "assumes (a real sensor's, or a deliberately wrong "
+                                          'one)', length=4, low=0.0, optional=True,
+                                          unset='noise_std', used_by='mpc')
     ekf_process_std: list = _p([5e-4, 5e-4, 5e-3, 5e-3], 'floats', 'rad, rad, rad/s, rad/s',
                                'EKF process noise std per sample', length=4, low=0.0,
                                low_open=True, used_by='mpc')
-    ekf_model_error: float = _p(0.0, 'float', '-',
-                                "EKF: relative error of the model's accelerations, for an arm "
-                                'whose masses or lengths may differ from these: process noise '
-                                'of this share of |acceleration| per joint (0.4 measured for '
-                                '20 % off; slower reaches on an exact model); 0 = off',
-                                low=0.0, high=10.0, used_by='mpc')
     ekf_prior_std: list = _p([0.02, 0.02, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
                              'EKF: std of the prior initial_state, fused with a consistent '
                              'first measurement', length=4, low=0.0, low_open=True,
@@ -308,16 +325,6 @@ class EstimationSettings:
     ekf_torque_std: list = _p([0.15, 0.15], 'floats', 'N m',
                               'EKF: std per sample of the torque error change while the arm '
                               'swings', length=2, low=0.0, low_open=True, used_by='mpc')
-    ekf_torque_quiet_std: list = _p([0.0, 0.0], 'floats', 'N m',
-                                    'EKF: std per sample of the torque error change while the '
-                                    'arm swings and the innovations are consistent (their mean '
-                                    'NIS per component over ekf_nis_window samples <= 1); '
-                                    'ekf_torque_std from 2 on, blended between; 0: off '
-                                    '(ekf_torque_std always)', length=2, low=0.0,
-                                    used_by='mpc')
-    ekf_nis_window: float = _p(5.0, 'float', 'samples',
-                               'EKF: time constant of the mean NIS that ekf_torque_quiet_std '
-                               'is chosen by', low=1.0, used_by='mpc')
     ekf_torque_hold_std: list = _p([0.05, 0.05], 'floats', 'N m',
                                    'EKF: std per sample of the torque error change near the '
                                    'target (both angles within ekf_torque_near; blended up '
@@ -325,10 +332,6 @@ class EstimationSettings:
                                    used_by='mpc')
     ekf_torque_near: float = _p(0.3, 'float', 'rad', 'EKF: see ekf_torque_hold_std',
                                 low=0.0, used_by='mpc')
-    ekf_torque_rel: float = _p(0.0, 'float', '-',
-                               'EKF: the torque error std per sample grows by this share of '
-                               '|torque| (a mass error is nearly proportional to it)',
-                               low=0.0, high=1.0, used_by='mpc')
     ekf_torque_prior_std: float = _p(1.0, 'float', 'N m',
                                      'EKF: std of the torque error at the first measurement',
                                      low=0.0, low_open=True, used_by='mpc')
@@ -339,24 +342,6 @@ class EstimationSettings:
     ekf_torque_limit: float = _p(5.0, 'float', 'N m',
                                  'EKF: the torque error estimate is kept within this',
                                  low=0.0, low_open=True, used_by='mpc')
-    ekf_model_select: float = _p(0.0, 'float', '-',
-                                 'EKF (with ekf_torque_error): beside the torque-error filter '
-                                 "a plain filter of this file's arm runs; the plan takes the "
-                                 "plain one's estimate while the log-likelihood of its "
-                                 'innovations (over ekf_select_window samples) is no more '
-                                 "than this below the torque-error filter's (nats; 3 "
-                                 "measured: for a file that is the arm's exactly, see "
-                                 'doc/performance.md); 0: off (the torque-error filter always)',
-                                 low=0.0, used_by='mpc')
-    ekf_select_window: float = _p(10.0, 'float', 'samples',
-                                  'EKF: time constant of the log-likelihood sums '
-                                  'ekf_model_select compares', low=1.0, used_by='mpc')
-    ekf_select_backoff: float = _p(0.6, 'float', '-',
-                                   'EKF: while the plan takes the plain filter '
-                                   '(ekf_model_select), its covariance is the torque-error '
-                                   "filter's with the standard deviations times this (the "
-                                   "back-offs of an arm that is probably the file's)",
-                                   low=0.0, low_open=True, high=1.0, used_by='mpc')
     ekf_gain_std: float = _p(0.005, 'float', '-',
                              'EKF (with ekf_torque_error): std per sample of the input gain '
                              'error g, the arm getting (1 + g) u + d (a heavier arm, a weaker '
@@ -405,7 +390,8 @@ class PlantSettings:
     """The simulated arm and its sensor; plant.* values are the plant's only (YAML: `plant:`)."""
 
     noise_std: list = _p([0.25, 0.25, 0.25, 0.25], 'floats', 'rad, rad, rad/s, rad/s',
-                         'measurement noise std per state (also the EKF measurement model)',
+                         "the simulated sensor's noise std per state (mpc_node: the EKF's "
+                         'while ekf_measurement_std is unset)',
                          length=4, low=0.0)
     seed: int = _p(0, 'int', '-', 'seed of the measurement noise generator', low=0,
                    used_by='sim')
@@ -556,6 +542,7 @@ class Settings:
     def from_dict(cls, values: dict[str, Any], source: str = 'parameters') -> Settings:
         """Build from a flat name -> value mapping (ROS names, `plant.m1`); unknown: error."""
         specs = param_specs()
+        check_retired(values, source)
         unknown = sorted(set(values) - set(specs))
         if unknown:
             raise ConfigError(f'{source}: unknown parameter {unknown[0]!r} '
@@ -571,6 +558,7 @@ class Settings:
     def replace(self, **changes: Any) -> Settings:
         """Return a validated copy with some parameters (by their ROS names) changed."""
         specs = param_specs()
+        check_retired(changes)
         for name in changes:
             if name not in specs:
                 raise ConfigError(f'unknown parameter {name!r}')
@@ -655,6 +643,13 @@ class Settings:
         return np.array(self.target, float)
 
     @property
+    def measurement_std(self) -> list:
+        """Return the noise std the estimator assumes: ekf_measurement_std, else noise_std."""
+        e = self.estimation
+        return list(e.ekf_measurement_std if e.ekf_measurement_std is not None
+                    else self.plant.noise_std)
+
+    @property
     def sensor_rate(self) -> float:
         """[Hz] how often the sensor measures: sensor_rate_hz, 0 resolved to rate_hz."""
         return self.sensor_rate_hz or self.rate_hz
@@ -730,6 +725,7 @@ def _defaults() -> dict[str, Any]:
 def check_value(name: str, value: Any, source: str = 'parameters') -> Any:
     """Return one parameter's value in its type, checked against its range; ConfigError."""
     specs = param_specs()
+    check_retired([name], source)
     if name not in specs:
         raise ConfigError(f'{source}: unknown parameter {name!r}')
     value = _coerce(name, specs[name], value, source)
@@ -740,14 +736,22 @@ def check_value(name: str, value: Any, source: str = 'parameters') -> Any:
     return value
 
 
+def check_retired(names: Any, source: str = 'parameters') -> None:
+    """Raise ConfigError naming the first retired parameter among `names` and why it went."""
+    for name in sorted(set(names) & set(RETIRED)):
+        raise ConfigError(f'{source}: parameter {name!r} was retired: {RETIRED[name]} (see '
+                          'doc/performance.md, "Tried, not kept")')
+
+
 def _coerce(name: str, spec: ParamSpec, value: Any, source: str) -> Any:
     """Turn a YAML/ROS value into the parameter's type, or raise naming the parameter."""
     def bad(why: str) -> ConfigError:
         return ConfigError(f'{source}: {name} = {value!r}: {why}; allowed: {spec.allowed()}'
                            f' [{spec.unit}]')
 
-    if spec.optional and value is None:
-        return None
+    if spec.optional and (value is None or (spec.kind == 'floats' and isinstance(
+            value, (list, tuple)) and len(value) == 0)):
+        return None   # unset (an empty list too)
     if spec.kind == 'bool':
         if isinstance(value, bool):
             return value

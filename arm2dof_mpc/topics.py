@@ -78,8 +78,6 @@ DIAG_KEYS = (
     'tau_error1',           # the estimated torque error of joint 1 [N m] (the arm gets u + d)
     'tau_error2',           # ... of joint 2 [N m]
     'nis',                  # normalised innovation squared of the measurement (EKF)
-    'file_model',           # 1: the plan took the plain filter of the file's arm, 0: the
-                            # torque-error filter (ekf_model_select; nan: no choice)
 )
 
 # the supervisor's own DiagnosticStatus on /diagnostics (next to the controller's)

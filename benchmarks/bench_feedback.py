@@ -17,7 +17,7 @@ on-arrival scheme's solve time next to it, from the same run of this script.
 (config/rate_50hz.yaml compiles its functions on the first start: minutes, then cached.)
 Usage: python benchmarks/bench_feedback.py [--configs default,near_obstacles] [--seeds 10]
     [--solvers ipopt,rti] [--schemes advanced-step,on-arrival] [--duration 10]
-    [--start hanging|target] [--deterministic] [--estimators torque-error,selecting,plain]
+    [--start hanging|target] [--deterministic] [--estimators torque-error,plain]
     [--sensor-rates 0,20]
 """
 
@@ -74,10 +74,8 @@ def _config(name: str) -> Path:
     return path if path.suffix else ROOT / 'config' / f'{name}.yaml'
 
 
-# --estimators: the default (the torque-error filter), the option ekf_model_select (a plain
-# filter of the file's arm beside it), and the plain state filter alone
+# --estimators: the default (the torque-error filter) and the plain state filter alone
 ESTIMATORS = {'torque-error': {},
-              'selecting': {'ekf_model_select': 3.0},
               'plain': {'ekf_torque_error': False, 'omega_backoff': 0.0}}
 
 
@@ -139,9 +137,8 @@ def main() -> int:
     ap.add_argument('--schemes', default='advanced-step,on-arrival')
     ap.add_argument('--duration', type=float, default=10.0)
     ap.add_argument('--estimators', default='torque-error',
-                    help='torque-error (the default filter and back-off), selecting (with '
-                         "ekf_model_select 3: a plain filter of the file's arm beside it), "
-                         'plain (the state filter alone): e.g. torque-error,selecting')
+                    help='torque-error (the default filter and back-off), plain (the state '
+                         'filter alone): e.g. torque-error,plain')
     ap.add_argument('--start', choices=('hanging', 'target'), default='hanging')
     ap.add_argument('--sensor-rates', default='0',
                     help='sensor_rate_hz values, comma separated (0: the rate_hz of the file; '

@@ -7,9 +7,8 @@ One `arm2dof sweep` per row group, on config/default.yaml (held-out seeds): the 
 and l2 (with lc2) x0.8 / x1.2 (plant.*: the controller keeps its model), a plant-only
 torque limit of 8 N m, an input delay of 0 / 10 / 25 ms the controller does not know of,
 the noise std 0.1 .. 0.3 (the EKF told the same), and the sample rate 10 / 20 / 50 Hz with
-the horizon kept at 2 s (solving on arrival: see GROUPS). The mass and length rows also with
-`ekf_model_error: 0.4` (the EKF told that the model may be off). Every figure comes from
-the sweep files (kept in --out, resumable).
+the horizon kept at 2 s (solving on arrival: see GROUPS). Every figure comes from the sweep
+files (kept in --out, resumable).
 Usage: python benchmarks/bench_robustness.py [--hold-seeds 1000..1099]
        [--swing-seeds 1000..1049] [--only NAME,...] [--out DIR]
 """
@@ -25,10 +24,8 @@ from sweeps import f, pct, sweep
 NOISE = ','.join(f'[{v},{v},{v},{v}]' for v in (0.1, 0.2, 0.25, 0.3))
 GROUPS = {
     'mass': ['plant.m2=0.8,1.2'],
-    'mass-aware': ['plant.m2=0.8,1.2', 'ekf_model_error=0.4'],
     # a uniform link 2, 20 % shorter or longer: its centre of mass moves with it
     'length': ['plant.l2+plant.lc2=[0.8,0.4],[1.2,0.6]'],
-    'length-aware': ['plant.l2+plant.lc2=[0.8,0.4],[1.2,0.6]', 'ekf_model_error=0.4'],
     'torque': ['plant.tau_max=8.0'],
     'delay': ['plant.input_delay=0.0,0.01,0.025'],
     'noise': [f'noise_std={NOISE}'],

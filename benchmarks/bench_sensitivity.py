@@ -9,12 +9,12 @@ shoulder torque at its bound, a holding state) the NLP is solved tight (cold IPO
 that solution, in one run:
 
 - preparation (FeedbackLaw.prepare: everything the feedback needs; its QP data for HPIPM are
-  built only on the first HPIPM call and shown apart): `dense` (sensitivity='dense': the
-  Hessian and Jacobian dense in NLP order, LU, check rows), `stage` (the default: node data
-  from one mapped CasADi call, one masked KKT pattern, sparse QR, S and check rows
-  stage-wise), `stage jit` (its node functions compiled, as `jit: true` runs it), the parts
-  of `stage jit` (node data / assembly / sparse QR / the rest in numpy), and the numpy
-  Riccati recursion of arm2dof_tools/riccati.py on the same KKT system, for scale;
+  built only on the first HPIPM call and shown apart): `dense` (the test reference,
+  test/dense_sensitivity.py: the Hessian and Jacobian dense in NLP order, LU, check rows),
+  `stage` (the law: node data from one mapped CasADi call, one masked KKT pattern, sparse QR,
+  S and check rows stage-wise), `stage jit` (its node functions compiled, as `jit: true`
+  runs it), and the parts of `stage jit` (node data / assembly / sparse QR / the rest in
+  numpy);
 - the relative difference of the stage S to the dense S;
 - feedback at a nearby estimate: the linear path (holding state), the QP path at the
   hanging state (the shoulder torque at its bound): the QP in u_0 alone on the
@@ -39,15 +39,13 @@ import time
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.append(str(ROOT))  # arm2dof_tools: development tooling, not installed with the package
+sys.path.append(str(ROOT / 'test'))  # dense_sensitivity: the test reference, not in the package
 
 from arm2dof_mpc.config import load_settings  # noqa: E402
-from arm2dof_mpc.control.advanced_step import ActiveSet, FeedbackLaw  # noqa: E402
+from arm2dof_mpc.control.advanced_step import ActiveSet, FeedbackLaw, WEAK_TOL  # noqa: E402
 from arm2dof_mpc.control.mpc import MpcController  # noqa: E402
 from arm2dof_mpc.control.nlp import NlpSolver  # noqa: E402
-from arm2dof_tools import riccati  # noqa: E402
-from arm2dof_tools.stage_blocks import (  # noqa: E402
-    dense_reference, stage_problem, x0_directions)
+from dense_sensitivity import dense_prepare, dense_reference  # noqa: E402
 import numpy as np  # noqa: E402
 
 CONFIG = ROOT / 'config' / 'default.yaml'
@@ -77,7 +75,7 @@ def _load() -> str:
 
 
 def problem(N: int) -> dict:
-    """Build the controller, a tight cold IPOPT and the three feedback laws for horizon N."""
+    """Build the controller, a tight cold IPOPT and the two feedback laws for horizon N."""
     dt = HORIZON / N
     s = load_settings(CONFIG, horizon=N, dt=dt, rate_hz=1.0 / dt, deterministic=True,
                       solve_budget=100.0, deadline=100.0)
@@ -85,15 +83,14 @@ def problem(N: int) -> dict:
     ocp = ctrl.ocp
     return {'ctrl': ctrl, 'ocp': ocp,
             'cold': NlpSolver(ocp, 'ipopt', warm=False, tol=1e-10, max_iter=3000),
-            'dense': FeedbackLaw(ocp, sensitivity='dense'), 'stage': FeedbackLaw(ocp),
-            'jit': FeedbackLaw(ocp, jit=True)}
+            'stage': FeedbackLaw(ocp), 'jit': FeedbackLaw(ocp, jit=True)}
 
 
 def parts(law: FeedbackLaw, w, lam_x, lam_g, p, repeats: int) -> dict:
     """CPU ms of the stage path's parts: node data, assembly, sparse QR, the rest."""
     st = law.stage
     t_data, _, g = _time(lambda: st.evaluate(w, p, lam_g), repeats)
-    act = ActiveSet.of(st, w, lam_x, lam_g, g, law.weak_tol)
+    act = ActiveSet.of(st, w, lam_x, lam_g, g, WEAK_TOL)
     a_g = np.zeros(st.ocp.ng)
     a_g[st.eq_rows] = 1.0
     a_g[st.ineq_rows[act.act_g]] = 1.0
@@ -137,18 +134,19 @@ def measure(N: int, repeats: int) -> list[dict]:
             continue
         w, lx, lg = res.w, res.lam_x, res.lam_g
         r = {'N': N, 'state': name, 'nw': ocp.nw}
-        for key, reps in (('dense', dense_reps), ('stage', repeats), ('jit', repeats)):
+        law = pr['stage']
+        r['dense'], r['dense_wall'], sens = _time(lambda: dense_prepare(law, w, lx, lg, p),
+                                                  dense_reps)
+        r['dense_ok'] = sens.ok
+        for key in ('stage', 'jit'):
             law = pr[key]
-            r[key], r[key + '_wall'], sens = _time(lambda: law.prepare(w, lx, lg, p), reps)
+            r[key], r[key + '_wall'], sens = _time(lambda: law.prepare(w, lx, lg, p), repeats)
             r[key + '_ok'] = sens.ok
-        ref = dense_reference(pr['dense'], w, lx, lg, p)
+        ref = dense_reference(pr['stage'], w, lx, lg, p)
         S = pr['jit'].prepare(w, lx, lg, p).S
         r['err'] = float(np.abs(S - ref['S']).max() / np.abs(ref['S']).max())
         r['rows'], r['fixed'] = int(ref['active_g'].sum()), int(ref['fixed_w'].sum())
         r.update(parts(pr['jit'], w, lx, lg, p, repeats))
-        prob, lay = stage_problem(ocp, ref['H'], ref['J'], ref['fixed_w'], ref['active_g'])
-        r['riccati'], _, _ = _time(lambda: riccati.solve(prob, x0_directions(lay)),
-                                   max(3, repeats // 2))
         if name in DX:
             r.update(feedback_times(pr, w, lx, lg, p, x, name, repeats))
         rows.append(r)
@@ -160,13 +158,12 @@ def _print_rows(rows: list[dict], summary: dict) -> None:
         if 'failed' in r:
             print(f'| {r["N"]} | {r["state"]} | NLP failed: {r["failed"]} |')
             continue
-        summary.setdefault(r['N'], []).append((r['dense'], r['stage'], r['jit'], r['qr'],
-                                               r['riccati']))
+        summary.setdefault(r['N'], []).append((r['dense'], r['stage'], r['jit'], r['qr']))
         print(f'| {r["N"]} | {r["state"]} | {r["nw"]} | {r["rows"]} / {r["fixed"]} | '
               f'{r["dense"]:.2f} [{r["dense_wall"]:.2f}] | {r["stage"]:.2f} '
               f'[{r["stage_wall"]:.2f}] | {r["jit"]:.2f} [{r["jit_wall"]:.2f}] | '
               f'{r["data"]:.2f} / {r["assemble"]:.2f} / {r["qr"]:.2f} / {r["rest"]:.2f} | '
-              f'{r["riccati"]:.2f} | {r["dense"] / r["jit"]:.0f} | {r["err"]:.1e} |',
+              f'{r["dense"] / r["jit"]:.0f} | {r["err"]:.1e} |',
               flush=True)
 
 
@@ -181,9 +178,8 @@ def main() -> int:
           f'far objects; OPENBLAS_NUM_THREADS={os.environ.get("OPENBLAS_NUM_THREADS")}; CPU ms '
           f'per call, median over repeats [wall ms]; load average {_load()}')
     print('| N | state | nw | active rows / fixed | dense | stage | stage jit | stage jit: '
-          'node data / assembly / QR / rest | numpy Riccati | dense / stage jit | '
-          'S rel. diff |')
-    print('|---|---|---|---|---|---|---|---|---|---|---|')
+          'node data / assembly / QR / rest | dense / stage jit | S rel. diff |')
+    print('|---|---|---|---|---|---|---|---|---|---|')
     summary: dict = {}
     all_rows = []
     for N in horizons:
@@ -203,8 +199,8 @@ def main() -> int:
             print(f'| {N} | {h["path"]} | {h["fb"]:.3f} | {q["path"]} | {q["fb"]:.3f} | '
                   f'{q["hpipm"]:.2f} | {q["hpipm_data"]:.2f} | {q["diff"]:.1e} |')
     print('\n# growth (mean over the states): time / time at the first N, against N / N_0')
-    print('| N | N / N_0 | dense | stage | stage jit | sparse QR | numpy Riccati |')
-    print('|---|---|---|---|---|---|---|')
+    print('| N | N / N_0 | dense | stage | stage jit | sparse QR |')
+    print('|---|---|---|---|---|---|')
     n0 = min(summary)
     base = np.mean(summary[n0], axis=0)
     for N in sorted(summary):

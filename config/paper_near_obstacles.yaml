@@ -55,22 +55,16 @@
     transport_delay: 0.0  # [s] simulate only: each torque reaches the plant this long after the controller computed it (emulates a ROS system; the controller knows it, as its own delay)
     deterministic: false  # [-] solves limited by iterations (max_iter) only, not by wall time, and simulate takes the feedback time as 0: results independent of the machine and its load (arm2dof sweep sets it)
     estimator: ekf  # [-] state estimator: ekf, or none (raw measurement)
+    # ekf_measurement_std: <unset>  # [rad, rad, rad/s, rad/s] the measurement noise std per state the estimator assumes (a real sensor's, or a deliberately wrong one) (unset: noise_std)
     ekf_process_std: [0.0005, 0.0005, 0.005, 0.005]  # [rad, rad, rad/s, rad/s] EKF process noise std per sample
-    ekf_model_error: 0.0  # [-] EKF: relative error of the model's accelerations, for an arm whose masses or lengths may differ from these: process noise of this share of |acceleration| per joint (0.4 measured for 20 % off; slower reaches on an exact model); 0 = off
     ekf_prior_std: [0.02, 0.02, 0.02, 0.02]  # [rad, rad, rad/s, rad/s] EKF: std of the prior initial_state, fused with a consistent first measurement
     ekf_torque_error: true  # [-] EKF: estimate the torque error of each joint (the arm gets u + d: a mass, length, friction or payload the model does not have) and plan with it
     ekf_torque_std: [0.15, 0.15]  # [N m] EKF: std per sample of the torque error change while the arm swings
-    ekf_torque_quiet_std: [0.0, 0.0]  # [N m] EKF: std per sample of the torque error change while the arm swings and the innovations are consistent (their mean NIS per component over ekf_nis_window samples <= 1); ekf_torque_std from 2 on, blended between; 0: off (ekf_torque_std always)
-    ekf_nis_window: 5.0  # [samples] EKF: time constant of the mean NIS that ekf_torque_quiet_std is chosen by
     ekf_torque_hold_std: [0.05, 0.05]  # [N m] EKF: std per sample of the torque error change near the target (both angles within ekf_torque_near; blended up to twice that)
     ekf_torque_near: 0.3  # [rad] EKF: see ekf_torque_hold_std
-    ekf_torque_rel: 0.0  # [-] EKF: the torque error std per sample grows by this share of |torque| (a mass error is nearly proportional to it)
     ekf_torque_prior_std: 1.0  # [N m] EKF: std of the torque error at the first measurement
     ekf_torque_revert: 10.0  # [s] EKF: the torque error relaxes to 0 with this time constant where nothing observes it (0: never)
     ekf_torque_limit: 5.0  # [N m] EKF: the torque error estimate is kept within this
-    ekf_model_select: 0.0  # [-] EKF (with ekf_torque_error): beside the torque-error filter a plain filter of this file's arm runs; the plan takes the plain one's estimate while the log-likelihood of its innovations (over ekf_select_window samples) is no more than this below the torque-error filter's (nats; 3 measured: for a file that is the arm's exactly, see doc/performance.md); 0: off (the torque-error filter always)
-    ekf_select_window: 10.0  # [samples] EKF: time constant of the log-likelihood sums ekf_model_select compares
-    ekf_select_backoff: 0.6  # [-] EKF: while the plan takes the plain filter (ekf_model_select), its covariance is the torque-error filter's with the standard deviations times this (the back-offs of an arm that is probably the file's)
     ekf_gain_std: 0.005  # [-] EKF (with ekf_torque_error): std per sample of the input gain error g, the arm getting (1 + g) u + d (a heavier arm, a weaker motor); 0: no gain states
     ekf_gain_prior_std: 0.05  # [-] EKF: std of the input gain error at the first measurement
     ekf_gain_limit: 0.5  # [-] EKF: the input gain error estimate is kept within this
@@ -81,7 +75,7 @@
     safe_resume_speed: 1.0  # [rad/s] safe stop: the MPC resumes once the measured speeds stayed below this for safe_resume_samples samples
     safe_resume_samples: 3  # [samples] safe stop: see safe_resume_speed
     max_measurement_gap: 0.5  # [s] predict without measurements at most this long, then stop
-    noise_std: [0.25, 0.25, 0.25, 0.25]  # [rad, rad, rad/s, rad/s] measurement noise std per state (also the EKF measurement model)
+    noise_std: [0.25, 0.25, 0.25, 0.25]  # [rad, rad, rad/s, rad/s] the simulated sensor's noise std per state (mpc_node: the EKF's while ekf_measurement_std is unset)
     seed: 0  # [-] seed of the measurement noise generator
     command_timeout: 0.5  # [s] sim: zero torque after this long without a valid command
     plant_dt: 0.001  # [s] integration step of the simulated plant

@@ -9,6 +9,7 @@ from arm2dof_mpc.control.advanced_step import FeedbackLaw
 from arm2dof_mpc.control.mpc import MpcController
 from arm2dof_mpc.control.nlp import NlpSolver
 from conftest import CONFIG
+from dense_sensitivity import dense_prepare, exact_qp
 import numpy as np
 import pytest
 
@@ -105,19 +106,18 @@ def test_prediction_error_shrinks_quadratically(far, x):
 
 
 def test_linear_and_qp_paths_agree_without_active_set_change(far):
-    """With the exact-Hessian QP the QP's du0 is K dx while the active set stays (small dx)."""
-    law = FeedbackLaw(far.ocp, qp_hessian='exact', qp_fallback=False)
-    res, p = far.solve(HOLD)
-    prep = law.prepare(res.w, res.lam_x, res.lam_g, p)
+    """The exact-Hessian QP's du0 is K dx while the active set stays (small dx); dx 0: u0*."""
+    res, prep = far.prepared(HOLD)
     dx = 1e-4 * np.array([1.0, -1.0, 2.0, 1.0])
-    u, info = law.feedback(prep, HOLD + dx)
+    u, info = far.law.feedback(prep, HOLD + dx)
     assert info['path'] == 'linear'
-    u_qp = law.solve_qp(prep, HOLD + dx)
-    np.testing.assert_allclose(u_qp, u, atol=1e-5)
-    # at dx = 0 both give u0*
-    u0, info0 = law.feedback(prep, HOLD)
+    np.testing.assert_allclose(u, prep.u0 + prep.K @ dx, atol=1e-12)
+    np.testing.assert_allclose(exact_qp(far.law, prep, HOLD + dx), u, atol=1e-5)
+    # at dx = 0 the linear law, the law's (Gauss-Newton) QP and the exact one give u0*
+    u0, info0 = far.law.feedback(prep, HOLD)
     np.testing.assert_allclose(u0, prep.u0, atol=1e-12)
-    np.testing.assert_allclose(law.solve_qp(prep, HOLD), prep.u0, atol=1e-5)
+    np.testing.assert_allclose(far.law.solve_qp(prep, HOLD), prep.u0, atol=1e-5)
+    np.testing.assert_allclose(exact_qp(far.law, prep, HOLD), prep.u0, atol=1e-5)
 
 
 def test_qp_path_follows_the_bound(far):
@@ -151,33 +151,18 @@ def test_torque_always_finite_and_bounded(far):
 
 
 def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
-    """HPIPM stopped after one iteration: the clipped linear law, flagged as such."""
-    law = FeedbackLaw(far.ocp, qp_options={'iter_max': 1}, qp_fallback=False,
-                      first_stage=False)
-    res, p = far.solve(HOLD)
-    prep = law.prepare(res.w, res.lam_x, res.lam_g, p)
-    u, info = law.feedback(prep, HOLD + np.array([0.03, 0.03, 0.1, 0.2]))
-    assert info['path'] == 'clip' and 'QP failed' in info['reason']
-    np.testing.assert_allclose(u, np.clip(info['u_lin'], -10, 10))
-
-
-def test_exact_qp_falls_back_to_gauss_newton(far):
-    """An exact-Hessian QP that fails is solved again with the cost Hessian."""
-    law = FeedbackLaw(far.ocp, qp_hessian='exact', first_stage=False)
-    res, p = far.solve(HOLD)
-    prep = law.prepare(res.w, res.lam_x, res.lam_g, p)
-    assert prep.stage_qp is None          # the QP data come with the first HPIPM call
+    """HPIPM fails (its Hessian made non-finite): the clipped linear law, flagged as such."""
+    res, prep = far.prepared(HOLD)
     x_hat = HOLD + np.array([0.03, 0.03, 0.1, 0.2])
-    u_exact, info = law.feedback(prep, x_hat)
-    assert info['path'] == 'qp' and info['qp_method'] == 'hpipm' and info['qp_note'] == ''
-    assert prep.h_gn_nz is not None
-    prep.h_nz = np.full_like(prep.h_nz, np.nan)     # the exact attempt now fails
-    u, info = law.feedback(prep, x_hat)
-    assert info['path'] == 'qp' and info['qp_note'] == 'gauss-newton fallback'
-    gn = FeedbackLaw(far.ocp, qp_hessian='gauss-newton', first_stage=False)
-    u_gn, _ = gn.feedback(gn.prepare(res.w, res.lam_x, res.lam_g, p), x_hat)
-    np.testing.assert_allclose(u, u_gn, atol=1e-6)
-    assert np.abs(u - u_exact).max() < 0.1
+    prep.box = None                       # no QP in u_0 alone: HPIPM decides
+    assert prep.stage_qp is None          # the QP data come with the first HPIPM call
+    u_qp, info = far.law.feedback(prep, x_hat)
+    assert info['path'] == 'qp' and info['qp_method'] == 'hpipm', info
+    assert np.abs(u_qp - exact_qp(far.law, prep, x_hat)).max() < 0.1   # Gauss-Newton: close
+    prep.h_nz = np.full_like(prep.h_nz, np.nan)
+    u, info = far.law.feedback(prep, x_hat)
+    assert info['path'] == 'clip' and 'QP failed' in info['reason'], info
+    np.testing.assert_allclose(u, np.clip(info['u_lin'], -10, 10))
 
 
 def test_weak_and_active_set_bookkeeping(near):
@@ -198,16 +183,15 @@ def test_stage_sensitivity_equals_the_dense_one(case, x, request):
     """K, S and the linear path's verdicts of the two methods agree at a solution."""
     prob = request.getfixturevalue(case)
     res, p = prob.solve(x)
-    dense = FeedbackLaw(prob.ocp, sensitivity='dense')
     a = prob.law.prepare(res.w, res.lam_x, res.lam_g, p)
-    b = dense.prepare(res.w, res.lam_x, res.lam_g, p)
+    b = dense_prepare(prob.law, res.w, res.lam_x, res.lam_g, p)
     assert a.ok and b.ok and a.kkt_size == b.kkt_size
     np.testing.assert_allclose(a.S, b.S, rtol=0, atol=1e-9 * np.abs(b.S).max())
     np.testing.assert_array_equal(a.u0_at_bound, b.u0_at_bound)
     rng = np.random.default_rng(3)
     for dx in rng.normal(0, [2e-3, 2e-3, 1e-2, 1e-2], (20, 4)):
         ua, ia = prob.law.feedback(a, x + dx)
-        ub, ib = dense.feedback(b, x + dx)
+        ub, ib = prob.law.feedback(b, x + dx)
         assert (ia['path'] == 'linear') == (ib['path'] == 'linear'), (ia, ib)
         if ia['path'] == 'linear':
             np.testing.assert_allclose(ua, ub, atol=1e-9)
@@ -224,8 +208,7 @@ def test_first_stage_qp_equals_the_exact_qp_over_the_horizon(far, x, dx):
     prep = far.law.prepare(res.w, res.lam_x, res.lam_g, p)
     u, info = far.law.feedback(prep, x + np.array(dx))
     assert info['path'] == 'qp' and info['qp_method'] == 'first stage', info
-    exact = FeedbackLaw(far.ocp, qp_hessian='exact', qp_fallback=False, first_stage=False)
-    u_qp = exact.solve_qp(exact.prepare(res.w, res.lam_x, res.lam_g, p), x + np.array(dx))
+    u_qp = exact_qp(far.law, prep, x + np.array(dx))
     np.testing.assert_allclose(u, u_qp, atol=1e-5)
     assert np.all(np.abs(u) <= far.s.tau_max)
 

@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The EKF's model-error process noise: off changes nothing; on, a mismatched plant is tracked."""
+"""The EKF's noise models: the process noise it adds, the measurement noise it assumes."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ STD = [0.25] * 4
 Q_SMALL = [5e-4, 5e-4, 5e-3, 5e-3]
 
 
-def test_model_error_zero_is_the_plain_filter():
-    """model_error 0: predict adds exactly the configured process noise."""
+def test_predict_adds_the_configured_process_noise():
+    """Predict adds exactly the configured process noise to the propagated covariance."""
     est = StateEstimator(ArmParams(), 0.1, 'ekf', STD, Q_SMALL)
     est.correct(np.array([0.3, -0.2, 1.0, 0.5]))
     P0 = est.P.copy()
@@ -25,38 +25,27 @@ def test_model_error_zero_is_the_plain_filter():
     np.testing.assert_allclose(est.P, A @ P0 @ A.T + np.diag(np.square(Q_SMALL)), rtol=1e-12)
 
 
-def test_model_error_noise_grows_with_the_acceleration():
-    """The added covariance is model_error^2 |qdd|^2 [h^2/2, h] [h^2/2, h]' per joint."""
-    est = StateEstimator(ArmParams(), 0.1, 'ekf', STD, Q_SMALL, model_error=0.2)
-    f = np.array([0.0, 0.0, 10.0, -5.0])
-    Q = est.process_noise(f, 0.1)
-    g = np.array([0.005, 0.1])
-    np.testing.assert_allclose(Q[np.ix_([0, 2], [0, 2])] - est.Qw[np.ix_([0, 2], [0, 2])],
-                               4.0 * np.outer(g, g), rtol=1e-12)
-    np.testing.assert_allclose(Q[np.ix_([1, 3], [1, 3])] - est.Qw[np.ix_([1, 3], [1, 3])],
-                               1.0 * np.outer(g, g), rtol=1e-12)
-    np.testing.assert_allclose(est.process_noise(np.zeros(4), 0.1), est.Qw)
+def _first_gain(s: Settings) -> float:
+    """Return how far the estimate moves towards a measurement 1 rad off the prior's angle."""
+    est = StateEstimator.from_settings(s)
+    est.correct(s.x0)
+    z = s.x0 + np.array([1.0, 0.0, 0.0, 0.0])
+    return float(est.correct(z)[0] - s.x0[0])
 
 
-def _track(model_error: float, seed: int) -> float:
-    """RMS speed error of the EKF on a plant with m2 x0.8 under a hard torque sequence."""
-    plant = make_plant(Settings(noise_std=STD).replace(**{'plant.m2': 0.8}), seed)
-    est = StateEstimator(ArmParams(), 0.1, 'ekf', STD, Q_SMALL, model_error=model_error)
-    rng = np.random.default_rng(seed)
-    errs, u_prev = [], None
-    for k in range(40):
-        est.update(plant.measure(), u_prev)
-        errs.append(est.x[2:] - plant.x[2:])
-        u = rng.uniform(-10.0, 10.0, 2)
-        plant.set_torque(u)
-        plant.advance(0.1)
-        u_prev = u
-    return float(np.sqrt(np.mean(np.square(errs[5:]))))
-
-
-def test_model_error_tracks_a_mismatched_plant():
-    """A 20 % lighter link 2: the plain filter lags far behind, the model-error one follows."""
-    for seed in (0, 1, 2):
-        plain, aware = _track(0.0, seed), _track(0.2, seed)
-        assert aware < 0.6 * plain, (seed, plain, aware)
-        assert aware < 0.4, (seed, aware)
+def test_the_filter_assumes_ekf_measurement_std_or_else_noise_std():
+    """R is ekf_measurement_std^2 when set, noise_std^2 when not; the plant keeps noise_std."""
+    plain = Settings()
+    assert plain.get('ekf_measurement_std') is None
+    np.testing.assert_allclose(np.diag(StateEstimator.from_settings(plain).R), 0.25 ** 2)
+    sensor = Settings(noise_std=[0.1] * 4)          # unset: the filter assumes the sensor's
+    np.testing.assert_allclose(np.diag(StateEstimator.from_settings(sensor).R), 0.1 ** 2)
+    told = Settings.from_dict({'noise_std': [0.1] * 4,
+                               'ekf_measurement_std': [0.5, 0.4, 1.0, 2.0]})
+    np.testing.assert_allclose(np.diag(StateEstimator.from_settings(told).R),
+                               np.square([0.5, 0.4, 1.0, 2.0]))
+    np.testing.assert_allclose(make_plant(told, 0).noise_std, 0.1)   # the sensor as it is
+    # a filter that assumes more noise trusts a measurement less
+    assert 0 < _first_gain(told) < 0.5 * _first_gain(sensor)
+    # an empty list is unset too
+    assert Settings.from_dict({'ekf_measurement_std': []}) == plain

@@ -172,36 +172,16 @@ def test_torque_error_estimate_finds_a_constant_disturbance():
     # the torque the arm gets for the last command, as the estimate explains it
     got = est.estimate.torque_to_arm(u) - u
     np.testing.assert_allclose(got, [0.8, -0.5], atol=0.25)
-    assert est.Pz.shape == (8, 8)       # x, d and the gain g
 
 
-def test_torque_error_noise_is_quiet_while_the_innovations_are_consistent():
-    """The swing std is quiet_std for a consistent filter, std once the innovations grow."""
-    te = TorqueErrorModel(std=(0.2, 0.2), quiet_std=(0.05, 0.05), hold_std=(0.01, 0.01))
-    swing = np.zeros(4)                                  # hanging: far from the target
-    for loud, sd in ((0.0, 0.05), (0.5, 0.125), (1.0, 0.2), (3.0, 0.2)):
-        np.testing.assert_allclose(np.diag(te.noise(np.zeros(2), 0.1, 0.1, swing, loud)),
-                                   sd ** 2)
-    np.testing.assert_allclose(np.diag(te.noise(np.zeros(2), 0.1, 0.1, UPRIGHT, 1.0)),
-                               0.01 ** 2)                # holding: hold_std whatever the NIS
-
-    def run(disturbance):
-        s = Settings(noise_std=[0.05] * 4).replace(**{'plant.torque_disturbance': disturbance})
-        plant = make_plant(s, seed=4)
-        est = _ekf(std=(0.2, 0.2), quiet_std=(0.05, 0.05), nis_window=5.0)
-        loud = []
-        for k in range(40):
-            est.update(plant.measure(), np.zeros(2))
-            plant.advance(0.1)
-            loud.append(est.loudness)
-        return np.array(loud)
-
-    # the model's arm swinging freely: consistent, quiet; a torque it does not have shows in
-    # the innovations: the larger, the louder (6 N m: at once)
-    quiet, some, much = run([0.0, 0.0]), run([3.0, -2.0]), run([6.0, -4.0])
-    assert np.mean(quiet) < 0.15
-    assert np.mean(some) > 2 * np.mean(quiet)
-    assert np.max(much[:5]) == 1.0 and np.mean(much) > 0.5
+def test_torque_error_noise_is_the_swing_std_far_and_the_hold_std_near():
+    """The torque error's std per sample: std far from the target, hold_std near, blended."""
+    te = TorqueErrorModel(std=(0.2, 0.2), hold_std=(0.01, 0.01), near=0.3)
+    np.testing.assert_allclose(np.diag(te.noise(0.1, 0.1, np.zeros(4))), 0.2 ** 2)
+    np.testing.assert_allclose(np.diag(te.noise(0.1, 0.1, UPRIGHT)), 0.01 ** 2)
+    half = np.array(UPRIGHT, float) + [0.45, 0.0, 0.0, 0.0]     # 1.5 near: halfway
+    np.testing.assert_allclose(np.diag(te.noise(0.1, 0.1, half)), 0.105 ** 2)
+    np.testing.assert_allclose(np.diag(te.noise(0.05, 0.1, np.zeros(4))), 0.2 ** 2 / 2)
 
 
 def test_torque_error_off_is_the_plain_filter():

@@ -41,8 +41,8 @@ REFERENCE_TOL = {'theta': 5e-5, 'omega': 1e-3, 'tau': 1e-2}
 def _reference_settings(cfg: str):
     paper = 'paper.yaml' if cfg == 'default' else 'paper_near_obstacles.yaml'
     return load_settings(CONFIG / paper, scheme='on-arrival',
-                         ekf_process_std=[0.002, 0.002, 0.02, 0.02], ekf_model_error=0.0,
-                         ekf_torque_error=False, omega_backoff=0.0, **DETERMINISTIC)
+                         ekf_process_std=[0.002, 0.002, 0.02, 0.02], ekf_torque_error=False,
+                         omega_backoff=0.0, **DETERMINISTIC)
 
 
 def _solve_on_arrival(s, seed: int, duration: float) -> dict[str, np.ndarray]:

@@ -3,10 +3,9 @@
 """
 The feedback law's stage-wise sensitivity against the dense KKT solve, on closed-loop solutions.
 
-The integrated path (FeedbackLaw's default, control/stage_sensitivity.py) and the numpy
-Riccati reference (arm2dof_tools/riccati.py) against the dense KKT solve in NLP order
-(arm2dof_tools.stage_blocks.dense_reference), on the preparations of swing-ups and a
-holding run; and the verdicts (regular, a minimum) against a sound second-order test.
+The law's path (control/stage_sensitivity.py) against the dense KKT solve in NLP order
+(test/dense_sensitivity.py), on the preparations of swing-ups and a holding run; and its
+verdicts (regular, a minimum) against a sound second-order test.
 """
 
 from __future__ import annotations
@@ -14,14 +13,12 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.advanced_step import FeedbackLaw
+from arm2dof_mpc.control.advanced_step import ActiveSet, FeedbackLaw, WEAK_TOL
 from arm2dof_mpc.control.mpc import MpcController
 from arm2dof_mpc.runs.simulation import simulate
-from arm2dof_tools import riccati
-from arm2dof_tools.stage_blocks import (dense_reference, stage_problem, stage_reference, to_nlp,
-                                        x0_directions)
 import casadi as ca
 from conftest import CONFIG
+from dense_sensitivity import dense_reference
 import numpy as np
 import pytest
 
@@ -68,13 +65,22 @@ def minimum_type(H: np.ndarray, J: np.ndarray) -> bool:
     return bool(ev.min() > 1e-12 * max(1.0, float(np.abs(H).max())))
 
 
-def compare(law, w, lam_x, lam_g, p, rate=False) -> dict:
-    """Compare the stage-wise path and the Riccati reference with dense at one solution."""
+def stage_reference(law, w, lam_x, lam_g, p) -> dict:
+    """Return the law's stage-wise active set, verdict, S and multiplier sensitivities."""
+    g = law.stage.evaluate(w, p, lam_g)
+    act = ActiveSet.of(law.stage, w, lam_x, lam_g, g, WEAK_TOL)
+    sol = law.stage.solve(w, lam_x, lam_g, act)
+    return {'ok': sol.ok, 'why': sol.why, 'S': sol.S, 'dlam_g': sol.dlam_g,
+            'dlam_w': sol.dlam_w, 'residual': sol.residual, 'act': act}
+
+
+def compare(law, w, lam_x, lam_g, p) -> dict:
+    """Compare the stage-wise path with dense at one solution."""
     ref = dense_reference(law, w, lam_x, lam_g, p)
     ocp = law.ocp
     H, J, F, A = ref['H'], ref['J'], ref['F'], ref['A']
     out = {'dense_ok': ref['ok'], 'minimum': minimum_type(H[np.ix_(F, F)], J[np.ix_(A, F)])}
-    # ---- the integrated path ----
+    # ---- the law's path ----
     st = stage_reference(law, w, lam_x, lam_g, p)
     out.update(ok=st['ok'], why=st['why'])
     if st['ok']:
@@ -82,22 +88,16 @@ def compare(law, w, lam_x, lam_g, p, rate=False) -> dict:
         u0 = np.arange(ocp.u_index[0].start, ocp.u_index[0].stop)
         K = law.prepare(w, lam_x, lam_g, p).K      # relative to S (u_0 fixed: K = 0)
         out['err']['K'] = float(np.abs(K - ref['S'][u0]).max() / np.abs(ref['S']).max())
-    # ---- the numpy Riccati reference ----
-    prob, lay = stage_problem(ocp, H, J, ref['fixed_w'], ref['active_g'], rate)
-    sol = riccati.solve(prob, x0_directions(lay))
-    out.update(riccati_ok=sol.ok, riccati_why=sol.why, state_rows=sol.n_state_rows)
-    if sol.ok:
-        mine = to_nlp(ocp, lay, sol, ref['init_rows'])
-        out['riccati_err'] = {k: rel_err(mine[k], ref[k]) for k in ('S', 'dlam_g', 'dlam_w')}
     # ---- what was active ----
     labels = ocp.g_labels()
     act = np.flatnonzero(ref['active_g'])
     out['speed_rows'] = sum(labels[i][2][0] == 'speed' for i in act)
     out['clearance_rows'] = sum(labels[i][2][0] == 'clearance' for i in act)
-    u_fixed = ref['fixed_w'][lay['u'][:-1, :2]]
+    fixed = ref['fixed_w']
+    u_fixed = np.array([fixed[sl] for sl in ocp.u_index])
     out['torque_bounds'] = int(u_fixed.sum())
     out['u0_bounds'] = int(u_fixed[0].sum())
-    out['free_slacks'] = int((~ref['fixed_w'][lay['u'][1:, 2:]]).sum())
+    out['free_slacks'] = int(sum((~fixed[sl]).sum() for sl in ocp.s_index[1:]))
     return out
 
 
@@ -126,37 +126,30 @@ def prepared():
 def test_sensitivity_equals_dense_on_closed_loop_solutions(prepared):
     """S, the held multipliers' and the fixed bounds' sensitivities equal dense to 1e-8."""
     assert len(prepared) >= SAMPLES
-    assert all(law.sensitivity == 'stage' for law, *_ in prepared)   # the default path
-    kinds = ('torque_bounds', 'u0_bounds', 'speed_rows', 'clearance_rows', 'state_rows',
-             'free_slacks')
+    kinds = ('torque_bounds', 'u0_bounds', 'speed_rows', 'clearance_rows', 'free_slacks')
     counts = dict.fromkeys(kinds, 0)
     worst = dict.fromkeys(('S', 'dlam_g', 'dlam_w', 'K'), 0.0)
-    worst_riccati = dict.fromkeys(('S', 'dlam_g', 'dlam_w'), 0.0)
     degenerate = 0
     for law, w, lam_x, lam_g, p in prepared[:SAMPLES]:
         res = compare(law, w, lam_x, lam_g, p)
-        # both stage-wise verdicts are the sound one; the dense solve (np.linalg.solve) says
-        # ok wherever the LU finishes, also without LICQ (then its S is one of many)
+        # the stage-wise verdict is the sound one; the dense solve (np.linalg.solve) says ok
+        # wherever the LU finishes, also without LICQ (then its S is one of many)
         assert res['ok'] == res['minimum'], res
-        assert res['riccati_ok'] == res['minimum'], res
         if not res['minimum']:
             assert 'LICQ' in res['why'], res['why']
             degenerate += 1
             continue
         for k, v in res['err'].items():
             worst[k] = max(worst[k], v)
-        for k, v in res['riccati_err'].items():
-            worst_riccati[k] = max(worst_riccati[k], v)
         for k in counts:
             counts[k] += res[k] > 0
-    print(f'\n{SAMPLES} solutions ({degenerate} without LICQ): worst relative error {worst} '
-          f'(Riccati reference {worst_riccati}); solutions with {counts}')
+    print(f'\n{SAMPLES} solutions ({degenerate} without LICQ): worst relative error {worst}; '
+          f'solutions with {counts}')
     assert degenerate < SAMPLES // 20
     assert all(v < RTOL for v in worst.values()), worst
-    assert all(v < RTOL for v in worst_riccati.values()), worst_riccati
     # each kind of active constraint occurs (the free slacks are a bonus: measured noise
     # beyond a limit at the first node)
-    for kind in ('torque_bounds', 'u0_bounds', 'speed_rows', 'clearance_rows', 'state_rows'):
+    for kind in ('torque_bounds', 'u0_bounds', 'speed_rows', 'clearance_rows'):
         assert counts[kind] > 0, (kind, counts)
 
 
@@ -209,21 +202,19 @@ def rate_problem():
                          ids=['torque-bound', 'swing', 'holding', 'speeding'])
 def test_rate_weight(rate_problem, x):
     """
-    With r_rate != 0 both stage-wise solves give the dense result.
+    With r_rate != 0 the stage-wise solve gives the dense result.
 
     'speeding' starts beyond the speed limit: node 1 cannot meet it, its slack is free and
-    the active speed rows are mixed rows (state and slack) there. The Riccati reference
-    carries u_{k-1} in stage k's state; the sparse solve needs nothing special.
+    the active speed rows are mixed rows (state and slack) there.
     """
     ctrl, law = rate_problem
     ctrl.reset()
     step = ctrl.solve(np.array(x))
     assert step.success and ctrl.solution is not None
     sol = ctrl.solution
-    res = compare(law, sol.w, sol.lam_x, sol.lam_g, sol.p, rate=True)
-    assert res['ok'] and res['riccati_ok'], (res['why'], res['riccati_why'])
+    res = compare(law, sol.w, sol.lam_x, sol.lam_g, sol.p)
+    assert res['ok'], res['why']
     assert all(v < RTOL for v in res['err'].values()), res['err']
-    assert all(v < RTOL for v in res['riccati_err'].values()), res['riccati_err']
     if x == [0.0, 0.0, 0.0, 0.0]:
         assert res['torque_bounds'] > 0
     if x[2] > 3.0:

@@ -14,8 +14,7 @@ Diehl et al. 2005):
     feedback(prepared, x_hat):  dx = x_hat - x_pred
         linear path:  u = u0* + K dx             no torque bound of u_0 active or near at
                                                  x_pred, u strictly inside the bounds, and
-                                                 (check='full') no other predicted change of
-                                                 the active set
+                                                 no other predicted change of the active set
         QP path:      u = clip(u0* + du0)        otherwise: du0 from the QP in u_0 alone when
                                                  only u_0's torque bounds switch (the check
                                                  tells), else from HPIPM with dz_0 = dx
@@ -29,29 +28,26 @@ the right-hand side "dx_0 = dx_init" and no Lagrangian cross term (d/dp grad_w L
     [ J_AF   0     ] [ dlam ] = [ E ]      E: identity in the init rows, 0 elsewhere
 
 H = exact Hessian of the Lagrangian f + lam_g' g (bound terms are linear), F = variables not
-fixed by a bound, A = active rows. sensitivity='stage' (the default,
-control/stage_sensitivity.py) solves it from node data by a sparse factorisation, linear in
-N; sensitivity='dense' in NLP order with numpy (`DenseSensitivity`: cubic in N, 60-120 ms at
-N = 100; the reference in tests). The two agree to 1e-11 on closed-loop solutions
-(test/test_stage_sensitivity.py). The active set comes from
+fixed by a bound, A = active rows. control/stage_sensitivity.py solves it from node data by a
+sparse factorisation, linear in N; the dense solve in NLP order with numpy (cubic in N,
+60-120 ms at N = 100) is the reference in tests (test/dense_sensitivity.py): the two agree to
+1e-11 on closed-loop solutions (test/test_stage_sensitivity.py). The active set comes from
 the multipliers and the distances to the bounds (CasADi's signs: lam > 0 upper, lam < 0
 lower): a bound or inequality row is active when |lam| > its distance (where an interior
 point's lam * distance = mu splits), *weakly* active when both are below WEAK_TOL; weakly
 active constraints are dropped from K (K is then the one-sided derivative in the direction
 that leaves the constraint) and left to the checks: a weak bound of u_0 sends the sample to
-the QP, any other is checked like an inactive one (check='full'). Equality rows (init, gaps,
-terminal) are always in A; variables with lbw = ubw (s_0) are always fixed. A singular KKT
-matrix (no LICQ: held rows that depend on each other; 2 of 200 closed-loop solutions) leaves
-ok = False and every sample to the QP ('stage' detects it from the factorisation; 'dense'
-only when the LU breaks down).
+the QP, any other is checked like an inactive one. Equality rows (init, gaps, terminal) are
+always in A; variables with lbw = ubw (s_0) are always fixed. A singular KKT matrix (no
+LICQ: held rows that depend on each other; 2 of 200 closed-loop solutions) leaves ok = False
+and every sample to the QP (detected from the factorisation).
 
-Active-set check (check='full', the default). The whole primal sensitivity S = dw/dx_init and
-the active multipliers' sensitivities give, for the linear prediction w + S dx, the rows
-"inactive bounds and rows stay feasible, active multipliers keep their sign" as one matrix
-test chk_A dx <= chk_b (one 4-column product per sample). check='u0' looks at u_0's torque
-bounds only; it misses active-set changes further down the horizon (doc/design.md).
+Active-set check. The whole primal sensitivity S = dw/dx_init and the active multipliers'
+sensitivities give, for the linear prediction w + S dx, the rows "inactive bounds and rows
+stay feasible, active multipliers keep their sign" as one matrix test chk_A dx <= chk_b (one
+4-column product per sample).
 
-QP in u_0 alone ('stage', first_stage=True). A torque bound of u_0 that switches is the
+QP in u_0 alone. A torque bound of u_0 that switches is the
 common reason for a QP (a swing-up saturates). With the rest of the active set held the
 linearisation's solution is affine in dx and in the forces f on u_0's torques (their bound
 multipliers' change): a 2-variable box QP whose active bounds are enumerated (microseconds,
@@ -66,18 +62,17 @@ prepared solution:
 
 At dx = 0 its solution is dz = 0 with the NLP's multipliers, for either Hessian. With the
 exact Lagrangian Hessian its du0 equals K dx while the active set stays, but it may be
-nonconvex after an active-set change (HPIPM then runs to its iteration limit). The default is
+nonconvex after an active-set change (HPIPM then runs to its iteration limit). The law uses
 the Gauss-Newton (cost) Hessian: PSD, bounded iterations, no failures measured, accuracy on
-the QP path within about 10 % of the exact one; qp_hessian='exact' retries a failed QP with
-the cost Hessian (qp_fallback). HPIPM is called through a prebuilt FunctionBuffer on numpy
-arrays (no DM conversions) and judged by its own return status (readable through the buffer;
-verify_qp=True adds rti.py's numpy KKT residual check). Its data are built on the first
-HPIPM call for a prepared solution (most preparations never need them).
+the QP path within about 10 % of the exact one. HPIPM is called through a prebuilt
+FunctionBuffer on numpy arrays (no DM conversions) and judged by its own return status
+(readable through the buffer). Its data are built on the first HPIPM call for a prepared
+solution (most preparations never need them).
 
 Parts: `ActiveSet` (the active set at a solution), `StageSensitivity`
-(control/stage_sensitivity.py) or `DenseSensitivity` (the KKT data and its solve, and the
-rows of the full check), `FeedbackQp` (the QP of the linearisation and its HPIPM call), and
-`FeedbackLaw`, which prepares a `Sensitivity` from them and feeds back.
+(control/stage_sensitivity.py: the KKT data and its solve, and the rows of the check),
+`FeedbackQp` (the QP of the linearisation and its HPIPM call), and `FeedbackLaw`, which
+prepares a `Sensitivity` from them and feeds back.
 
 Use (control/scheme.py runs it in the loop): one FeedbackLaw per MultipleShooting problem
 (per problem variant of the MPC, control/variants.py); after a torque is applied, predict
@@ -94,27 +89,20 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import time
 
-from arm2dof_mpc.control import jit_cache
 from arm2dof_mpc.control.model import NU, NX
 from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.rti import HPIPM_OPTIONS, QP_INF, QP_KKT_TOL, qp_residuals, StageQp
+from arm2dof_mpc.control.rti import HPIPM_OPTIONS, QP_INF, StageQp
 from arm2dof_mpc.control.stage_sensitivity import box_qp, StageSensitivity
-import casadi as ca
 import numpy as np
 
-__all__ = ['FeedbackLaw', 'Sensitivity', 'ActiveSet', 'DenseSensitivity', 'FeedbackQp',
-           'WEAK_TOL', 'NEAR_BOUND', 'SENSITIVITIES']
+__all__ = ['FeedbackLaw', 'Sensitivity', 'ActiveSet', 'FeedbackQp', 'WEAK_TOL', 'NEAR_BOUND']
 
 # a bound / inequality row with both |multiplier| and distance below this is weakly active
 WEAK_TOL = 1e-3
 # u_0 within NEAR_BOUND * tau_max of a torque bound counts as (nearly) at the bound
 NEAR_BOUND = 1e-3
-# a predicted constraint violation / multiplier sign change below this is ignored (full check)
+# a predicted constraint violation / multiplier sign change below this is ignored (the check)
 CHECK_TOL = 1e-9
-CHECKS = ('u0', 'full')
-# 'stage': stage data and a sparse KKT solve (control/stage_sensitivity.py), linear in N, the
-# default; 'dense': the KKT matrix in NLP order (DenseSensitivity), the reference in tests
-SENSITIVITIES = ('stage', 'dense')
 # the QP reasons the QP in u_0 alone may answer (u_0's torque bounds switching)
 FIRST_STAGE_REASONS = ('bound at x_pred', 'linear law reaches a bound')
 
@@ -135,11 +123,11 @@ class Sensitivity:
     t_sens_s: float = 0.0               # [s] Hessian, Jacobian, KKT solve
     t_qp_data_s: float = 0.0            # [s] QP linearisation
     t_s: float = 0.0                    # [s] whole prepare
-    # ---- full active-set check (check='full') ----
+    # ---- the active-set check ----
     S: np.ndarray | None = field(default=None, repr=False)        # (nw, 4) dw / dx_init
     chk_A: np.ndarray | None = field(default=None, repr=False)    # (m, 4) must stay <= b
     chk_b: np.ndarray | None = field(default=None, repr=False)    # (m,)
-    # ---- the QP in u_0 alone (stage-wise sensitivity; control/stage_sensitivity.py) ----
+    # ---- the QP in u_0 alone (control/stage_sensitivity.py) ----
     chk_f: np.ndarray | None = field(default=None, repr=False)    # (m, 2) the forces' part
     box: tuple | None = field(default=None, repr=False)           # (K_free, K_f, lam_u0)
     # ---- the solution, for the QP data (built on the first HPIPM call) ----
@@ -149,16 +137,12 @@ class Sensitivity:
     # ---- QP data (stage-wise, numpy, kept alive for the solver buffer) ----
     stage_qp: StageQp | None = field(default=None, repr=False)
     h_nz: np.ndarray | None = field(default=None, repr=False)
-    h_gn_nz: np.ndarray | None = field(default=None, repr=False)  # cost Hessian (fallback)
-    H_gn: np.ndarray | None = field(default=None, repr=False)
     g: np.ndarray | None = field(default=None, repr=False)
     a_nz: np.ndarray | None = field(default=None, repr=False)
     lba: np.ndarray | None = field(default=None, repr=False)
     uba: np.ndarray | None = field(default=None, repr=False)
     lbx: np.ndarray | None = field(default=None, repr=False)
     ubx: np.ndarray | None = field(default=None, repr=False)
-    H: np.ndarray | None = field(default=None, repr=False)        # dense, for the KKT check
-    J: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -182,7 +166,7 @@ class ActiveSet:
         return int(self.F.size + self.A.size)
 
     @classmethod
-    def of(cls, kkt: DenseSensitivity, w, lam_x, lam_g, g, tol: float) -> ActiveSet:
+    def of(cls, kkt: StageSensitivity, w, lam_x, lam_g, g, tol: float) -> ActiveSet:
         """Active when |multiplier| > distance; weakly active when both are below tol."""
         ocp = kkt.ocp
         lbw, ubw = ocp.lbw, ocp.ubw
@@ -203,96 +187,6 @@ class ActiveSet:
                    np.flatnonzero(~act_w), np.flatnonzero(act_w))
 
 
-class DenseSensitivity:
-    """The parametric KKT system at a solution, dense in NLP order: S = dw / dx_init."""
-
-    def __init__(self, ocp: MultipleShooting, jit: bool = False) -> None:
-        self.ocp = ocp
-        nw, ng = ocp.nw, ocp.ng
-        # ---- exact Hessian of the Lagrangian, constraint Jacobian ----
-        lam = ca.SX.sym('lam_g', ng)
-        H = ca.hessian(ocp.f + ca.dot(lam, ocp.g), ocp.w)[0]
-        J = ca.jacobian(ocp.g, ocp.w)
-        self._kkt_fun = ca.Function('as_kkt', [ocp.w, ocp.p, lam],
-                                    [ca.densify(H), ca.densify(J), ocp.g])
-        if jit:   # compiled once per problem and cached on disk (jit_cache)
-            self._kkt_fun = jit_cache.function(self._kkt_fun)
-        self._kkt_buf, self._kkt_trig = self._kkt_fun.buffer()
-        self._H = np.zeros(nw * nw)
-        self._J = np.zeros(ng * nw)
-        self._g = np.zeros(ng)
-        self.eq_rows = np.flatnonzero(ocp.lbg == ocp.ubg)
-        self.ineq_rows = np.flatnonzero(ocp.lbg != ocp.ubg)
-        if np.any(np.isfinite(ocp.ubg[self.ineq_rows])):
-            raise ValueError('advanced_step expects inequality rows of the form g >= lbg')
-        self.init_rows = np.arange(ocp.g_blocks[0]['init'].start, ocp.g_blocks[0]['init'].stop)
-        self.fixed_w = np.flatnonzero(ocp.lbw == ocp.ubw)
-
-    def evaluate(self, w, p, lam_g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Exact Hessian of the Lagrangian, constraint Jacobian (dense) and g at w."""
-        nw, ng = self.ocp.nw, self.ocp.ng
-        b = self._kkt_buf
-        b.set_arg(0, memoryview(w))
-        b.set_arg(1, memoryview(p))
-        b.set_arg(2, memoryview(lam_g))
-        for k, arr in enumerate((self._H, self._J, self._g)):
-            b.set_res(k, memoryview(arr))
-        self._kkt_trig()
-        return (self._H.reshape(nw, nw, order='F'), self._J.reshape(ng, nw, order='F'),
-                self._g)
-
-    def solve(self, H, J, act: ActiveSet) -> tuple[bool, np.ndarray, np.ndarray]:
-        """(ok, KKT solution, S = dw / dx_init) with the active set held fixed."""
-        F, A = act.F, act.A
-        nF, nA = F.size, A.size
-        M = np.zeros((nF + nA, nF + nA))
-        M[:nF, :nF] = H[np.ix_(F, F)]
-        JAF = J[np.ix_(A, F)]
-        M[nF:, :nF] = JAF
-        M[:nF, nF:] = JAF.T
-        rhs = np.zeros((nF + nA, NX))
-        pos = np.searchsorted(A[:self.eq_rows.size], self.init_rows)  # eq rows come first
-        rhs[nF + pos, np.arange(NX)] = 1.0
-        ok = True
-        sol = np.zeros_like(rhs)
-        try:
-            sol = np.linalg.solve(M, rhs)
-            ok = bool(np.all(np.isfinite(sol)))
-        except np.linalg.LinAlgError:
-            ok = False
-        S = np.zeros((self.ocp.nw, NX))
-        if ok:
-            S[F] = sol[:nF]
-        return ok, sol, S
-
-    def check_rows(self, H, J, g, w, lam_x, lam_g, act: ActiveSet, sol, S):
-        """(chk_A, chk_b): the linear prediction keeps the active set iff chk_A dx <= chk_b."""
-        ocp = self.ocp
-        F, A, B, ri = act.F, act.A, act.B, self.ineq_rows
-        dlam_A = sol[F.size:]
-        # stationarity rows of the fixed variables give their multipliers' sensitivity
-        dlam_B = -(H[np.ix_(B, F)] @ sol[:F.size] + J[np.ix_(A, B)].T @ dlam_A)
-        rows_A, rows_b = [], []
-        # inactive (or weak) bounds stay feasible: lbw <= w + S dx <= ubw
-        for sgn, lim in ((1.0, ocp.ubw), (-1.0, ocp.lbw)):
-            fin = F[np.isfinite(lim[F])]
-            rows_A.append(sgn * S[fin])
-            rows_b.append(sgn * (lim[fin] - w[fin]))
-        # inactive (or weak) inequality rows stay feasible: g + J S dx >= lbg
-        inact = ri[~act.act_g]
-        rows_A.append(-J[inact] @ S)
-        rows_b.append(g[inact] - ocp.lbg[inact])
-        # active inequality rows keep lam <= 0, active bounds keep their sign
-        rows_A.append(dlam_A[self.eq_rows.size:])
-        rows_b.append(-lam_g[ri][act.act_g])
-        Bv = np.setdiff1d(B, self.fixed_w)
-        pos_B = np.searchsorted(B, Bv)
-        sgn = np.where(lam_x[Bv] >= 0, -1.0, 1.0)    # need sgn * (lam + dlam) <= 0
-        rows_A.append(sgn[:, None] * dlam_B[pos_B])
-        rows_b.append(-sgn * lam_x[Bv])
-        return np.vstack(rows_A), np.concatenate(rows_b)
-
-
 class FeedbackQp:
     """
     The stage-wise QP of the linearisation at a prepared solution, through HPIPM.
@@ -301,21 +195,11 @@ class FeedbackQp:
     Sensitivity with the QP data; `solve` gives du_0 for a new initial state.
     """
 
-    def __init__(self, stage_qp: StageQp, hessian: str, qp_fallback: bool,
-                 verify: bool, guess: bool) -> None:
+    def __init__(self, stage_qp: StageQp) -> None:
         self.stage_qp = stage_qp
-        self.hessian = hessian
-        self.fallback = qp_fallback
-        self.verify = verify
-        self.guess = guess
-        self.last_note = ''     # '' / 'gauss-newton fallback' / 'failed' (last QP call)
-        self._gn_cache: dict = {}
-        ocp = stage_qp.ocp
-        self._hess_mask = ocp.hessian_mask  # the cost Hessian depends on these
         f = stage_qp.conic
         self.buf, self.trigger = f.buffer()
         self.i = {n: f.index_in(n) for n in ('h', 'g', 'a', 'lba', 'uba', 'lbx', 'ubx')}
-        self.i_x0 = f.index_in('x0')
         self.dz = np.zeros(stage_qp.nz)
         self.lam_a = np.zeros(stage_qp.nc)
         self.lam_x = np.zeros(stage_qp.nz)
@@ -357,23 +241,10 @@ class FeedbackQp:
         lbz[qp.zx0] = ubz[qp.zx0] = z[qp.zx0]
         sens.lbx = np.maximum(lbz - z, -QP_INF)
         sens.ubx = np.minimum(ubz - z, QP_INF)
-        if self.verify:
-            sens.H = _dense(qp.H_sp, sens.h_nz)
-            sens.J = _dense(qp.J_sp, sens.a_nz)
-        if self.hessian == 'exact' and self.fallback:
-            # the cost Hessian in the exact Hessian's pattern, for a second attempt when the
-            # exact one fails (nonconvex QP after an active-set change): constant for given
-            # weights (the cost is quadratic), so computed once per weight set
-            key = p[self._hess_mask].tobytes()
-            if key not in self._gn_cache:
-                h_gn = self.linearise(z, p, np.zeros(qp.nc))[0]
-                self._gn_cache = {key: (h_gn, _dense(qp.H_sp, h_gn))}
-            sens.h_gn_nz, sens.H_gn = self._gn_cache[key]
 
-    def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray, h_nz: np.ndarray,
-              x0: np.ndarray | None = None):
+    def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray):
         b, i = self.buf, self.i
-        b.set_arg(i['h'], memoryview(h_nz))
+        b.set_arg(i['h'], memoryview(sens.h_nz))
         b.set_arg(i['g'], memoryview(sens.g))
         b.set_arg(i['a'], memoryview(sens.a_nz))
         b.set_arg(i['lba'], memoryview(sens.lba))
@@ -382,8 +253,6 @@ class FeedbackQp:
         b.set_arg(i['ubx'], memoryview(ubx))
         for k, arr in self._fixed_args:
             b.set_arg(k, memoryview(arr))
-        if x0 is not None:   # primal guess (used by HPIPM with its warm_start option)
-            b.set_arg(self.i_x0, memoryview(x0))
         for k, arr in self._res:
             arr[:] = np.nan
             b.set_res(k, memoryview(arr))
@@ -396,117 +265,50 @@ class FeedbackQp:
         lbx = sens.lbx.copy()
         ubx = sens.ubx.copy()
         lbx[qp.zx0] = ubx[qp.zx0] = dx
-        x0 = None
-        if self.guess and sens.S is not None:
-            # the linear prediction dw = S dx as the QP's primal guess (z order, copies)
-            x0 = np.clip(qp.to_z(sens.S @ dx), lbx, ubx)
-        attempts = [(sens.h_nz, sens.H, '')]
-        if sens.h_gn_nz is not None:
-            attempts.append((sens.h_gn_nz, sens.H_gn, 'gauss-newton fallback'))
-        whys = []
-        for h_nz, H, note in attempts:
-            try:
-                dz, lam_a, lam_x = self._call(sens, lbx, ubx, h_nz, x0)
-            except RuntimeError as exc:
-                whys.append(f'error {exc}')
-                continue
-            if not np.all(np.isfinite(dz)):
-                whys.append('non-finite')
-                continue
-            # HPIPM's own status (0: converged to its residual tolerances), readable through
-            # the buffer in 6 us; the numpy KKT check (as rti.py does) costs 60-200 us
-            status = self.buf.stats().get('return_status', -1)
-            if status != 0:
-                whys.append(f'HPIPM status {status}')
-                continue
-            if self.verify:
-                kkt = self.residuals(sens, dz, lam_a, lam_x, lbx, ubx, H)
-                if not np.all(kkt <= QP_KKT_TOL):
-                    whys.append('KKT residuals ' + ', '.join(f'{v:.1e}' for v in kkt))
-                    continue
-            self.last_note = note
-            return dz[qp.z_of_w[u0_idx]].copy(), '; '.join(whys)
-        self.last_note = 'failed'
-        return None, '; '.join(whys)
-
-    @staticmethod
-    def residuals(sens: Sensitivity, dz, lam_a, lam_x, lbx, ubx, H=None) -> np.ndarray:
-        """(primal, dual, complementarity) residuals of a QP solution (rti.qp_residuals)."""
-        if sens.H is None:
-            sens.H = _dense(sens.stage_qp.H_sp, sens.h_nz)
-            sens.J = _dense(sens.stage_qp.J_sp, sens.a_nz)
-        H = sens.H if H is None else H
-        lba = np.maximum(sens.lba, -QP_INF)
-        uba = np.minimum(sens.uba, QP_INF)
-        return qp_residuals(H, sens.g, sens.J, lba, uba, lbx, ubx, dz, lam_a, lam_x, np)
+        try:
+            dz, _, _ = self._call(sens, lbx, ubx)
+        except RuntimeError as exc:
+            return None, f'error {exc}'
+        if not np.all(np.isfinite(dz)):
+            return None, 'non-finite'
+        # HPIPM's own status (0: converged to its residual tolerances), readable through the
+        # buffer in 6 us; the numpy KKT check (as rti.py does) costs 60-200 us
+        status = self.buf.stats().get('return_status', -1)
+        if status != 0:
+            return None, f'HPIPM status {status}'
+        return dz[qp.z_of_w[u0_idx]].copy(), ''
 
 
 class FeedbackLaw:
     """
     Advanced-step feedback for one MultipleShooting problem (built once, used every sample).
 
-    sensitivity: 'stage' (stage data and a sparse KKT solve, linear in N) or 'dense' (the
-    KKT matrix in NLP order: the reference). qp_hessian: 'exact' (Lagrangian Hessian,
-    reproduces K) or 'gauss-newton' (cost Hessian) for the HPIPM QP. check: 'u0' -- QP when a
-    torque bound of u_0 is active or near at x_pred, or the linear law reaches a bound;
-    'full' -- also when the linear prediction changes any other part of the active set (a
-    bound of u_k, k >= 1, a speed or clearance row, a multiplier sign). first_stage: a
-    switching torque bound of u_0 is answered by the QP in u_0 alone when the rest of the
-    active set holds ('stage' only); HPIPM otherwise.
+    The sensitivity from stage data and a sparse KKT solve (linear in N); the QP when a
+    torque bound of u_0 is active or near at x_pred, when the linear law reaches a bound, or
+    when the linear prediction changes any other part of the active set (a bound of u_k,
+    k >= 1, a speed or clearance row, a multiplier sign). A switching torque bound of u_0 is
+    answered by the QP in u_0 alone when the rest of the active set holds; HPIPM (the
+    Gauss-Newton Hessian) otherwise.
     """
 
     def __init__(self, ocp: MultipleShooting, tau_max: float | None = None, *,
-                 qp_hessian: str = 'gauss-newton', check: str = 'full',
-                 qp_options: dict | None = None, weak_tol: float = WEAK_TOL,
-                 near_bound: float = NEAR_BOUND, qp_fallback: bool = True,
-                 verify_qp: bool = False, jit: bool = False, qp_guess: bool = False,
-                 sensitivity: str = 'stage', first_stage: bool = True) -> None:
-        if check not in CHECKS:
-            raise ValueError(f'check = {check!r}: allowed {CHECKS}')
-        if qp_hessian not in ('exact', 'gauss-newton'):
-            raise ValueError(f'qp_hessian = {qp_hessian!r}: allowed exact, gauss-newton')
-        if sensitivity not in SENSITIVITIES:
-            raise ValueError(f'sensitivity = {sensitivity!r}: allowed {SENSITIVITIES}')
+                 jit: bool = False) -> None:
         self.ocp = ocp
         self.tau_max = float(ocp.tau_max if tau_max is None else tau_max)
-        self.qp_hessian = qp_hessian
-        self.check = check
-        self.weak_tol = float(weak_tol)
-        self.near_bound = float(near_bound) * self.tau_max  # [N m] "at the bound" within this
+        self.near_bound = NEAR_BOUND * self.tau_max  # [N m] "at the bound" within this
         self.jit = bool(jit)
-        self.sensitivity = sensitivity
-        self.first_stage = bool(first_stage) and sensitivity == 'stage'
-        self._kkt: DenseSensitivity | None = None
-        self.stage = StageSensitivity(ocp, self.jit) if sensitivity == 'stage' else None
+        self.stage = StageSensitivity(ocp, self.jit)
         self.u0_idx = np.arange(ocp.u_index[0].start, ocp.u_index[0].stop)
-        self.x0_idx = np.arange(ocp.x_index[0].start, ocp.x_index[0].stop)
-        self._qp_args = {'hessian': qp_hessian, 'qp_fallback': bool(qp_fallback),
-                         'verify': bool(verify_qp), 'guess': bool(qp_guess)}
-        self._qp_options = dict(qp_options or {})
         self._qps: dict[bool, FeedbackQp] = {}
         self.qp(False)
-
-    @property
-    def kkt(self) -> DenseSensitivity:
-        """Return the dense KKT data of the problem (built on first use: the reference)."""
-        if self._kkt is None:
-            self._kkt = DenseSensitivity(self.ocp, self.jit and self.sensitivity == 'dense')
-        return self._kkt
 
     def qp(self, rate: bool) -> FeedbackQp:
         """Return the QP of the problem with (rate) or without the torque-rate weight."""
         if rate not in self._qps:
-            opts = dict(HPIPM_OPTIONS)
-            opts.update(self._qp_options)
-            stage_qp = StageQp(self.ocp, rate, self.qp_hessian, 'hpipm', opts, self.jit)
-            self._qps[rate] = FeedbackQp(stage_qp, **self._qp_args)
+            stage_qp = StageQp(self.ocp, rate, 'gauss-newton', 'hpipm', dict(HPIPM_OPTIONS),
+                               self.jit)
+            self._qps[rate] = FeedbackQp(stage_qp)
         return self._qps[rate]
-
-    @property
-    def last_qp_note(self) -> str:
-        """How the last QP call ended: '', 'gauss-newton fallback' or 'failed'."""
-        notes = [q.last_note for q in self._qps.values()]
-        return notes[-1] if notes else ''
 
     # ------------------------------------------------------------------
     def prepare(self, w, lam_x, lam_g, p) -> Sensitivity:
@@ -516,49 +318,33 @@ class FeedbackLaw:
         lam_x = np.asarray(lam_x, float).ravel()
         lam_g = np.ascontiguousarray(lam_g, float).ravel()
         p = np.ascontiguousarray(p, float).ravel()
-        if self.stage is not None:
-            sens = self._prepare_stage(w, lam_x, lam_g, p)
-        else:
-            sens = self._prepare_dense(w, lam_x, lam_g, p)
+        sens = self._prepare_stage(w, lam_x, lam_g, p)
         sens.w, sens.lam_g, sens.p = w, lam_g, p     # the QP data come from these
         sens.t_sens_s = sens.t_s = time.perf_counter() - t0
         return sens
 
-    def _base(self, w, p, act: ActiveSet, ok: bool, K: np.ndarray) -> Sensitivity:
-        """Return a Sensitivity with the parts both methods fill in the same way."""
+    def base(self, w, p, act: ActiveSet, ok: bool, K: np.ndarray) -> Sensitivity:
+        """Return a Sensitivity with u0*, K and the active set's figures (no check data)."""
         u0 = np.clip(w[self.u0_idx], -self.tau_max, self.tau_max)
         u0_at = ((np.abs(u0) >= self.tau_max - self.near_bound) | act.act_w[self.u0_idx]
                  | act.weak_w[self.u0_idx])
         return Sensitivity(self.ocp.layout.get(p, 'x_init').copy(), u0, K, ok, u0_at,
                            int(act.act_g.sum()), int(act.B.size), act.n_weak, act.size)
 
-    def _prepare_dense(self, w, lam_x, lam_g, p) -> Sensitivity:
-        """K from the dense KKT matrix in NLP order, the check rows from it."""
-        H, J, g = self.kkt.evaluate(w, p, lam_g)
-        act = ActiveSet.of(self.kkt, w, lam_x, lam_g, g, self.weak_tol)
-        ok, sol, S = self.kkt.solve(H, J, act)
-        sens = self._base(w, p, act, ok, S[self.u0_idx].copy())
-        if ok:
-            sens.S = S
-        if self.check == 'full' and ok:
-            sens.chk_A, sens.chk_b = self.kkt.check_rows(H, J, g, w, lam_x, lam_g, act, sol, S)
-        return sens
-
     def _prepare_stage(self, w, lam_x, lam_g, p) -> Sensitivity:
         """K, the check rows and u_0's QP from the stage data (control/stage_sensitivity.py)."""
         g = self.stage.evaluate(w, p, lam_g)
-        act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, self.weak_tol)
+        act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)
         sol = self.stage.solve(w, lam_x, lam_g, act)
         K = sol.S[self.u0_idx].copy() if sol.ok else np.zeros((NU, NX))
-        sens = self._base(w, p, act, sol.ok, K)
+        sens = self.base(w, p, act, sol.ok, K)
         if not sol.ok:
             return sens
         sens.S = sol.S
-        if self.check == 'full':
-            # valid for the linear path, which runs only with u_0 inside its bounds (there
-            # K = K_free and the forces are 0)
-            sens.chk_A, sens.chk_f, sens.chk_b = sol.chk_x, sol.chk_f, sol.chk_b
-        if self.first_stage and sol.convex:
+        # valid for the linear path, which runs only with u_0 inside its bounds (there
+        # K = K_free and the forces are 0)
+        sens.chk_A, sens.chk_f, sens.chk_b = sol.chk_x, sol.chk_f, sol.chk_b
+        if sol.convex:
             sens.box = (sol.K_free, sol.K_f, lam_x[self.u0_idx].copy())
         return sens
 
@@ -582,14 +368,13 @@ class FeedbackLaw:
             u = self._first_stage_qp(sens, dx)
             if u is not None:
                 return u, {'path': 'qp', 'reason': reason, 't_s': _since(t0),
-                           't_qp_s': _since(t1), 'u_lin': u_lin, 'qp_method': 'first stage',
-                           'qp_note': ''}
+                           't_qp_s': _since(t1), 'u_lin': u_lin, 'qp_method': 'first stage'}
         du0, why = self._solve_qp(sens, dx)
         t_qp = time.perf_counter() - t1
         if du0 is not None:
             u = np.clip(sens.u0 + du0, -tmax, tmax)
             return u, {'path': 'qp', 'reason': reason, 't_s': _since(t0), 't_qp_s': t_qp,
-                       'u_lin': u_lin, 'qp_method': 'hpipm', 'qp_note': self.last_qp_note}
+                       'u_lin': u_lin, 'qp_method': 'hpipm'}
         u = np.clip(np.where(np.isfinite(u_lin), u_lin, sens.u0), -tmax, tmax)
         return u, {'path': 'clip', 'reason': f'{reason}; QP failed: {why}',
                    't_s': _since(t0), 't_qp_s': t_qp, 'u_lin': u_lin}
@@ -628,18 +413,10 @@ class FeedbackLaw:
             sens.t_qp_data_s = time.perf_counter() - t0
         return self._qps[sens.stage_qp.rate].solve(sens, dx, self.u0_idx)
 
-    def qp_residuals(self, sens: Sensitivity, dz, lam_a, lam_x, lbx, ubx, H=None):
-        """(primal, dual, complementarity) residuals of a QP solution of this law."""
-        return FeedbackQp.residuals(sens, dz, lam_a, lam_x, lbx, ubx, H)
-
     def solve_qp(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
         """Return u_0* + du_0 of the QP at x_hat (whatever the path rule says), None on failure."""
         du0, _ = self._solve_qp(sens, np.asarray(x_hat, float).reshape(NX) - sens.x_pred)
         return None if du0 is None else np.clip(sens.u0 + du0, -self.tau_max, self.tau_max)
-
-
-def _dense(sp: ca.Sparsity, nz: np.ndarray) -> np.ndarray:
-    return ca.DM(sp, nz).full()
 
 
 def _since(t0: float) -> float:

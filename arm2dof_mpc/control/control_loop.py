@@ -27,7 +27,6 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimate import Estimate
 from arm2dof_mpc.control.estimator import Segments, StateEstimator
 from arm2dof_mpc.control.model import NU
-from arm2dof_mpc.control.model_select import SelectingEstimator
 from arm2dof_mpc.control.mpc import MpcController, MpcStep
 from arm2dof_mpc.control.safety import SafetyMonitor
 from arm2dof_mpc.control.scheme import AdvancedStep
@@ -52,8 +51,6 @@ class LoopSample:
     step: MpcStep
     tau_error: np.ndarray = field(default_factory=lambda: np.zeros(NU))  # estimated [N m]
     nis: float = math.nan   # normalised innovation squared of the measurement (EKF)
-    # the plan took the plain filter of the file's arm (ekf_model_select; None: no choice)
-    file_model: bool | None = None
 
 
 @dataclass
@@ -86,8 +83,7 @@ class Lookahead:
     def at(self, t: float, est: StateEstimator) -> tuple[np.ndarray, np.ndarray]:
         """Return the prediction (x, P) moved to the actual sample time t."""
         eps = t - self.t
-        return self.x + self.rate * eps, self.P + est.process_noise(self.rate, max(eps, 0.0),
-                                                                    self.u, self.x)
+        return self.x + self.rate * eps, self.P + est.process_noise(max(eps, 0.0), self.x)
 
     def delayed(self, x_hat: np.ndarray, t: float) -> np.ndarray:
         """Return x at t + d from the corrected estimate x_hat at t, without a model call."""
@@ -104,7 +100,7 @@ class ControlLoop:
         self.settings = settings
         self.controller = controller if controller is not None else MpcController(settings)
         self.estimator = (estimator if estimator is not None
-                          else SelectingEstimator.from_settings(settings))
+                          else StateEstimator.from_settings(settings))
         self.compensate = settings.delay_compensation
         self.period = 1.0 / settings.rate_hz
         self.advanced = (AdvancedStep(self.controller, settings)
@@ -197,8 +193,7 @@ class ControlLoop:
         est = self.estimator
         nis = est.last_nis if est.last_nis is not None else math.nan
         return LoopSample(est.state_part(z_hat).copy(), est.state_part(z_solve).copy(),
-                          self.expected_delay, step, est.estimate_of(z_hat).tau_error, nis,
-                          est.file_model)
+                          self.expected_delay, step, est.estimate_of(z_hat).tau_error, nis)
 
     def sample(self, z, t: float, u_applied=None) -> LoopSample:
         """

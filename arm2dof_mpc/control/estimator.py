@@ -121,20 +121,13 @@ class TorqueErrorModel:
     length follow the accelerations and the pose, fast), `hold_std` once both angles are
     within `near` of the target (upright the gravity torque vanishes whatever the masses:
     the error is nearly constant there, and a quiet d keeps the estimate smooth), blended
-    linearly up to 2 `near`; plus `rel` |u| per joint. With `quiet_std`, the swing std is
-    that while the filter's innovations are consistent (`loud` 0: their mean NIS per
-    component <= 1) and `std` once they are not (`loud` 1: from 2 on), blended between: on the
-    arm of the model a quiet d keeps the estimate from explaining sensor noise as torque; on
-    another arm the innovations grow and d follows fast.
+    linearly up to 2 `near`.
     """
 
     std: tuple[float, float] = (0.15, 0.15)    # [N m] per sample while swinging
     hold_std: tuple[float, float] = (0.05, 0.05)  # [N m] per sample near the target
     target: tuple = (math.pi, 0.0, 0.0, 0.0)   # the state near which hold_std applies
     near: float = 0.3                         # [rad]
-    rel: float = 0.0                          # std grows by this share of |u| per joint
-    quiet_std: tuple[float, float] | None = None  # [N m] swinging, consistent innovations
-    nis_window: float = 5.0                   # [samples] time constant of the mean NIS
     prior_std: float = 1.0                    # [N m] at the first measurement
     tau_revert: float = 10.0                  # [s] mean reversion (inf: none)
     limit: float = 5.0                        # [N m] |d| clipped to this
@@ -150,18 +143,14 @@ class TorqueErrorModel:
         """Return the number of states it adds: d, and g with the gain."""
         return NU * (2 if self.gain_std is not None else 1)
 
-    def noise(self, u: np.ndarray, h: float, dt: float, x=None, loud: float = 1.0
-              ) -> np.ndarray:
+    def noise(self, h: float, dt: float, x=None) -> np.ndarray:
         """Return the covariance of d's change over h [s] from x (dt: the nominal sample)."""
         w = 1.0
         if x is not None and self.near > 0:
             err = float(np.max(model.angle_errors(np.asarray(x, float)[:NX], self.target)))
             w = min(max(err / self.near - 1.0, 0.0), 1.0)
         hold, swing = np.asarray(self.hold_std, float), np.asarray(self.std, float)
-        if self.quiet_std is not None:
-            quiet = np.asarray(self.quiet_std, float)
-            swing = quiet + min(max(loud, 0.0), 1.0) * (swing - quiet)
-        sd = hold + w * (swing - hold) + self.rel * np.abs(np.asarray(u, float))
+        sd = hold + w * (swing - hold)
         return np.diag(sd ** 2 * (h / dt))
 
 
@@ -171,13 +160,7 @@ class StateEstimator:
 
     EKF model: x_{k+1} = F(x_k, u_k) + w_k (F = one RK4 step over the sample time), w_k with
     std `process_std`; z_k = H x_k + v_k (`MeasurementModel`; default: the full state, with
-    std `measurement_std`, the sensor noise).
-
-    `model_error` (relative, 0 = off) adds the error of a model whose masses or lengths are a
-    little off: an acceleration error of model_error * |qdd| per joint, held over the step
-    (angle and speed errors h^2/2 and h times it, correlated). Where the arm accelerates hard
-    (the swing-up) the filter then trusts the measurements more; near rest, where the model is
-    good, it keeps the small process noise and a smooth estimate.
+    std `measurement_std`: from a parameter file ekf_measurement_std, unset noise_std).
 
     `torque_error` (a TorqueErrorModel, None = off) adds two states, the torque error d of
     each joint: the filter state is z = [x, d] (6 values), the model x_{k+1} = F(x_k, u_k +
@@ -187,13 +170,9 @@ class StateEstimator:
     changes), `advance(segments)`, `correct(z)`, `innovation_nis(z, segments)`.
     """
 
-    # the plan gets a plain filter of the file's arm (model_select.SelectingEstimator); None:
-    # this estimator has no such choice
-    file_model: bool | None = None
-
     def __init__(self, arm: ArmParams, dt: float, mode: str = 'ekf', measurement_std=0.25,
                  process_std=(5e-4, 5e-4, 5e-3, 5e-3), rk4_steps: int = 10,
-                 model_error: float = 0.0, measurement: MeasurementModel | None = None,
+                 measurement: MeasurementModel | None = None,
                  torque_error: TorqueErrorModel | None = None) -> None:
         if mode not in ESTIMATORS:
             raise ConfigError(f'estimator = {mode!r}: unknown; allowed: {", ".join(ESTIMATORS)}')
@@ -213,9 +192,6 @@ class StateEstimator:
             raise ConfigError('estimator noise std must be >= 0')
         self.R = self.measurement.R
         self.Qw = np.diag(q ** 2)                   # state part of the process noise
-        if not model_error >= 0:
-            raise ConfigError('estimator model error must be >= 0')
-        self.model_error = float(model_error)
         self._predict, self._rate = _model_functions(arm, rk4_steps, self.n - NX)
         self.default_prior: tuple = (None, None)
         self._cache: tuple | None = None   # (key, x, P) of the last prediction
@@ -229,15 +205,13 @@ class StateEstimator:
         if e.ekf_torque_error:
             torque = TorqueErrorModel(
                 std=tuple(e.ekf_torque_std), hold_std=tuple(e.ekf_torque_hold_std),
-                target=tuple(s.target), near=e.ekf_torque_near, rel=e.ekf_torque_rel,
-                quiet_std=(tuple(e.ekf_torque_quiet_std) if any(e.ekf_torque_quiet_std)
-                           else None), nis_window=e.ekf_nis_window,
+                target=tuple(s.target), near=e.ekf_torque_near,
                 prior_std=e.ekf_torque_prior_std, tau_revert=e.ekf_torque_revert,
                 limit=e.ekf_torque_limit,
                 gain_std=e.ekf_gain_std if e.ekf_gain_std > 0 else None,
                 gain_prior_std=e.ekf_gain_prior_std, gain_limit=e.ekf_gain_limit)
-        est = cls(s.arm.params(), 1.0 / s.timing.rate_hz, e.estimator, s.plant.noise_std,
-                  e.ekf_process_std, model_error=e.ekf_model_error, torque_error=torque)
+        est = cls(s.arm.params(), 1.0 / s.timing.rate_hz, e.estimator, s.measurement_std,
+                  e.ekf_process_std, torque_error=torque)
         est.default_prior = (s.x0, e.ekf_prior_std)
         est.reset(*est.default_prior)
         return est
@@ -257,13 +231,7 @@ class StateEstimator:
         self.prior_P = None if prior is None else prior_covariance(prior_std)
         self.last_innovation = np.zeros(self.measurement.size)
         self.last_nis: float | None = None   # of the last correction (all components)
-        self.nis_mean = 1.0   # mean NIS per component (exponential, TorqueErrorModel.nis_window)
         self.prior_used = False
-
-    @property
-    def loudness(self) -> float:
-        """Return how inconsistent the innovations are: 0 (mean NIS <= 1) .. 1 (>= 2)."""
-        return min(max(self.nis_mean - 1.0, 0.0), 1.0)
 
     def _measured_cov(self) -> np.ndarray:
         """Covariance of x from a measurement alone (R when it measures the whole state)."""
@@ -359,30 +327,22 @@ class StateEstimator:
         return np.asarray(self._rate(np.asarray(z, float).reshape(self.n),
                                      np.asarray(u, float).reshape(NU)), float).ravel()
 
-    def process_noise(self, f, h: float, u=None, z=None) -> np.ndarray:
-        """Process noise covariance over h [s] from state z with rate dz/dt = f (torque u)."""
+    def process_noise(self, h: float, z=None) -> np.ndarray:
+        """Process noise covariance over h [s] from filter state z."""
         Q = self.Qw * (h / self.dt)
-        if self.model_error > 0 and h > 0:
-            da = self.model_error * np.abs(np.asarray(f, float)[2:NX])   # [rad/s^2] per joint
-            g = np.array([0.5 * h * h, h])                              # angle, speed
-            for j in range(NX // 2):
-                idx = np.array([j, j + NX // 2])
-                Q[np.ix_(idx, idx)] += da[j] ** 2 * np.outer(g, g)
         if self.n == NX:
             return Q
         Qz = np.zeros((self.n, self.n))
         Qz[:NX, :NX] = Q
         te = self.torque_error
-        Qz[D, D] = te.noise(np.zeros(NU) if u is None else u, h, self.dt, z, self.loudness)
+        Qz[D, D] = te.noise(h, self.dt, z)
         if self.gain:
             Qz[G, G] = np.eye(NU) * te.gain_std ** 2 * (h / self.dt)
         return Qz
 
     def step_noise(self, z, u, h: float) -> np.ndarray:
-        """Process noise covariance of a step of h [s] from z under u (no model call when off)."""
-        if not self.model_error:
-            return self.process_noise(None, h, u, z)
-        return self.process_noise(self.rate(z, u), h, u, z)
+        """Process noise covariance of a step of h [s] from z under u."""
+        return self.process_noise(h, z)
 
     # ---- prediction ----
     def predicted(self, segments: Segments) -> tuple[np.ndarray, np.ndarray]:
@@ -393,7 +353,7 @@ class StateEstimator:
         the update that follows it need the same prediction.
         """
         key = (tuple((h, tuple(np.asarray(u, float).ravel())) for h, u in segments),
-               self.z.tobytes(), self.Pz.tobytes(), self.nis_mean)
+               self.z.tobytes(), self.Pz.tobytes())
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1], self._cache[2]
         z, P = self.z, self.Pz
@@ -465,9 +425,6 @@ class StateEstimator:
         self.Pz = IK @ self.Pz @ IK.T + K @ self.R @ K.T  # Joseph form
         self.last_innovation = innov
         self.last_nis = float(innov @ np.linalg.solve(S, innov))
-        if self.torque_error is not None:
-            a = 1.0 / max(self.torque_error.nis_window, 1.0)
-            self.nis_mean += a * (self.last_nis / meas.size - self.nis_mean)
         return self.z
 
     def update(self, z, u_prev=None, dt: float | None = None) -> np.ndarray:

@@ -14,10 +14,11 @@ masses. A known `payload` stays as it is: the fitted values are link 2 without i
 The fit is a batch estimate over every sample (not a filter): the states at all samples and
 the four parameters are the unknowns of one nonlinear least-squares problem,
 
-    sum_k |(x_k - y_k) / noise_std|^2 + sum_k |(x_k+1 - F(x_k, tau_k; theta)) / process_std|^2
+    sum_k |(x_k - y_k) / meas_std|^2 + sum_k |(x_k+1 - F(x_k, tau_k; theta)) / process_std|^2
 
-(y the measurements, tau the torque applied over each interval, F the model's RK4 over the
-interval, process_std the filter's `ekf_process_std`), solved by IPOPT. The standard
+(y the measurements, meas_std the filter's `ekf_measurement_std` (unset: `noise_std`), tau
+the torque applied over each interval, F the model's RK4 over the interval, process_std the
+filter's `ekf_process_std`), solved by IPOPT. The standard
 deviations come from its Gauss-Newton curvature. The misfit with the file's own arm (the
 states fitted again, the parameters held) says whether the data contradict the file: the
 drop is about chi-square with 4 degrees of freedom if they do not (> 9.5: at 5 %; on
@@ -127,7 +128,7 @@ def identify(segments: Sequence[Segment], settings: Any) -> Identification:
         raise ConfigError(f'identification needs at least {MIN_INTERVALS} sample intervals '
                           f'with measurements and torques; the runs have {n_int}')
     file_arm = settings.arm.params()
-    problem = _Problem(segments, file_arm, np.asarray(settings.noise_std, float),
+    problem = _Problem(segments, file_arm, np.asarray(settings.measurement_std, float),
                        np.asarray(settings.ekf_process_std, float))
     z, cost = problem.solve(free=True)
     theta = z[-len(FITTED):]

@@ -255,8 +255,6 @@ class MpcNode(Node):
             'tau_error1': float(tau_error[0]),
             'tau_error2': float(tau_error[1]),
             'nis': sample.nis if sample is not None else math.nan,
-            'file_model': (math.nan if sample is None or sample.file_model is None
-                           else float(sample.file_model)),
         }
 
     def _diag_level(self, step: MpcStep, solve_ms: float, missed: bool,

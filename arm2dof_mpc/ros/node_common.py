@@ -14,7 +14,7 @@ import re
 import sys
 from typing import Any, Callable, Sequence
 
-from arm2dof_mpc.config import check_value, param_specs, Settings
+from arm2dof_mpc.config import check_retired, check_value, param_specs, Settings
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.ros.live_params import RUNTIME_PARAMETERS
 from arm2dof_mpc.ros.messages import plain_value
@@ -125,12 +125,16 @@ def declare_settings(node: Any, role: str, exit_on_error: bool = True) -> Settin
     values: dict[str, Any] = {}
     source = 'parameters'
     try:
+        check_retired(overrides, source)
         for name, spec in specs.items():
             if spec.used_by not in (role, 'both'):
                 continue
             if name in overrides:  # as Settings reads it: `m1: 1` is 1.0, bad values named
                 value = check_value(name, plain_value(overrides[name].value), source)
-                overrides[name] = Parameter(name, value=value)
+                if value is None:   # an optional list left empty: unset
+                    del overrides[name]
+                else:
+                    overrides[name] = Parameter(name, value=value)
             default = defaults[name]
             node.declare_parameter(
                 name, default if default is not None else getattr(

@@ -19,7 +19,7 @@ from typing import Any, Iterable, Sequence
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.errors import BagError
-from arm2dof_mpc.runs.results import share, STATE_COLUMNS, summarize, time_figures
+from arm2dof_mpc.runs.results import STATE_COLUMNS, summarize, time_figures
 from arm2dof_mpc.runs.run_folder import find_run_parameters
 from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STATE, GROUND_TRUTH,
                                 JOINT_NAMES, JOINT_STATES, OBJECT_NS, PREDICTED_TRAJECTORY,
@@ -403,10 +403,10 @@ def _sample_columns(run: _Run, msgs: dict) -> dict[str, Any]:
         numbers = {c: np.full(n, math.nan) for c in ('solve_ms', 'slack', 'feedback_ms',
                                                      'preparation_ms', 'prediction_error',
                                                      'est_tau_error1', 'est_tau_error2',
-                                                     'est_file_model', 'nis')}
+                                                     'nis')}
         texts: dict[str, list[str]] = {'solver_status': [''] * n, 'path': [''] * n}
         keys = {'solve_ms': 'solve_time_ms', 'est_tau_error1': 'tau_error1',
-                'est_tau_error2': 'tau_error2', 'est_file_model': 'file_model'}
+                'est_tau_error2': 'tau_error2'}
         for stamp, kv in run.solves:
             k = _nearest(stamps, stamp, run.half)
             if k is None:
@@ -443,9 +443,6 @@ def _summary(run: _Run, msgs: dict, settings: Settings) -> dict[str, Any]:
         total = _running_total([_float(kv.get(key)) for _, kv in solves])
         if total is not None:
             extra[key] = total
-    file_model = share([_float(kv.get('file_model')) for _, kv in solves])
-    if file_model is not None:
-        extra['file_model_share'] = file_model
     summary = summarize(
         t, run.X, run.tau, settings,
         solve_ms=solve_ms_all if solves else None,

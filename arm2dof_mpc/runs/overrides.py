@@ -16,7 +16,7 @@ import functools
 import re
 from typing import Any, Sequence
 
-from arm2dof_mpc.config import check_value, param_specs
+from arm2dof_mpc.config import check_retired, check_value, param_specs
 from arm2dof_mpc.errors import ConfigError
 
 __all__ = ['parse_set', 'overrides']
@@ -53,6 +53,7 @@ def parse_set(text: str) -> tuple[tuple[str, ...], list[tuple[Any, ...]]]:
                           'keys: K1+K2=[a1,b1],[a2,b2])')
     specs = param_specs()
     for key in keys:
+        check_retired([key], f'--set {key}')
         if key not in specs:
             close = difflib.get_close_matches(key, specs, n=1)
             hint = f'did you mean {close[0]}? ' if close else ''

@@ -17,7 +17,7 @@ import numpy as np
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
            'holding_keys', 'time_figures', 'outcome', 'timing', 'FALL_TOL', 'BOX_TOL',
            'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
-           'REACH_TOL', 'share']
+           'REACH_TOL']
 
 STATE_COLUMNS = ('theta1', 'theta2', 'omega1', 'omega2')   # [rad, rad, rad/s, rad/s]
 # the first columns of every trajectory.csv: time, TRUE state, torque applied from that row on
@@ -162,13 +162,6 @@ def timing(summary: Mapping[str, Any]) -> str:
     else:
         line = f'solve median {ms("solve_ms_median")} ms, max {ms("solve_ms_max")} ms'
     return line + f'; {summary.get("deadline_misses", "?")} deadline misses'
-
-
-def share(flags: Any) -> float | None:
-    """Return the mean of the finite values of a 0/1 column (None when it has none)."""
-    a = np.asarray(flags, float)
-    a = a[np.isfinite(a)]
-    return float(a.mean()) if a.size else None
 
 
 def _finite_or_none(v: float) -> float | None:

@@ -30,7 +30,7 @@ class SimulationResult:
 
 SAMPLE_COLUMNS = ('solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fallback',
                   'slack', 'feedback_ms', 'preparation_ms', 'prediction_error', 'path',
-                  'est_tau_error1', 'est_tau_error2', 'est_file_model', 'nis', 'omega_peak')
+                  'est_tau_error1', 'est_tau_error2', 'nis', 'omega_peak')
 
 
 def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0,
@@ -81,8 +81,7 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         u = plant.set_torque(step.u)
         loop.published(sample, t + d)
         loop.prepare(t + T)   # advanced-step: the plan for the next sample (no delay)
-        _record_sample(cols, sample.x_hat, step, u, feedback, sample.tau_error, sample.nis,
-                       sample.file_model)
+        _record_sample(cols, sample.x_hat, step, u, feedback, sample.tau_error, sample.nis)
         peak = _between_samples(plant, loop, t, d, T, s.measurements_per_sample)
         cols['omega_peak'].append(peak)
         if progress is not None and t + T >= next_report - 1e-9:
@@ -121,7 +120,7 @@ def _record_state(cols: dict, t: float, x_true: np.ndarray, z: np.ndarray) -> No
 
 def _record_sample(cols: dict, x_hat: np.ndarray, step: MpcStep | None, u: np.ndarray | None,
                    feedback: float = math.nan, tau_error=(math.nan, math.nan),
-                   nis: float = math.nan, file_model: bool | None = None) -> None:
+                   nis: float = math.nan) -> None:
     """Record the estimate and what the controller did (empty for the closing sample)."""
     for name, v in zip(results.columns_of('est_'), x_hat):
         cols[name].append(v)
@@ -133,7 +132,6 @@ def _record_sample(cols: dict, x_hat: np.ndarray, step: MpcStep | None, u: np.nd
     cols['est_tau_error1'].append(float(tau_error[0]))
     cols['est_tau_error2'].append(float(tau_error[1]))
     cols['nis'].append(float(nis))
-    cols['est_file_model'].append(math.nan if file_model is None else float(file_model))
     values = {'tau1': u[0], 'tau2': u[1], 'solve_ms': step.solve_s * 1e3,
               'optimizer_ms': step.optimizer_s * 1e3, 'iterations': step.iterations,
               'solver_status': step.status, 'fallback': int(step.fallback),
@@ -161,8 +159,7 @@ def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: flo
              'est_rms_error': _rms(arr, 'est_'), 'meas_rms_error': _rms(arr, 'meas_'),
              # the TRUE speed between the samples too (looked at every PEAK_DT)
              'max_abs_omega_between': float(np.max(arr['omega_peak'])),
-             'omega_excess_between_share': float(np.mean(arr['omega_peak'] > s.omega_max)),
-             'file_model_share': results.share(arr['est_file_model'][:-1])}
+             'omega_excess_between_share': float(np.mean(arr['omega_peak'] > s.omega_max))}
     extra.update(results.time_figures(fb, arr['preparation_ms'][:-1], s))
     if loop.advanced is not None:
         adv = loop.advanced
