@@ -24,14 +24,14 @@ sparsity pattern for every active set:
     [ D_b E    0           -(I - D_b)] [ dlam_b ]   [ 0   ]
 
 (D = diag(a); E picks the bounded variables): a row not held gets the equation dlam = 0.
-For the held rows this is the KKT matrix of the dense path (control/advanced_step.py,
-DenseSensitivity) with some decoupled unit rows added, so the solutions agree; the pattern
-is fixed per problem, so the sparse factorisation's ordering is computed once. The matrix
+For the held rows this is the dense KKT matrix in NLP order (the tests' reference,
+test/dense_sensitivity.py) with some decoupled unit rows added, so the solutions agree; the
+pattern is fixed per problem, so the sparse factorisation's ordering is computed once. The matrix
 is stage-banded (each row couples node k with k+1 at most): a sparse QR (CasADi's `qr`
 linear solver) costs O(N (nx + nu + n_rows)^3) like a Riccati recursion, in C, for all
 right-hand sides at once. Measured at N = 100 (benchmarks/bench_sensitivity.py): the sparse
-solve with 6 right-hand sides is 10-30 times faster than the numpy Riccati recursion of
-arm2dof_tools/riccati.py (Python overhead per stage) and linear in N where the dense LU is
+solve with 6 right-hand sides was 10-30 times faster than a numpy Riccati recursion (Python
+overhead per stage; retired, doc/performance.md) and is linear in N where the dense LU is
 cubic.
 
 Pure numpy + casadi; no ROS.
