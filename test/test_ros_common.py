@@ -207,6 +207,28 @@ def test_descriptors_are_typed_ranged_and_read_only(ros_context):
         node.destroy_node()
 
 
+def test_declare_settings_ekf_measurement_std_unset_or_set(ros_context):
+    """mpc: ekf_measurement_std unset is noise_std; set, it is the filter's (sim: undeclared)."""
+    from arm2dof_mpc.ros.node_common import declare_settings
+
+    for over, expect in (({'noise_std': [0.1] * 4}, [0.1] * 4),
+                         ({'noise_std': [0.1] * 4, 'ekf_measurement_std': [0.3] * 4},
+                          [0.3] * 4)):
+        node = _node(ros_context, **over)
+        try:
+            s = declare_settings(node, 'mpc')
+            assert s.measurement_std == expect and s.noise_std == [0.1] * 4
+            assert node.has_parameter('ekf_measurement_std')
+        finally:
+            node.destroy_node()
+    node = _node(ros_context)
+    try:
+        declare_settings(node, 'sim')
+        assert not node.has_parameter('ekf_measurement_std')
+    finally:
+        node.destroy_node()
+
+
 def test_declare_settings_bad_value(ros_context):
     """A bad value: ConfigError naming it, or SystemExit(2) after one logged line."""
     from arm2dof_mpc.errors import ConfigError
