@@ -13,8 +13,9 @@ solved once for 6 right-hand sides:
 with u_0's torque bounds left free. Every solution of the linearisation with the rest of the
 active set held is then affine in (dx, f): dw = S_x dx + S_f f, and so are the multipliers.
 
-- The base sensitivity (u_0's active bounds held, as the dense reference in the tests:
-  test/dense_sensitivity.py) follows by fixing those torques: f_F = -(S_f[u0_F, F])^-1 S_x[u0_F] dx.
+- The base sensitivity (u_0's active bounds held, as the dense reference in the tests,
+  test/dense_sensitivity.py) follows by fixing those torques:
+  f_F = -(S_f[u0_F, F])^-1 S_x[u0_F] dx.
 - The full active-set check ("inactive bounds and rows stay feasible, active multipliers
   keep their sign", u_0's bounds excluded) is one matrix in (dx, f): chk_x dx + chk_f f <=
   chk_b, built stage-wise (the path rows' Jacobian per node times the node's sensitivity).
