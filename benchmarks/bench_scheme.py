@@ -23,10 +23,10 @@ from pathlib import Path
 import tempfile
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control import scheme
-from arm2dof_mpc.control.estimate import as_estimate
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.nlp import NlpSolver
+from arm2dof_mpc.control.estimation.estimate import as_estimate
+from arm2dof_mpc.control.loop import advanced_step as scheme
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.solvers.nlp import NlpSolver
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 from sweeps import CONFIG, f, pct, sweep

@@ -42,9 +42,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.append(str(ROOT / 'test'))  # dense_sensitivity: the test reference, not in the package
 
 from arm2dof_mpc.config import load_settings  # noqa: E402
-from arm2dof_mpc.control.advanced_step import ActiveSet, FeedbackLaw, WEAK_TOL  # noqa: E402
-from arm2dof_mpc.control.mpc import MpcController  # noqa: E402
-from arm2dof_mpc.control.nlp import NlpSolver  # noqa: E402
+from arm2dof_mpc.control.feedback.feedback_law import (ActiveSet, FeedbackLaw,  # noqa: E402
+                                                      WEAK_TOL)
+from arm2dof_mpc.control.mpc.controller import MpcController  # noqa: E402
+from arm2dof_mpc.control.solvers.nlp import NlpSolver  # noqa: E402
 from dense_sensitivity import dense_prepare, dense_reference  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -5,7 +5,7 @@ The dense reference of the feedback law's sensitivity (test support, not in the 
 
 `DenseSensitivity`: the parametric KKT system at a solution, dense in NLP order, solved by
 numpy (cubic in N: 60-120 ms at N = 100, against the stage-wise sparse solve the package
-uses, control/stage_sensitivity.py). `dense_prepare` gives the Sensitivity a FeedbackLaw
+uses, control/feedback/sensitivity.py). `dense_prepare` gives the Sensitivity a FeedbackLaw
 would prepare from it (K, S, the rows of the active-set check); `dense_reference` the KKT
 data, active set and multiplier sensitivities the tests compare with; `exact_qp` the u_0 of
 the horizon's QP with the exact Lagrangian Hessian (the law's HPIPM QP takes the Gauss-Newton
@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 
-from arm2dof_mpc.control.advanced_step import (ActiveSet, FeedbackLaw, FeedbackQp, Sensitivity,
-                                               WEAK_TOL)
+from arm2dof_mpc.control.feedback.feedback_law import (ActiveSet, FeedbackLaw, FeedbackQp,
+                                                       Sensitivity, WEAK_TOL)
 from arm2dof_mpc.control.model import NX
-from arm2dof_mpc.control.rti import HPIPM_OPTIONS, StageQp
+from arm2dof_mpc.control.solvers.rti import HPIPM_OPTIONS, StageQp
 import casadi as ca
 import numpy as np
 

@@ -3,7 +3,7 @@
 """
 The feedback law's stage-wise sensitivity against the dense KKT solve, on closed-loop solutions.
 
-The law's path (control/stage_sensitivity.py) against the dense KKT solve in NLP order
+The law's path (control/feedback/sensitivity.py) against the dense KKT solve in NLP order
 (test/dense_sensitivity.py), on the preparations of swing-ups and a holding run; and its
 verdicts (regular, a minimum) against a sound second-order test.
 """
@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.advanced_step import ActiveSet, FeedbackLaw, WEAK_TOL
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.feedback.feedback_law import ActiveSet, FeedbackLaw, WEAK_TOL
+from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.runs.simulation import simulate
 import casadi as ca
 from conftest import CONFIG

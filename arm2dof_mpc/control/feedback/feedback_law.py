@@ -28,7 +28,7 @@ the right-hand side "dx_0 = dx_init" and no Lagrangian cross term (d/dp grad_w L
     [ J_AF   0     ] [ dlam ] = [ E ]      E: identity in the init rows, 0 elsewhere
 
 H = exact Hessian of the Lagrangian f + lam_g' g (bound terms are linear), F = variables not
-fixed by a bound, A = active rows. control/stage_sensitivity.py solves it from node data by a
+fixed by a bound, A = active rows. control/feedback/sensitivity.py solves it from node data by a
 sparse factorisation, linear in N; the dense solve in NLP order with numpy (cubic in N,
 60-120 ms at N = 100) is the reference in tests (test/dense_sensitivity.py): the two agree to
 1e-11 on closed-loop solutions (test/test_stage_sensitivity.py). The active set comes from
@@ -55,8 +55,8 @@ multipliers' change): a 2-variable box QP whose active bounds are enumerated (mi
 of the horizon wherever the rest of the active set holds (test/test_advanced_step.py);
 otherwise, and where it is not convex, HPIPM decides.
 
-HPIPM QP. The stage-wise QP of rti.StageQp (layout: control/stage_layout.py) linearised at the
-prepared solution:
+HPIPM QP. The stage-wise QP of rti.StageQp (layout: problem/stage_layout.py) linearised at
+the prepared solution:
 
     min 1/2 dz' H dz + grad_f' dz   s.t.  lbc - c <= J dz <= ubc - c,  lbz - z <= dz <= ubz - z
 
@@ -70,12 +70,12 @@ FunctionBuffer on numpy arrays (no DM conversions) and judged by its own return 
 solution (most preparations never need them).
 
 Parts: `ActiveSet` (the active set at a solution), `StageSensitivity`
-(control/stage_sensitivity.py: the KKT data and its solve, and the rows of the check),
+(control/feedback/sensitivity.py: the KKT data and its solve, and the rows of the check),
 `FeedbackQp` (the QP of the linearisation and its HPIPM call), and `FeedbackLaw`, which
 prepares a `Sensitivity` from them and feeds back.
 
-Use (control/scheme.py runs it in the loop): one FeedbackLaw per MultipleShooting problem
-(per problem variant of the MPC, control/variants.py); after a torque is applied, predict
+Use (loop/advanced_step.py runs it in the loop): one FeedbackLaw per MultipleShooting problem
+(per problem variant of the MPC, control/mpc/variants.py); after a torque is applied, predict
 the estimate to the next sample, solve the NLP there, prepare(); at the measurement,
 feedback(prep, x_hat) with x_hat in the solve's (centred) angles. prepare() and feedback()
 use separate CasADi buffers (the KKT functions; the linearisation and the QP), so one thread
@@ -89,10 +89,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import time
 
+from arm2dof_mpc.control.feedback.sensitivity import box_qp, StageSensitivity
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.rti import HPIPM_OPTIONS, QP_INF, StageQp
-from arm2dof_mpc.control.stage_sensitivity import box_qp, StageSensitivity
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.rti import HPIPM_OPTIONS, QP_INF, StageQp
 import numpy as np
 
 __all__ = ['FeedbackLaw', 'Sensitivity', 'ActiveSet', 'FeedbackQp', 'WEAK_TOL', 'NEAR_BOUND']
@@ -127,7 +127,7 @@ class Sensitivity:
     S: np.ndarray | None = field(default=None, repr=False)        # (nw, 4) dw / dx_init
     chk_A: np.ndarray | None = field(default=None, repr=False)    # (m, 4) must stay <= b
     chk_b: np.ndarray | None = field(default=None, repr=False)    # (m,)
-    # ---- the QP in u_0 alone (control/stage_sensitivity.py) ----
+    # ---- the QP in u_0 alone (control/feedback/sensitivity.py) ----
     chk_f: np.ndarray | None = field(default=None, repr=False)    # (m, 2) the forces' part
     box: tuple | None = field(default=None, repr=False)           # (K_free, K_f, lam_u0)
     # ---- the solution, for the QP data (built on the first HPIPM call) ----
@@ -332,7 +332,7 @@ class FeedbackLaw:
                            int(act.act_g.sum()), int(act.B.size), act.n_weak, act.size)
 
     def _prepare_stage(self, w, lam_x, lam_g, p) -> Sensitivity:
-        """K, the check rows and u_0's QP from the stage data (control/stage_sensitivity.py)."""
+        """K, the check rows and u_0's QP from the stage data (control/feedback/sensitivity.py)."""
         g = self.stage.evaluate(w, p, lam_g)
         act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)
         sol = self.stage.solve(w, lam_x, lam_g, act)

@@ -4,7 +4,7 @@
 The feedback law's sensitivity from stage data: S = dw / dx_init, the check rows, u_0's QP.
 
 At a converged solution with its active set (advanced_step.ActiveSet: active bounds and rows
-held as equalities, weakly active ones dropped) the KKT system of control/stage_kkt.py is
+held as equalities, weakly active ones dropped) the KKT system of control/solvers/stage_kkt.py is
 solved once for 6 right-hand sides:
 
     4 directions of x_init (the init rows' right-hand side), and
@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import itertools
 
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.stage_kkt import StageData, StageKkt
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.stage_kkt import StageData, StageKkt
 import numpy as np
 
 __all__ = ['StageSensitivity', 'StageSolution', 'box_qp', 'RESIDUAL_TOL', 'BOX_TOL']

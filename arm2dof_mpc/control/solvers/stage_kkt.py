@@ -39,10 +39,10 @@ Pure numpy + casadi; no ROS.
 
 from __future__ import annotations
 
-from arm2dof_mpc.control import jit_cache
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.stage_layout import node_index, NodeIndex
+from arm2dof_mpc.control.problem.stage_layout import node_index, NodeIndex
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers import jit_cache
 import casadi as ca
 import numpy as np
 
