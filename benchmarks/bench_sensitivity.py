@@ -43,7 +43,7 @@ sys.path.append(str(ROOT / 'test'))  # dense_sensitivity: the test reference, no
 
 from arm2dof_mpc.config import load_settings  # noqa: E402
 from arm2dof_mpc.control.feedback.feedback_law import (ActiveSet, FeedbackLaw,  # noqa: E402
-                                                      WEAK_TOL)
+                                                       WEAK_TOL)
 from arm2dof_mpc.control.mpc.controller import MpcController  # noqa: E402
 from arm2dof_mpc.control.solvers.nlp import NlpSolver  # noqa: E402
 from dense_sensitivity import dense_prepare, dense_reference  # noqa: E402
