@@ -4,17 +4,14 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 import signal
 import sys
 import time
 from typing import Any, Callable
 
+from arm2dof_mpc.ros.probe_node import ProbeNode
 from arm2dof_mpc.ros.processes import child_env, ChildProcess, DDS_ENV, reserve_domain, script
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,20 +46,13 @@ def start_module(name: str, module: str, args: list[str], env: dict[str, str], t
                         tmp_path / f'{name}.log')
 
 
-class Probe:
+class Probe(ProbeNode):
     """A node in the test process on the test's private domain, recording what arrives."""
 
     def __init__(self, domain_id: int, name: str = 'test_probe') -> None:
         # DDS reads these when the participant is made; restored in close() so that they do
         # not leak into other tests of the session
-        wanted = dict(DDS_ENV, ROS_DOMAIN_ID=str(domain_id))
-        self._saved_env = {key: os.environ.get(key) for key in wanted}
-        os.environ.update(wanted)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = Node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__(name, domain_id, env=dict(DDS_ENV, ROS_DOMAIN_ID=str(domain_id)))
         self.received: dict[str, list[tuple[float, Any]]] = {}
 
     def subscribe(self, msg_type: Any, topic: str, depth: int = 1000) -> list:
@@ -99,17 +89,6 @@ class Probe:
             return future.result() if future.done() else None
         finally:
             self.node.destroy_client(client)
-
-    def close(self) -> None:
-        """Destroy the node and shut this context down."""
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        for key, value in self._saved_env.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def stop(child: ChildProcess, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:

@@ -26,6 +26,7 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.errors import Arm2dofError, ConfigError
 from arm2dof_mpc.ros.messages import stamp_to_ns
 from arm2dof_mpc.ros.node_common import sample_qos
+from arm2dof_mpc.ros.probe_node import ProbeNode
 from arm2dof_mpc.ros.processes import child_env, ChildProcess, DDS_ENV, script
 from arm2dof_mpc.ros.publisher_watch import full_name, full_name_of, PublisherWatch
 from arm2dof_mpc.ros.recorder import MATCHED_LINE, parse_counts, READY_LINE
@@ -36,10 +37,6 @@ from arm2dof_mpc.topics import (COMMANDS, DIAG_NAME, DIAGNOSTICS, ESTIMATED_STAT
                                 JOINT_STATES, MPC_MARKERS, MPC_NODE, MPC_READY,
                                 PREDICTED_TRAJECTORY, SIM_NODE, SIM_READY)
 from diagnostic_msgs.msg import DiagnosticArray
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 
 __all__ = ['DemoResult', 'DemoError', 'BusyDomainError', 'run_demo', 'OWN_PUBLISHERS']
@@ -89,17 +86,11 @@ def _tail(text: str, n: int = 5) -> str:
     return ' | '.join(lines[-n:]) if lines else '(no output)'
 
 
-class _Monitor:
+class _Monitor(ProbeNode):
     """In-process node on the children's domain that watches ground truth and diagnostics."""
 
     def __init__(self, domain_id: int) -> None:
-        self.context = rclpy.Context()
-        # no rclpy signal handlers here: Ctrl-C stays a KeyboardInterrupt of the demo
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = Node('arm2dof_demo_monitor', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__('arm2dof_demo_monitor', domain_id)
         self.start_ns: int | None = None  # stamp of the first measurement the MPC solved on
         self.last: Any = None
         self.diag: dict[str, str] = {}
@@ -171,12 +162,6 @@ class _Monitor:
                 f'{_number(d.get("solve_time_ms")):5.1f} ms (max '
                 f'{_number(d.get("solve_time_max_ms")):5.1f})  misses '
                 f'{d.get("deadline_misses", "-")}  {d.get("solver_status", "")}')
-
-    def close(self) -> None:
-        """Destroy the node and its context."""
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 def _number(text: str | None) -> float:
