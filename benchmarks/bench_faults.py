@@ -4,7 +4,7 @@
 The fault matrix of issue 5 on the real ROS 2 system, one line per case, then the soak.
 
 sim_node, mpc_node and the recorder run as processes on a private DDS domain (the
-`arm2dof_tools.fault_harness` machinery: mpc_node listens through an in-process relay that can
+`arm2dof_tools.faults` machinery: mpc_node listens through an in-process relay that can
 replace or drop measurements). Each line: the case, what was injected and how many, what the
 nodes did (their own counters from /diagnostics), bad commands mpc_node sent (must be 0),
 whether the true arm was upright (both angles within 0.6 rad of the target over the whole
