@@ -17,8 +17,8 @@ import argparse
 from pathlib import Path
 import tempfile
 
-from arm2dof_mpc.runs.sweep import read_results, TIMING_COLUMNS
-from sweeps import f, falls_per_minute, pct, sweep
+from arm2dof_mpc.runs.sweep import case_cells, format_value, read_results, TIMING_COLUMNS
+from sweeps import falls_per_minute, sweep
 
 
 def _rows(out: Path) -> list:
@@ -46,10 +46,11 @@ def main() -> int:
         if workers == 1:
             continue
         r = table[0]
-        print(f'| {cfg} | {r["n"]} | {pct(r["falls"])} | {pct(r["rms_high"])} | '
-              f'{f(r["rms_median"])} / {f(r["rms_p95"])} | {f(100 * r["saturation"], ".1f")} % | '
-              f'{f(r["omega_median"], ".2f")} / {f(r["omega_p95"], ".2f")} | '
-              f'{f(r["box_mean"], ".2f")} |', flush=True)
+        c = case_cells(r)
+        print(f'| {cfg} | {c["runs"]} | {c["falls"]} | {c["rms_high"]} | {c["rms"]} | '
+              f'{c["saturation"]} | {format_value(r["omega_median"], ".2f")} / '
+              f'{format_value(r["omega_p95"], ".2f")} | {format_value(r["box_mean"], ".2f")} |',
+              flush=True)
     same = _rows(out / 'default-w1') == _rows(out / 'default-w2')
     print(f'\nwall time of the default sweep: 1 worker {walls["default-w1"]:.0f} s, 2 workers '
           f'{walls["default-w2"]:.0f} s; rows identical (outside the wall-time columns): '

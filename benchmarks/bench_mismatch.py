@@ -34,9 +34,9 @@ import math
 from pathlib import Path
 import tempfile
 
-from arm2dof_mpc.runs.sweep import read_results, wilson
+from arm2dof_mpc.runs.sweep import format_rate, read_results, wilson
 import numpy as np
-from sweeps import pct, sweep
+from sweeps import sweep
 
 # (row label, --set values) of one sweep each
 MISMATCH = [
@@ -83,7 +83,7 @@ def _rate(flags) -> str:
     flags = list(flags)
     k, n = int(sum(flags)), len(flags)
     lo, hi = wilson(k, n)
-    return pct((k, k / n if n else math.nan, lo, hi))
+    return format_rate((k, k / n if n else math.nan, lo, hi))
 
 
 def row(label: str, out: Path, cfg: str, seeds: str, start: str, sets: list[str],

@@ -20,7 +20,8 @@ import argparse
 from pathlib import Path
 import tempfile
 
-from sweeps import f, pct, sweep
+from arm2dof_mpc.runs.sweep import case_cells, format_value
+from sweeps import sweep
 
 NOISE = ','.join(f'[{v},{v},{v},{v}]' for v in (0.1, 0.2, 0.25, 0.3))
 GROUPS = {
@@ -60,10 +61,10 @@ def main() -> int:
                       sets)[0]
         for h, s in zip(hold, swing):
             label = ', '.join(f'{k} = {v}' for k, v in h['values'].items())
-            print(f'| {label} | {pct(h["falls"])} | {pct(h["rms_high"])} | '
-                  f'{pct(s["success"])} | {pct(s["reach_fast"])} | {pct(s["falls"])} | '
-                  f'{f(s["clearance_min"])} ({s["clearance_negative"]}) | '
-                  f'{f(s["omega_p95"], ".2f")} |', flush=True)
+            hc, sc = case_cells(h), case_cells(s)
+            print(f'| {label} | {hc["falls"]} | {hc["rms_high"]} | {sc["success"]} | '
+                  f'{sc["reach_fast"]} | {sc["falls"]} | {sc["clearance"]} | '
+                  f'{format_value(s["omega_p95"], ".2f")} |', flush=True)
     return 0
 
 

@@ -28,8 +28,9 @@ from arm2dof_mpc.control.estimate import as_estimate
 from arm2dof_mpc.control.mpc import MpcController
 from arm2dof_mpc.control.nlp import NlpSolver
 from arm2dof_mpc.runs.simulation import simulate
+from arm2dof_mpc.runs.sweep import format_rate, format_value
 import numpy as np
-from sweeps import CONFIG, f, pct, sweep
+from sweeps import CONFIG, sweep
 
 CONFIGS = {'default': ('default.yaml', 'near_obstacles.yaml'),
            'paper': ('paper.yaml', 'paper_near_obstacles.yaml')}
@@ -56,8 +57,9 @@ def quality(out: Path, args) -> None:
             reach = np.median([s['reach_median'] for s in sw])
             v = h['values']
             print(f'| {name} | {v["scheme"]} | {1e3 * v["transport_delay"]:g} | {h["n"]} | '
-                  f'{pct(h["falls"])} | {f(h["rms_median"], ".4f")} | {n} | {ok}/{n} | '
-                  f'{fast}/{n} | {f(reach, ".2f")} | {f(clear)} '
+                  f'{format_rate(h["falls"])} | {format_value(h["rms_median"], ".4f")} | '
+                  f'{n} | {ok}/{n} | {fast}/{n} | {format_value(reach, ".2f")} | '
+                  f'{format_value(clear)} '
                   f'({neg + h["clearance_negative"]}) |', flush=True)
 
 

@@ -16,7 +16,8 @@ import argparse
 from pathlib import Path
 import tempfile
 
-from sweeps import f, pct, sweep
+from arm2dof_mpc.runs.sweep import case_cells, format_rate, format_value
+from sweeps import sweep
 
 PAIRS = {'default': ('default.yaml', 'near_obstacles.yaml'),
          'paper': ('paper.yaml', 'paper_near_obstacles.yaml')}
@@ -40,13 +41,12 @@ def main() -> int:
             r = sweep(out / cfg[:-5], cfg, args.seeds, 'hanging')[0][0]
             k, p, lo, hi = r['rms_high']
             good = (r['n'] - k, 1 - p, 1 - hi, 1 - lo)
-            print(f'| {cfg} | {r["n"]} | {pct(r["success"])} | {pct(r["reach_fast"])} | '
-                  f'{pct(good)} | {pct(r["falls"])} | {f(r["clearance_min"])} '
-                  f'({r["clearance_negative"]}) | {f(r["omega_median"], ".2f")} / '
-                  f'{f(r["omega_p95"], ".2f")} / {f(r["omega_max"], ".2f")} | '
-                  f'{f(100 * r["omega_excess"], ".1f")} % of samples | {f(r["tau_max"], ".2f")}'
-                  f' | {f(r["reach_median"], ".1f")} / {f(r["reach_max"], ".1f")} |',
-                  flush=True)
+            c = case_cells(r)
+            print(f'| {cfg} | {c["runs"]} | {c["success"]} | {c["reach_fast"]} | '
+                  f'{format_rate(good)} | {c["falls"]} | {c["clearance"]} | {c["omega"]} | '
+                  f'{c["omega_excess"]} of samples | {c["tau_max"]} | '
+                  f'{format_value(r["reach_median"], ".1f")} / '
+                  f'{format_value(r["reach_max"], ".1f")} |', flush=True)
     return 0
 
 

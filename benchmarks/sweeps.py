@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Shared by the sweep benchmarks: run `arm2dof sweep`, read its cases back, print rates."""
+"""Shared by the sweep benchmarks: run `arm2dof sweep`, read its cases back (case_table rows)."""
 
 from __future__ import annotations
 
@@ -32,19 +32,6 @@ def sweep(out: Path, config: str, seeds: str, start: str, sets: list[str] = (),
     plan = plan_sweep(load_parameter_file(CONFIG / config), list(sets), seeds, start, duration,
                       config=str(CONFIG / config))
     return case_table(plan, read_results(out)), wall
-
-
-def pct(rate: tuple) -> str:
-    """Format a rate with its 95 % interval: 'p % [lo, hi]'."""
-    k, p, lo, hi = rate
-    if not math.isfinite(p):
-        return '-'
-    return f'{100 * p:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]'
-
-
-def f(v: float, fmt: str = '.3f') -> str:
-    """Format a number, or '-' when there is none."""
-    return format(v, fmt) if math.isfinite(v) else '-'
 
 
 def falls_per_minute(out: Path) -> tuple[int, float, float]:

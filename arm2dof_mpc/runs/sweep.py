@@ -28,8 +28,8 @@ import numpy as np
 
 __all__ = ['SweepPlan', 'parse_set', 'parse_seeds', 'plan_sweep', 'run_case', 'run_sweep',
            'read_results', 'case_table', 'wilson', 'TIMING_COLUMNS', 'RESULTS', 'REPORT', 'PLAN',
-           'STARTS',
-           'RMS_LIMIT', 'REACH_LIMIT']
+           'STARTS', 'RMS_LIMIT', 'REACH_LIMIT', 'case_cells', 'format_rate', 'format_value',
+           'REPORT_COLUMNS', 'write_report']
 
 RESULTS = 'results.csv'
 REPORT = 'report.md'
@@ -341,25 +341,54 @@ def _mean(rows: Sequence[Mapping[str, str]], key: str) -> float:
     return float(a.mean()) if a.size else math.nan
 
 
-def _pct(r: tuple) -> str:
-    k, p, lo, hi = r
+def format_rate(rate: tuple) -> str:
+    """Format a rate (k, share, lo, hi) with its 95 % interval: 'p % [lo, hi]' ('-': none)."""
+    k, p, lo, hi = rate
     if not math.isfinite(p):
         return '-'
     return f'{100 * p:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]'
 
 
-def _f(v: float, fmt: str = '.3f') -> str:
+def format_value(v: float, fmt: str = '.3f') -> str:
+    """Format a number, or '-' when there is none."""
     return format(v, fmt) if math.isfinite(v) else '-'
+
+
+def case_cells(row: Mapping[str, Any]) -> dict[str, str]:
+    """Return the report's cells of one case_table() row by column name (REPORT_COLUMNS)."""
+    f = format_value
+    return {
+        'runs': str(row['n']), 'success': format_rate(row['success']),
+        'reach_fast': format_rate(row['reach_fast']), 'falls': format_rate(row['falls']),
+        'rms_high': format_rate(row['rms_high']),
+        'rms': f'{f(row["rms_median"])} / {f(row["rms_p95"])}',
+        'clearance': f'{f(row["clearance_min"])} ({row["clearance_negative"]})',
+        'omega': (f'{f(row["omega_median"], ".2f")} / {f(row["omega_p95"], ".2f")} / '
+                  f'{f(row["omega_max"], ".2f")}'),
+        'omega_excess': f'{f(100 * row["omega_excess"], ".1f")} %',
+        'tau_max': f(row['tau_max'], '.2f'),
+        'saturation': f'{f(100 * row["saturation"], ".1f")} %',
+        'solve': (f'{f(row["solve_median"], ".2f")} / {f(row["solve_p95"], ".2f")} / '
+                  f'{f(row["solve_max"], ".1f")}'),
+        'fallbacks': str(row['fallbacks']),
+    }
+
+
+# the report's columns after the case and the swept values: name in case_cells -> heading
+REPORT_COLUMNS = {
+    'runs': 'runs', 'success': 'success', 'reach_fast': f'reach <= {REACH_LIMIT:g} s',
+    'falls': 'falls', 'rms_high': f'RMS > {RMS_LIMIT:g}', 'rms': 'RMS median / p95',
+    'clearance': 'min clearance (runs < 0)', 'omega': '|omega| max median / p95 / max',
+    'omega_excess': 'omega excess', 'tau_max': '|tau| max', 'saturation': 'at torque limit',
+    'solve': 'solve ms median / p95 / max', 'fallbacks': 'fallbacks',
+}
 
 
 def write_report(plan: SweepPlan, rows: Sequence[Mapping[str, str]], out: Path) -> Path:
     """Write report.md (one row per case, rates with 95 % intervals) and rates.png."""
     table = case_table(plan, rows)
     swept = plan.swept
-    head = ['case', *swept, 'runs', 'success', f'reach <= {REACH_LIMIT:g} s', 'falls',
-            f'RMS > {RMS_LIMIT:g}', 'RMS median / p95', 'min clearance (runs < 0)',
-            '|omega| max median / p95 / max', 'omega excess', '|tau| max', 'at torque limit',
-            'solve ms median / p95 / max', 'fallbacks']
+    head = ['case', *swept, *REPORT_COLUMNS.values()]
     lines = [f'# Sweep: {plan.start} runs of {plan.duration:g} s, seeds {plan.seeds[0]}..'
              f'{plan.seeds[-1]}', '',
              f'Config `{plan.config}`; every run `deterministic: true` (solves limited by '
@@ -368,17 +397,9 @@ def write_report(plan: SweepPlan, rows: Sequence[Mapping[str, str]], out: Path) 
              '', '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for row in table:
         vals = [str(row['values'].get(k, '')) for k in swept]
-        lines.append('| ' + ' | '.join([
-            str(row['case']), *vals, str(row['n']), _pct(row['success']),
-            _pct(row['reach_fast']), _pct(row['falls']), _pct(row['rms_high']),
-            f'{_f(row["rms_median"])} / {_f(row["rms_p95"])}',
-            f'{_f(row["clearance_min"])} ({row["clearance_negative"]})',
-            f'{_f(row["omega_median"], ".2f")} / {_f(row["omega_p95"], ".2f")} / '
-            f'{_f(row["omega_max"], ".2f")}',
-            f'{_f(100 * row["omega_excess"], ".1f")} %', _f(row['tau_max'], '.2f'),
-            f'{_f(100 * row["saturation"], ".1f")} %',
-            f'{_f(row["solve_median"], ".2f")} / {_f(row["solve_p95"], ".2f")} / '
-            f'{_f(row["solve_max"], ".1f")}', str(row['fallbacks'])]) + ' |')
+        cells = case_cells(row)
+        lines.append('| ' + ' | '.join([str(row['case']), *vals,
+                                        *(cells[k] for k in REPORT_COLUMNS)]) + ' |')
     path = Path(out) / REPORT
     path.write_text('\n'.join(lines) + '\n')
     if swept and any(row['n'] for row in table):
