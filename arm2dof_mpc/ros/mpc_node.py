@@ -1,6 +1,13 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""mpc_node: estimator + MPC as a ROS 2 node; one solve per /joint_states message."""
+"""
+mpc_node: the control loop as a ROS 2 node, driven by /joint_states and a watchdog timer.
+
+Each measurement goes to the MeasurementSupervisor, which rejects bad ones and has the
+ControlLoop (estimator, MPC, feedback scheme, safe stop) solve on the good ones at rate_hz
+(a faster sensor's samples in between are fused without a solve); the watchdog coasts on the
+prediction while one is overdue and stops commanding past max_measurement_gap.
+"""
 
 from __future__ import annotations
 
@@ -40,7 +47,13 @@ STOPPED_STATUS_PERIOD = 1.0  # [s] how often the ERROR status repeats while not 
 
 
 class MpcNode(Node):
-    """Wraps StateEstimator and MpcController; all control math lives in those classes."""
+    """
+    Messages in and out of a ControlLoop and its MeasurementSupervisor; no control math here.
+
+    The node converts /joint_states, times each solve against the deadline, publishes the
+    torque, the estimate, the plan, markers and /diagnostics, and runs the advanced-step
+    preparation for the next sample after publishing.
+    """
 
     def __init__(self) -> None:
         super().__init__(MPC_NODE)
@@ -144,7 +157,7 @@ class MpcNode(Node):
                 log.info(ev.text)
 
     def _publish(self, solved: Solved, t_start: float, now_ns: int) -> None:
-        """Publish the torque of a solve, then the estimate, plan, markers and diagnostics."""
+        """Publish the torque of a solve, then the rest; then prepare the next sample's plan."""
         sample, stamp_ns = solved.sample, solved.stamp_ns
         step = sample.step
         self.stop_reported = False
