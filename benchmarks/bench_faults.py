@@ -47,12 +47,30 @@ def _params(out: Path, settings: Settings) -> Path:
     return write_run_parameters(out, settings)
 
 
+def _start(system: fh.FaultSystem, recorder: bool = False) -> None:
+    """Start (the recorder,) mpc_node and sim_node, each once the one before is ready."""
+    if recorder:
+        system.start_recorder()
+    system.start('mpc_node')
+    system.start('sim_node')
+
+
+def _new_part(out: Path, settings: Settings
+              ) -> tuple[fh.FaultSystem, list[fh.CaseResult], list[str]]:
+    """Return a new system for one part of the matrix, its (empty) results and crashes."""
+    return fh.FaultSystem(out, _params(out, settings)), [], []
+
+
+def _crashes(system: fh.FaultSystem) -> list[str]:
+    """Return a line per node that ended although nobody stopped it."""
+    return [f'{name} ended with status {inst.child.returncode}'
+            for name in ('sim_node', 'mpc_node') for inst in system.instances.get(name, [])
+            if inst.stopped is None and not inst.child.alive()]
+
+
 def _finish(system: fh.FaultSystem, results: list[fh.CaseResult], crashes: list[str]) -> None:
     """Stop the recorder (SIGTERM), count bag losses per case, stop the nodes, note crashes."""
-    for name in ('sim_node', 'mpc_node'):
-        for inst in system.instances.get(name, []):
-            if inst.stopped is None and not inst.child.alive():
-                crashes.append(f'{name} ended with status {inst.child.returncode}')
+    crashes += _crashes(system)
     if system.instances.get('record'):
         code = system.stop_recorder(signal.SIGTERM)
         readable, found, _ = fh.bag_state(system.bag)
@@ -74,12 +92,9 @@ def _finish(system: fh.FaultSystem, results: list[fh.CaseResult], crashes: list[
 
 def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], list[str]]:
     """Bad measurements, gaps, bad commands, reset and restarts under one recorder."""
-    system = fh.FaultSystem(out, _params(out, settings))
-    results: list[fh.CaseResult] = []
-    crashes: list[str] = []
+    system, results, crashes = _new_part(out, settings)
     try:
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system)
         system.witness.wait_matched()
         if system.wait_upright(60.0) is None:
             _say('faults: the arm did not swing up before the faults; results below are weak')
@@ -126,9 +141,7 @@ def solver_systems(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
         system = fh.FaultSystem(sub, _params(sub, settings), mpc_args=args)
         case: list[fh.CaseResult] = []
         try:
-            system.start_recorder()
-            system.start('mpc_node')
-            system.start('sim_node')
+            _start(system, recorder=True)
             res = fh.solver_case(system, name, injected, seconds, recover)
             case.append(res)
         finally:
@@ -152,9 +165,7 @@ def load_case(out: Path, settings: Settings, deadline: float, crashes: list[str]
                         'measurements at 50 Hz', 0)
     case = [res]
     try:
-        system.start_recorder()
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system, recorder=True)
         t0 = time.monotonic()
         time.sleep(10.0)
         end = time.monotonic()
@@ -184,12 +195,9 @@ def load_case(out: Path, settings: Settings, deadline: float, crashes: list[str]
 
 def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], list[str]]:
     """SIGINT/SIGTERM to the recorder at many moments; bad output paths."""
-    system = fh.FaultSystem(out, _params(out, settings))
-    results: list[fh.CaseResult] = []
-    crashes: list[str] = []
+    system, results, crashes = _new_part(out, settings)
     try:
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system)
         moments = (0.0, 0.05, 0.1, 0.15, 0.25, 0.4, 0.8, 1.5, 3.0, 6.0)
         for i, delay in enumerate(moments):
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -200,10 +208,7 @@ def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
             results.append(fh.recorder_path_case(system, label, path, prepare))
             _say('  ' + results[-1].line())
     finally:
-        for name in ('sim_node', 'mpc_node'):
-            for inst in system.instances.get(name, []):
-                if inst.stopped is None and not inst.child.alive():
-                    crashes.append(f'{name} ended with status {inst.child.returncode}')
+        crashes += _crashes(system)
         codes = system.close()
         crashes += [f'{n} ended with status {c}' for n, c in codes.items()
                     if c != 0 and n != 'record']
@@ -223,9 +228,7 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
     ok = False
     rss: dict[str, list[tuple[float, int]]] = {'sim_node': [], 'mpc_node': [], 'record': []}
     try:
-        system.start_recorder()
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system, recorder=True)
         t0 = time.monotonic()
         reach = system.wait_upright(60.0, since=t0)
         end = t0 + minutes * 60.0

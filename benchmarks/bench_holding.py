@@ -13,12 +13,11 @@ Usage: python benchmarks/bench_holding.py [--seeds 1000..1199] [--out DIR]
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
-import tempfile
 
-from arm2dof_mpc.runs.sweep import case_cells, format_value, read_results, TIMING_COLUMNS
-from sweeps import falls_per_minute, sweep
+from arm2dof_mpc.runs.sweep import (case_cells, format_value, read_results, table_head, table_row,
+                                    TIMING_COLUMNS)
+from sweeps import falls_per_minute, out_folder, sweep, sweep_parser
 
 
 def _rows(out: Path) -> list:
@@ -28,16 +27,14 @@ def _rows(out: Path) -> list:
 
 def main() -> int:
     """Print the table."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap = sweep_parser(__doc__)
     ap.add_argument('--seeds', default='1000..1199')
-    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_holding_'))
+    out = out_folder(args, 'holding')
     print(f'# holding, 10 s from the target, seeds {args.seeds}, noise std 0.25, 10 Hz '
           f'(sweeps in {out})')
-    print('| config | runs | falls | RMS > 0.15 rad | RMS median / p95 | at torque limit | '
-          'max true omega median / p95 | time in box |')
-    print('|---|---|---|---|---|---|---|---|')
+    print(table_head(['config', 'runs', 'falls', 'RMS > 0.15 rad', 'RMS median / p95',
+                      'at torque limit', 'max true omega median / p95', 'time in box']))
     walls = {}
     for cfg, workers in (('default.yaml', 2), ('default.yaml', 1), ('paper.yaml', 2)):
         name = f'{cfg[:-5]}-w{workers}'
@@ -47,10 +44,10 @@ def main() -> int:
             continue
         r = table[0]
         c = case_cells(r)
-        print(f'| {cfg} | {c["runs"]} | {c["falls"]} | {c["rms_high"]} | {c["rms"]} | '
-              f'{c["saturation"]} | {format_value(r["omega_median"], ".2f")} / '
-              f'{format_value(r["omega_p95"], ".2f")} | {format_value(r["box_mean"], ".2f")} |',
-              flush=True)
+        omega = (f'{format_value(r["omega_median"], ".2f")} / '
+                 f'{format_value(r["omega_p95"], ".2f")}')
+        print(table_row([cfg, *(c[k] for k in ('runs', 'falls', 'rms_high', 'rms', 'saturation')),
+                         omega, format_value(r['box_mean'], '.2f')]), flush=True)
     same = _rows(out / 'default-w1') == _rows(out / 'default-w2')
     print(f'\nwall time of the default sweep: 1 worker {walls["default-w1"]:.0f} s, 2 workers '
           f'{walls["default-w2"]:.0f} s; rows identical (outside the wall-time columns): '

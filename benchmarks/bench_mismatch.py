@@ -29,14 +29,12 @@ inside an object and the speed excess (paired: the same noise, so small changes 
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
-import tempfile
 
 from arm2dof_mpc.runs.sweep import format_rate, read_results, wilson
 import numpy as np
-from sweeps import sweep
+from sweeps import out_folder, sweep, sweep_parser
 
 # (row label, --set values) of one sweep each
 MISMATCH = [
@@ -163,20 +161,19 @@ HEADER = ('| plant | runs | success | reach <= 3 s | reach <= 4 s | runs with a 
 
 def main() -> int:
     """Print the tables."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap = sweep_parser(__doc__)
     ap.add_argument('--swing-seeds', default='1000..1099')
     ap.add_argument('--hold-seeds', default='1000..1199')
     ap.add_argument('--mismatch-hold-seeds', default='1000..1099')
     ap.add_argument('--mujoco-seeds', default='1000..1019')
     ap.add_argument('--only', default='exact,mismatch,hold,oracle,stress,mujoco')
     ap.add_argument('--workers', type=int, default=2)
-    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     ap.add_argument('--against', default=None,
                     help='an earlier --out: compare every row run by run with it')
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='a parameter over every row (repeatable), e.g. sensor_rate_hz=20')
     args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_mismatch_'))
+    out = out_folder(args, 'mismatch')
     only = args.only.split(',')
     sw, hd, mh = args.swing_seeds, args.hold_seeds, args.mismatch_hold_seeds
     print(f'# the controller on arms unlike its model; sweeps in {out}; 10 s runs, 10 Hz, '

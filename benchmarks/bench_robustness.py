@@ -16,12 +16,9 @@ Usage: python benchmarks/bench_robustness.py [--hold-seeds 1000..1099]
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-import tempfile
 
-from arm2dof_mpc.runs.sweep import case_cells, format_value
-from sweeps import sweep
+from arm2dof_mpc.runs.sweep import case_cells, format_value, table_head, table_row
+from sweeps import out_folder, sweep, sweep_parser
 
 NOISE = ','.join(f'[{v},{v},{v},{v}]' for v in (0.1, 0.2, 0.25, 0.3))
 GROUPS = {
@@ -42,18 +39,17 @@ GROUPS = {
 
 def main() -> int:
     """Print the table."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap = sweep_parser(__doc__)
     ap.add_argument('--hold-seeds', default='1000..1099')
     ap.add_argument('--swing-seeds', default='1000..1049')
     ap.add_argument('--only', default=','.join(GROUPS))
-    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_robustness_'))
+    out = out_folder(args, 'robustness')
     print(f'# robustness, config/default.yaml (far objects): holding seeds {args.hold_seeds}, '
           f'swing-up seeds {args.swing_seeds}, 10 s runs (sweeps in {out})')
-    print('| change | holding: falls | RMS > 0.15 | swing-up: success | reach <= 3 s | falls | '
-          'min clearance m (runs < 0) | max true omega p95 |')
-    print('|---|---|---|---|---|---|---|---|')
+    print(table_head(['change', 'holding: falls', 'RMS > 0.15', 'swing-up: success',
+                      'reach <= 3 s', 'falls', 'min clearance m (runs < 0)',
+                      'max true omega p95']))
     for name in args.only.split(','):
         sets = GROUPS[name]
         hold = sweep(out / f'{name}-hold', 'default.yaml', args.hold_seeds, 'target', sets)[0]
@@ -62,9 +58,9 @@ def main() -> int:
         for h, s in zip(hold, swing):
             label = ', '.join(f'{k} = {v}' for k, v in h['values'].items())
             hc, sc = case_cells(h), case_cells(s)
-            print(f'| {label} | {hc["falls"]} | {hc["rms_high"]} | {sc["success"]} | '
-                  f'{sc["reach_fast"]} | {sc["falls"]} | {sc["clearance"]} | '
-                  f'{format_value(s["omega_p95"], ".2f")} |', flush=True)
+            print(table_row([label, hc['falls'], hc['rms_high'], sc['success'], sc['reach_fast'],
+                             sc['falls'], sc['clearance'], format_value(s['omega_p95'], '.2f')]),
+                  flush=True)
     return 0
 
 

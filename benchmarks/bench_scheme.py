@@ -17,10 +17,8 @@ Usage: python benchmarks/bench_scheme.py [--hold-seeds 1000..1199] [--swing-seed
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
-import tempfile
 
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control import scheme
@@ -28,9 +26,9 @@ from arm2dof_mpc.control.estimate import as_estimate
 from arm2dof_mpc.control.mpc import MpcController
 from arm2dof_mpc.control.nlp import NlpSolver
 from arm2dof_mpc.runs.simulation import simulate
-from arm2dof_mpc.runs.sweep import format_rate, format_value
+from arm2dof_mpc.runs.sweep import format_rate, format_value, table_head, table_row
 import numpy as np
-from sweeps import CONFIG, sweep
+from sweeps import CONFIG, out_folder, sweep, sweep_parser
 
 CONFIGS = {'default': ('default.yaml', 'near_obstacles.yaml'),
            'paper': ('paper.yaml', 'paper_near_obstacles.yaml')}
@@ -40,9 +38,9 @@ def quality(out: Path, args) -> None:
     """Run the sweeps of part 1 and print their table."""
     axis = (f'scheme+transport_delay=[advanced-step,0.0],[on-arrival,0.0],'
             f'[advanced-step,{args.as_delay}],[on-arrival,{args.oa_delay}]')
-    print('| config | scheme | delay ms | holding runs | falls | RMS median | swing-up runs | '
-          'success | reach <= 3 s | reach median s | min TRUE clearance m (runs < 0) |')
-    print('|---|---|---|---|---|---|---|---|---|---|---|')
+    print(table_head(['config', 'scheme', 'delay ms', 'holding runs', 'falls', 'RMS median',
+                      'swing-up runs', 'success', 'reach <= 3 s', 'reach median s',
+                      'min TRUE clearance m (runs < 0)']))
     for name, (far, near) in CONFIGS.items():
         hold = sweep(out / f'{name}-hold', far, args.hold_seeds, 'target', [axis])[0]
         swings = [sweep(out / f'{name}-{cfg[:-5]}-swing', cfg, args.swing_seeds, 'hanging',
@@ -56,11 +54,11 @@ def quality(out: Path, args) -> None:
             clear = min(min(s['clearance_min'] for s in sw), h['clearance_min'])
             reach = np.median([s['reach_median'] for s in sw])
             v = h['values']
-            print(f'| {name} | {v["scheme"]} | {1e3 * v["transport_delay"]:g} | {h["n"]} | '
-                  f'{format_rate(h["falls"])} | {format_value(h["rms_median"], ".4f")} | '
-                  f'{n} | {ok}/{n} | {fast}/{n} | {format_value(reach, ".2f")} | '
-                  f'{format_value(clear)} '
-                  f'({neg + h["clearance_negative"]}) |', flush=True)
+            print(table_row([name, v['scheme'], f'{1e3 * v["transport_delay"]:g}', str(h['n']),
+                             format_rate(h['falls']), format_value(h['rms_median'], '.4f'),
+                             str(n), f'{ok}/{n}', f'{fast}/{n}', format_value(reach, '.2f'),
+                             f'{format_value(clear)} ({neg + h["clearance_negative"]})']),
+                  flush=True)
 
 
 def accuracy(seeds: range) -> None:
@@ -101,12 +99,11 @@ def accuracy(seeds: range) -> None:
     print(f'\n# feedback torque against an exact re-solve at the same estimate (IPOPT tol '
           f'1e-8), seeds {seeds.start}..{seeds.stop - 1} x holding + far swing-up, default '
           f'weights: {err.size} samples')
-    print('| path | share | error N m median / p99 / max |')
-    print('|---|---|---|')
+    print(table_head(['path', 'share', 'error N m median / p99 / max']))
     for p in ['all', *sorted(set(paths))]:
         e = err if p == 'all' else err[paths == p]
-        print(f'| {p} | {100 * e.size / err.size:.1f} % | {np.median(e):.2g} / '
-              f'{np.percentile(e, 99):.2g} / {e.max():.2g} |')
+        print(table_row([p, f'{100 * e.size / err.size:.1f} %',
+                         f'{np.median(e):.2g} / {np.percentile(e, 99):.2g} / {e.max():.2g}']))
 
 
 _EXACT: dict = {}
@@ -120,7 +117,7 @@ def _exact(ocp):
 
 def main() -> int:
     """Print both tables."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap = sweep_parser(__doc__)
     ap.add_argument('--hold-seeds', default='1000..1199')
     ap.add_argument('--swing-seeds', default='1000..1009')
     ap.add_argument('--as-delay', type=float, default=0.004,
@@ -128,9 +125,8 @@ def main() -> int:
     ap.add_argument('--oa-delay', type=float, default=0.012,
                     help='[s] on-arrival: stamp -> command in the ROS system')
     ap.add_argument('--skip-accuracy', action='store_true')
-    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_scheme_'))
+    out = out_folder(args, 'scheme')
     print(f'# advanced-step vs on-arrival: holding seeds {args.hold_seeds}, swing-up seeds '
           f'{args.swing_seeds} far + near, 10 s, noise std 0.25 (sweeps in {out})')
     quality(out, args)

@@ -12,12 +12,9 @@ Usage: python benchmarks/bench_swingup.py [--seeds 1000..1099] [--configs defaul
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-import tempfile
 
-from arm2dof_mpc.runs.sweep import case_cells, format_rate, format_value
-from sweeps import sweep
+from arm2dof_mpc.runs.sweep import case_cells, format_rate, format_value, table_head, table_row
+from sweeps import out_folder, sweep, sweep_parser
 
 PAIRS = {'default': ('default.yaml', 'near_obstacles.yaml'),
          'paper': ('paper.yaml', 'paper_near_obstacles.yaml')}
@@ -25,28 +22,27 @@ PAIRS = {'default': ('default.yaml', 'near_obstacles.yaml'),
 
 def main() -> int:
     """Print the table."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap = sweep_parser(__doc__)
     ap.add_argument('--seeds', default='1000..1099')
     ap.add_argument('--configs', default='default', help='default and/or paper')
-    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
     args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix='arm2dof_bench_swingup_'))
+    out = out_folder(args, 'swingup')
     print(f'# swing-up, 10 s from hanging, seeds {args.seeds}, noise std 0.25 (sweeps in {out})')
-    print('| config | runs | success | reach <= 3 s | RMS <= 0.15 | falls | min clearance m '
-          '(runs < 0) | max true omega median / p95 / max | omega > omega_max | '
-          'max tau | reach median / max s |')
-    print('|---|---|---|---|---|---|---|---|---|---|---|')
+    print(table_head(['config', 'runs', 'success', 'reach <= 3 s', 'RMS <= 0.15', 'falls',
+                      'min clearance m (runs < 0)', 'max true omega median / p95 / max',
+                      'omega > omega_max', 'max tau', 'reach median / max s']))
     for which in args.configs.split(','):
         for cfg in PAIRS[which]:
             r = sweep(out / cfg[:-5], cfg, args.seeds, 'hanging')[0][0]
             k, p, lo, hi = r['rms_high']
             good = (r['n'] - k, 1 - p, 1 - hi, 1 - lo)
             c = case_cells(r)
-            print(f'| {cfg} | {c["runs"]} | {c["success"]} | {c["reach_fast"]} | '
-                  f'{format_rate(good)} | {c["falls"]} | {c["clearance"]} | {c["omega"]} | '
-                  f'{c["omega_excess"]} of samples | {c["tau_max"]} | '
-                  f'{format_value(r["reach_median"], ".1f")} / '
-                  f'{format_value(r["reach_max"], ".1f")} |', flush=True)
+            reach = (f'{format_value(r["reach_median"], ".1f")} / '
+                     f'{format_value(r["reach_max"], ".1f")}')
+            print(table_row([cfg, c['runs'], c['success'], c['reach_fast'], format_rate(good),
+                             c['falls'], c['clearance'], c['omega'],
+                             f'{c["omega_excess"]} of samples', c['tau_max'], reach]),
+                  flush=True)
     return 0
 
 

@@ -4,10 +4,12 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 from pathlib import Path
 import subprocess
 import sys
+import tempfile
 import time
 
 from arm2dof_mpc.config import load_parameter_file
@@ -32,6 +34,18 @@ def sweep(out: Path, config: str, seeds: str, start: str, sets: list[str] = (),
     plan = plan_sweep(load_parameter_file(CONFIG / config), list(sets), seeds, start, duration,
                       config=str(CONFIG / config))
     return case_table(plan, read_results(out)), wall
+
+
+def sweep_parser(doc: str) -> argparse.ArgumentParser:
+    """Return a sweep benchmark's argument parser (its docstring's line 2, and --out)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[1])
+    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
+    return ap
+
+
+def out_folder(args: argparse.Namespace, name: str) -> Path:
+    """Return the --out folder, or a new temporary one for the benchmark `name`."""
+    return Path(args.out or tempfile.mkdtemp(prefix=f'arm2dof_bench_{name}_'))
 
 
 def falls_per_minute(out: Path) -> tuple[int, float, float]:

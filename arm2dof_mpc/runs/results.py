@@ -92,20 +92,18 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
 def time_figures(feedback_ms: np.ndarray, preparation_ms: np.ndarray, settings: Settings
                  ) -> dict[str, Any]:
     """feedback_ms_* (measurement to torque) and preparation_ms_* of a run's samples."""
-    out: dict[str, Any] = {}
-    fb = np.asarray(feedback_ms, float)
-    fb = fb[np.isfinite(fb)]
-    if fb.size:
-        out.update({'feedback_ms_median': float(np.median(fb)),
-                    'feedback_ms_p99': float(np.percentile(fb, 99)),
-                    'feedback_ms_max': float(fb.max())})
-    prep = np.asarray(preparation_ms, float)
-    prep = prep[np.isfinite(prep)]
-    if prep.size:
-        out.update({'preparation_ms_median': float(np.median(prep)),
-                    'preparation_ms_p95': float(np.percentile(prep, 95)),
-                    'preparation_ms_max': float(prep.max())})
-    return out
+    return {**_spread(feedback_ms, 'feedback_ms', 99),
+            **_spread(preparation_ms, 'preparation_ms', 95)}
+
+
+def _spread(values: np.ndarray, name: str, q: int) -> dict[str, float]:
+    """Return name_median, name_p{q} and name_max of the finite values ({} if none)."""
+    a = np.asarray(values, float)
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return {}
+    return {f'{name}_median': float(np.median(a)), f'{name}_p{q}': float(np.percentile(a, q)),
+            f'{name}_max': float(a.max())}
 
 
 def holding_keys(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,

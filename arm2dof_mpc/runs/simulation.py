@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Closed loop in one process: the simulated plant (with sensor noise) and mpc_node's ControlLoop."""
+"""Closed loop in one process: the simulated plant (with sensor noise) and the ControlLoop."""
 
 from __future__ import annotations
 

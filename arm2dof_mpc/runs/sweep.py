@@ -29,7 +29,7 @@ import numpy as np
 __all__ = ['SweepPlan', 'parse_set', 'parse_seeds', 'plan_sweep', 'run_case', 'run_sweep',
            'read_results', 'case_table', 'wilson', 'TIMING_COLUMNS', 'RESULTS', 'REPORT', 'PLAN',
            'STARTS', 'RMS_LIMIT', 'REACH_LIMIT', 'case_cells', 'format_rate', 'format_value',
-           'REPORT_COLUMNS', 'write_report']
+           'REPORT_COLUMNS', 'write_report', 'table_head', 'table_row']
 
 RESULTS = 'results.csv'
 REPORT = 'report.md'
@@ -374,6 +374,16 @@ def case_cells(row: Mapping[str, Any]) -> dict[str, str]:
     }
 
 
+def table_row(cells: Iterable[str]) -> str:
+    """Return one row of a Markdown table."""
+    return '| ' + ' | '.join(cells) + ' |'
+
+
+def table_head(columns: Sequence[str]) -> str:
+    """Return the heading row of a Markdown table and its rule (two lines)."""
+    return table_row(columns) + '\n|' + '---|' * len(columns)
+
+
 # the report's columns after the case and the swept values: name in case_cells -> heading
 REPORT_COLUMNS = {
     'runs': 'runs', 'success': 'success', 'reach_fast': f'reach <= {REACH_LIMIT:g} s',
@@ -394,12 +404,11 @@ def write_report(plan: SweepPlan, rows: Sequence[Mapping[str, str]], out: Path) 
              f'Config `{plan.config}`; every run `deterministic: true` (solves limited by '
              'iterations, not wall time). Rates are shares of runs with binomial 95 % '
              f'(Wilson) intervals; a fall: an angle error beyond 0.5 rad after the first reach.',
-             '', '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+             '', table_head(head)]
     for row in table:
         vals = [str(row['values'].get(k, '')) for k in swept]
         cells = case_cells(row)
-        lines.append('| ' + ' | '.join([str(row['case']), *vals,
-                                        *(cells[k] for k in REPORT_COLUMNS)]) + ' |')
+        lines.append(table_row([str(row['case']), *vals, *(cells[k] for k in REPORT_COLUMNS)]))
     path = Path(out) / REPORT
     path.write_text('\n'.join(lines) + '\n')
     if swept and any(row['n'] for row in table):
