@@ -65,7 +65,8 @@ class CaseResult:
                 f'lost in bag: {lost}{flag}')
 
 
-def _judge(system: FaultSystem, res: CaseResult, end: float, recover: bool = False) -> None:
+def _judge_upright(system: FaultSystem, res: CaseResult, end: float,
+                   recover: bool = False) -> None:
     """Wait for and fill in upright_after (and recovered_s when the arm was dropped)."""
     if recover:
         t = system.wait_upright(RECOVERY_TIMEOUT, since=end)
@@ -123,7 +124,7 @@ def run_case(system: FaultSystem, case: Case) -> CaseResult:
                       else counter_change(before, system.settled(end)))
     case.judge(res)
     if case.upright != 'none':
-        _judge(system, res, end, recover=case.upright == 'recover')
+        _judge_upright(system, res, end, recover=case.upright == 'recover')
     res.bad_commands = system.bad_commands(t0, res.window[1], injected=case.own_commands)
     return res
 
@@ -356,7 +357,7 @@ def solver_case(system: FaultSystem, name: str, injected: str, seconds: float,
             res.did += f'; {ok_after} of {len(after)} solves OK afterwards'
             res.ok = res.ok and ok_after >= 1
             res.window = (injected_at[0], last)
-            _judge(system, res, last, recover=True)
+            _judge_upright(system, res, last, recover=True)
 
     def inject(before: dict[str, str]) -> int:
         time.sleep(seconds)  # the fault is in mpc_node's parameters: watch it for a while
