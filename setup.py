@@ -26,7 +26,7 @@ setup(
                  '(CasADi + IPOPT).'),
     license='Apache-2.0',
     # colcon test runs pytest when setup.py names it as a test dependency (else unittest);
-    # mujoco: the optional plant engine (plant_engine: mujoco, control/mujoco_engine.py),
+    # mujoco: the optional plant engine (plant_engine: mujoco, sim/mujoco_engine.py),
     # oldest version tested 3.14.0 (requirements.txt pins what `make venv` installs)
     extras_require={'test': ['pytest'], 'mujoco': ['mujoco>=3.14']},
     entry_points={

@@ -3,7 +3,7 @@
 """
 Stage-wise (Riccati) solver of the equality-constrained KKT system of an optimal control problem.
 
-The independent reference of the feedback law's stage-wise sensitivity (control/stage_kkt.py
+The independent reference of the feedback law's stage-wise sensitivity (solvers/stage_kkt.py
 solves the same system by a sparse factorisation in C; this recursion in numpy checks it and
 its second-order verdict, test/test_stage_sensitivity.py). Measured 14-67 ms at N = 100 on
 the shared machine, Python overhead per stage (benchmarks/bench_sensitivity.py): too slow for

@@ -7,7 +7,7 @@ The stage blocks of a MultipleShooting NLP for arm2dof_tools/riccati.py (test an
   multiplier sensitivities its active-set check uses; the ONE function that reads
   FeedbackLaw's dense parts (`kkt.evaluate`, `ActiveSet`, `kkt.solve`).
 - `stage_reference`: the same from the feedback law's stage-wise path (its `stage` part:
-  control/stage_sensitivity.py), for the comparison.
+  control/feedback/sensitivity.py), for the comparison.
 - `stage_problem`: a riccati.StageProblem from the dense Hessian and Jacobian in the NLP's
   ordering (every entry checked to lie in a stage block); `to_nlp` maps the Riccati
   solution back to the NLP's ordering and CasADi's multiplier signs.
@@ -30,7 +30,7 @@ __all__ = ['dense_reference', 'stage_reference', 'stage_layout', 'stage_problem'
 
 def dense_reference(law, w, lam_x, lam_g, p) -> dict:
     """Return the dense KKT data, active set, S and multiplier sensitivities of FeedbackLaw."""
-    from arm2dof_mpc.control.advanced_step import ActiveSet
+    from arm2dof_mpc.control.feedback.feedback_law import ActiveSet
 
     H, J, g = (np.array(a) for a in law.kkt.evaluate(w, p, lam_g))
     act = ActiveSet.of(law.kkt, w, lam_x, lam_g, g, law.weak_tol)
@@ -53,7 +53,7 @@ def dense_reference(law, w, lam_x, lam_g, p) -> dict:
 
 def stage_reference(law, w, lam_x, lam_g, p) -> dict:
     """Return the stage-wise path's active set, verdict, S and multiplier sensitivities."""
-    from arm2dof_mpc.control.advanced_step import ActiveSet
+    from arm2dof_mpc.control.feedback.feedback_law import ActiveSet
 
     g = law.stage.evaluate(w, p, lam_g)
     act = ActiveSet.of(law.stage, w, lam_x, lam_g, g, law.weak_tol)

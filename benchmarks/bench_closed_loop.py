@@ -16,7 +16,7 @@ from pathlib import Path
 import time
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 

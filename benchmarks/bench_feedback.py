@@ -29,8 +29,8 @@ import os
 from pathlib import Path
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.advanced_step import FeedbackLaw
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
+from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import sys
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.estimator import StateEstimator
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
 from arm2dof_mpc.control.model import NU, NX
 import numpy as np
 

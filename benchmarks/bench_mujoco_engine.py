@@ -5,7 +5,7 @@ MuJoCo as the plant's engine against the package's own RK4 plant: accuracy and s
 
 A swing driven by a torque profile held over 0.1 s samples (the controller's zero-order hold)
 for `--duration` s from hanging, no friction: the package's plant (RK4 at plant_dt = 1 ms,
-`control/plant.py`), the MuJoCo engine (`control/mujoco_engine.py`) with each integrator at
+`sim/plant.py`), the MuJoCo engine (`sim/mujoco_engine.py`) with each integrator at
 1 ms, both against a reference (the package's RK4 at 1/20 of the step). Then the wall time
 per simulated second of each, in 0.1 s calls as the plant makes them. Figures, not a test.
 Usage: python benchmarks/bench_mujoco_engine.py [--duration 5] [--repeats 5]
@@ -20,7 +20,7 @@ import time
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import ArmParams
-from arm2dof_mpc.control.plant import make_plant, Rk4Engine
+from arm2dof_mpc.sim.plant import make_plant, Rk4Engine
 import numpy as np
 
 SAMPLE = 0.1   # [s] the controller's sample time (torque held)
@@ -87,7 +87,7 @@ def main() -> int:
     args = parser.parse_args()
     try:
         import mujoco
-        from arm2dof_mpc.control.mujoco_engine import default_urdf, MujocoEngine
+        from arm2dof_mpc.sim.mujoco_engine import default_urdf, MujocoEngine
     except ImportError as exc:
         print(f'MuJoCo not installed ({exc}): nothing to measure')
         return 0

@@ -12,7 +12,6 @@ import time
 
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control import open_loop
-
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_S = 51.6     # [s] the paper's open-loop solve
 TARGET_S = 0.5     # [s] target for the far-object median on a 2-core machine

@@ -25,9 +25,9 @@ from pathlib import Path
 import time
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control import nlp as nlp_module
-from arm2dof_mpc.control.advanced_step import FeedbackLaw
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.solvers import nlp as nlp_module
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 

@@ -21,10 +21,10 @@ import math
 from pathlib import Path
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control import scheme
-from arm2dof_mpc.control.estimate import as_estimate
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.nlp import NlpSolver
+from arm2dof_mpc.control.estimation.estimate import as_estimate
+from arm2dof_mpc.control.loop import advanced_step as scheme
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.solvers.nlp import NlpSolver
 from arm2dof_mpc.runs.simulation import simulate
 from arm2dof_mpc.runs.sweep import format_rate, format_value, table_head, table_row
 import numpy as np

@@ -42,9 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.append(str(ROOT))  # arm2dof_tools: development tooling, not installed with the package
 
 from arm2dof_mpc.config import load_settings  # noqa: E402
-from arm2dof_mpc.control.advanced_step import ActiveSet, FeedbackLaw  # noqa: E402
-from arm2dof_mpc.control.mpc import MpcController  # noqa: E402
-from arm2dof_mpc.control.nlp import NlpSolver  # noqa: E402
+from arm2dof_mpc.control.feedback.feedback_law import ActiveSet, FeedbackLaw  # noqa: E402
+from arm2dof_mpc.control.mpc.controller import MpcController  # noqa: E402
+from arm2dof_mpc.control.solvers.nlp import NlpSolver  # noqa: E402
 from arm2dof_tools import riccati  # noqa: E402
 from arm2dof_tools.stage_blocks import (  # noqa: E402
     dense_reference, stage_problem, x0_directions)

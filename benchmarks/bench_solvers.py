@@ -33,10 +33,10 @@ import time
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import open_loop
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.nlp import NlpSolver
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.solvers import make_solver
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.factory import make_solver
+from arm2dof_mpc.control.solvers.nlp import NlpSolver
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 

@@ -5,9 +5,9 @@
 import math
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.advanced_step import FeedbackLaw
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.nlp import NlpSolver
+from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.solvers.nlp import NlpSolver
 from conftest import CONFIG
 import numpy as np
 import pytest
@@ -232,7 +232,7 @@ def test_first_stage_qp_equals_the_exact_qp_over_the_horizon(far, x, dx):
 
 def test_box_qp_matches_brute_force():
     """The 2-torque box QP in the forces: the minimiser of the convex QP in du_0."""
-    from arm2dof_mpc.control.stage_sensitivity import box_qp
+    from arm2dof_mpc.control.feedback.sensitivity import box_qp
 
     rng = np.random.default_rng(1)
     for _ in range(200):

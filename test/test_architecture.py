@@ -145,9 +145,9 @@ def test_installed_package_has_no_development_tooling(tmp_path):
 # one home each: the problem's parameter layout, plant construction; function size
 # ---------------------------------------------------------------------------
 
-LAYOUT_HOME = 'arm2dof_mpc/control/problem.py'
-LAYOUT_OWNER = 'arm2dof_mpc/control/ocp.py'      # the transcription builds the one layout
-PLANT_FACTORY = 'arm2dof_mpc/control/plant.py'
+LAYOUT_HOME = 'arm2dof_mpc/control/problem/parameters.py'
+LAYOUT_OWNER = 'arm2dof_mpc/control/problem/transcription.py'  # builds the one layout
+PLANT_FACTORY = 'arm2dof_mpc/sim/plant.py'
 PLANT_CLASSES = ('SimulatedArm',)                 # nowhere but in the factory
 ENGINE_CLASSES = ('Rk4Engine', 'MujocoEngine')    # in the package: only in the factory too
 MAX_FUNCTION_LINES = 60
@@ -173,8 +173,8 @@ def _called(node: ast.AST) -> str | None:
 
 
 def layout_violations(name: str, source: str) -> list[str]:
-    """Places in one file that define the NLP's parameter layout outside control/problem.py."""
-    from arm2dof_mpc.control.problem import FIELDS
+    """Places in one file that define the NLP's parameter layout outside its home module."""
+    from arm2dof_mpc.control.problem.parameters import FIELDS
 
     if name == LAYOUT_HOME:
         return []
@@ -205,7 +205,7 @@ def plant_violations(name: str, source: str) -> list[str]:
 
 
 def test_parameter_layout_lives_in_one_module():
-    """Only control/problem.py lays out the NLP's parameters (ocp.py builds its one layout)."""
+    """Only problem/parameters.py lays out the NLP's parameters (transcription.py builds one)."""
     bad = [v for name, src in _sources().items() for v in layout_violations(name, src)]
     assert not bad, bad
     # the check itself finds the ways the layout was once defined elsewhere
@@ -215,7 +215,7 @@ def test_parameter_layout_lives_in_one_module():
 
 
 def test_plants_are_built_by_the_factory():
-    """Check that SimulatedArm (and the package's engines) are built by control/plant.py only."""
+    """Check that SimulatedArm (and the package's engines) are built by sim/plant.py only."""
     bad = [v for name, src in _sources().items() for v in plant_violations(name, src)]
     assert not bad, bad
     assert plant_violations('x.py', 'p = SimulatedArm(engine, x0, 10.0, std)')

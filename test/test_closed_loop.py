@@ -8,12 +8,12 @@ import subprocess
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.estimator import StateEstimator
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.ocp import weight_matrix
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.problem.transcription import weight_matrix
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.simulation import simulate
+from arm2dof_mpc.sim.plant import make_plant
 from conftest import CONFIG, venv_bin
 import numpy as np
 import pytest

@@ -5,9 +5,9 @@
 from __future__ import annotations
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.estimator import StateEstimator
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
 from arm2dof_mpc.control.model import ArmParams
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.sim.plant import make_plant
 import numpy as np
 
 STD = [0.25] * 4

@@ -10,7 +10,7 @@ import signal
 import time
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.supervisor import REJECT_KINDS
+from arm2dof_mpc.control.loop.supervisor import REJECT_KINDS
 from arm2dof_mpc.ros.recorder import parse_counts
 from arm2dof_mpc.runs.bag import BagSink, read_messages, topic_counts
 from arm2dof_mpc.runs.run_folder import write_run_parameters

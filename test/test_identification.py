@@ -1,18 +1,18 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""The arm fitted to recorded runs: `control/identification.py` and `arm2dof identify`."""
+"""The arm fitted to recorded runs: `estimation/identification.py` and `arm2dof identify`."""
 
 from __future__ import annotations
 
 import math
 
 from arm2dof_mpc.config import load_parameter_file, Settings
-from arm2dof_mpc.control.identification import (FITTED, identify, MIN_INTERVALS, Segment,
-                                                segments_of)
-from arm2dof_mpc.control.plant import make_plant, plant_arm
+from arm2dof_mpc.control.estimation.identification import (FITTED, identify, MIN_INTERVALS,
+                                                           Segment, segments_of)
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.results import write_trajectory
 from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.sim.plant import make_plant, plant_arm
 import numpy as np
 import pytest
 from test_cli import arm2dof
@@ -135,7 +135,7 @@ def test_a_known_payload_is_left_as_it_is():
     assert result.file_values['m2'] == 1.0
     # a payload heavier than the fitted link 2 can carry: the message says what to do
     with pytest.raises(ConfigError, match='cannot carry the known payload'):
-        from arm2dof_mpc.control.identification import _file_values
+        from arm2dof_mpc.control.estimation.identification import _file_values
         _file_values(result.arm, 1.5)
 
 

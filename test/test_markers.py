@@ -72,7 +72,7 @@ def test_apply_changes_validates():
 
 def test_update_takes_the_new_problem_and_weights():
     """MpcController.update follows changed parameters: objects, target, weights."""
-    from arm2dof_mpc.control.mpc import MpcController
+    from arm2dof_mpc.control.mpc.controller import MpcController
 
     s = Settings(deterministic=True)
     mpc = MpcController(s)
@@ -90,7 +90,7 @@ def test_update_takes_the_new_problem_and_weights():
 @pytest.mark.slow
 def test_run_time_change_reparameterises_without_rebuild():
     """An accepted change rebuilds nothing and the next solve obeys it."""
-    from arm2dof_mpc.control.mpc import MpcController
+    from arm2dof_mpc.control.mpc.controller import MpcController
 
     # iteration limits only: a wall-time budget cut the cold solve short on a loaded machine
     s = Settings(deterministic=True)

@@ -7,10 +7,10 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.control_loop import ControlLoop
-from arm2dof_mpc.control.estimator import StateEstimator
-from arm2dof_mpc.control.model_select import SelectingEstimator
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
+from arm2dof_mpc.control.estimation.model_select import SelectingEstimator
+from arm2dof_mpc.control.loop.control_loop import ControlLoop
+from arm2dof_mpc.sim.plant import make_plant
 import numpy as np
 import pytest
 

@@ -22,7 +22,7 @@ SKIP = 'MuJoCo is an optional extra (pip install "arm2dof_mpc[mujoco]"): not ins
 def engine_cls():
     """MujocoEngine; the tests that need MuJoCo skip without it."""
     pytest.importorskip('mujoco', reason=SKIP)
-    from arm2dof_mpc.control.mujoco_engine import MujocoEngine
+    from arm2dof_mpc.sim.mujoco_engine import MujocoEngine
 
     return MujocoEngine
 
@@ -267,7 +267,7 @@ def test_bad_files_and_values_are_named(engine_cls, tmp_path):
 
 def test_missing_mujoco_says_how_to_install(monkeypatch):
     """Without MuJoCo the engine says it is an optional extra and how to install it."""
-    from arm2dof_mpc.control.mujoco_engine import MujocoEngine
+    from arm2dof_mpc.sim.mujoco_engine import MujocoEngine
 
     monkeypatch.setitem(sys.modules, 'mujoco', None)   # import mujoco -> ImportError
     with pytest.raises(ConfigError, match='optional extra') as info:
@@ -278,7 +278,7 @@ def test_missing_mujoco_says_how_to_install(monkeypatch):
 
 def test_default_urdf_is_the_package_one():
     """default_urdf() finds urdf/arm2dof.urdf, in a checkout or an install's share folder."""
-    from arm2dof_mpc.control.mujoco_engine import default_urdf
+    from arm2dof_mpc.sim.mujoco_engine import default_urdf
 
     path = default_urdf()
     assert path.name == 'arm2dof.urdf'
@@ -288,7 +288,7 @@ def test_default_urdf_is_the_package_one():
 def test_a_known_friction_is_on_the_package_urdfs_arm(engine_cls):
     """Known friction acts in the MuJoCo plant too, plant.* on top; a user's URDF keeps its own."""
     from arm2dof_mpc.config import Settings
-    from arm2dof_mpc.control.plant import make_plant
+    from arm2dof_mpc.sim.plant import make_plant
 
     s = Settings(plant_engine='mujoco').replace(
         viscous_friction=[0.1, 0.2], coulomb_friction=[0.3, 0.0],
@@ -303,7 +303,7 @@ def test_a_known_friction_is_on_the_package_urdfs_arm(engine_cls):
 def test_a_known_payload_is_on_the_package_urdfs_arm(engine_cls):
     """A known payload loads the MuJoCo plant too: its arm is the controller's."""
     from arm2dof_mpc.config import Settings
-    from arm2dof_mpc.control.plant import make_plant
+    from arm2dof_mpc.sim.plant import make_plant
 
     s = Settings(plant_engine='mujoco').replace(payload=0.2)
     eng = make_plant(s).engine

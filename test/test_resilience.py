@@ -7,11 +7,11 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.control_loop import ControlLoop
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.solvers import FailureInjector
-from arm2dof_mpc.control.supervisor import (COASTING, ERROR, MEASURED, MeasurementSupervisor, OK,
-                                            REJECT_KINDS, STOPPED, WARN)
+from arm2dof_mpc.control.loop.control_loop import ControlLoop
+from arm2dof_mpc.control.loop.supervisor import (COASTING, ERROR, MEASURED, MeasurementSupervisor,
+                                                 OK, REJECT_KINDS, STOPPED, WARN)
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.solvers.factory import FailureInjector
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.messages import ns_to_stamp, read_joint_state
 import numpy as np
@@ -280,7 +280,7 @@ def test_overrun_solve_torque_switch_after_the_next_sample(loop):
 def test_without_a_plan_the_fallback_brakes_excess_speed():
     """Every solve failing on a spinning arm: torques against the excess speed, energy falls."""
     from arm2dof_mpc import model
-    from arm2dof_mpc.control.plant import make_plant
+    from arm2dof_mpc.sim.plant import make_plant
 
     s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True,
                  initial_state=[-2.0, 1.0, -9.0, 5.0],

@@ -9,12 +9,12 @@ import math
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.estimator import StateEstimator, TorqueErrorModel
+from arm2dof_mpc.control.estimation.estimator import StateEstimator, TorqueErrorModel
+from arm2dof_mpc.control.loop.safety import SafetyLimits, SafetyMonitor
 from arm2dof_mpc.control.model import ArmParams
-from arm2dof_mpc.control.mpc import MpcController, nominal_problem
-from arm2dof_mpc.control.plant import make_plant, plant_arm
-from arm2dof_mpc.control.safety import SafetyLimits, SafetyMonitor
+from arm2dof_mpc.control.mpc.controller import MpcController, nominal_problem
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.sim.plant import make_plant, plant_arm
 from conftest import CONFIG
 import numpy as np
 import pytest
@@ -229,7 +229,7 @@ def test_mpc_plans_with_the_torque_error():
     """Holding upright with a known torque error d, the first torque cancels it: u0 = -d."""
     s = load_settings(CONFIG / 'default.yaml', initial_state=UPRIGHT, deterministic=True,
                       omega_backoff=0.0)
-    from arm2dof_mpc.control.estimate import Estimate
+    from arm2dof_mpc.control.estimation.estimate import Estimate
 
     mpc = MpcController(s)
     for d in ([0.0, 0.0], [1.5, -0.7]):
@@ -242,7 +242,7 @@ def test_mpc_plans_with_the_torque_error():
 
 def test_cost_hessian_fields_are_read_off_the_cost():
     """The cached Gauss-Newton Hessian is keyed by what the cost's Hessian depends on."""
-    from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims
+    from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
 
     ocp = MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=2), 10.0)
     lay = ocp.layout
@@ -255,7 +255,7 @@ def test_cost_hessian_fields_are_read_off_the_cost():
 
 def test_speed_backoff_follows_the_estimate_covariance():
     """The planned speeds are kept omega_backoff standard deviations inside the limit."""
-    from arm2dof_mpc.control.estimate import Estimate
+    from arm2dof_mpc.control.estimation.estimate import Estimate
 
     s = load_settings(CONFIG / 'default.yaml', deterministic=True, omega_backoff=2.0,
                       obstacle_backoff=0.0)
@@ -292,7 +292,7 @@ def test_first_plan_backs_off_by_the_prior():
 
 def test_clearance_backoff_follows_the_angle_covariance():
     """Each clearance row is kept obstacle_backoff standard deviations of it further out."""
-    from arm2dof_mpc.control.estimate import Estimate
+    from arm2dof_mpc.control.estimation.estimate import Estimate
 
     s = load_settings(CONFIG / 'near_obstacles.yaml', deterministic=True, omega_backoff=0.0,
                       obstacle_backoff=2.0)
@@ -335,7 +335,7 @@ def test_clearance_backoff_follows_the_angle_covariance():
 def test_speed_and_clearance_rows_have_their_own_slack():
     """A speed the plan cannot meet does not relax the clearances, nor the reverse."""
     import casadi as ca
-    from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims
+    from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
 
     ocp = MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=2), 10.0)
     assert ocp.ns == 2
@@ -399,7 +399,7 @@ def test_safety_monitor_trips_on_a_torque_that_would_whip_a_link():
 
 def test_loop_brakes_before_the_torque_whips_link_2():
     """In the loop: the sample whose command would spin link 2 is a brake, counted once."""
-    from arm2dof_mpc.control.control_loop import ControlLoop
+    from arm2dof_mpc.control.loop.control_loop import ControlLoop
 
     s = load_settings(CONFIG / 'default.yaml', deterministic=True, **EXACT,
                       scheme='on-arrival')
@@ -417,7 +417,7 @@ def test_loop_brakes_before_the_torque_whips_link_2():
 
 def test_a_feedback_correction_that_would_whip_a_link_is_solved_again():
     """Advanced-step: a corrected torque the model says spins link 2 is replaced by a solve."""
-    from arm2dof_mpc.control.control_loop import ControlLoop
+    from arm2dof_mpc.control.loop.control_loop import ControlLoop
 
     s = load_settings(CONFIG / 'default.yaml', deterministic=True, **EXACT)
     loop = ControlLoop(s)

@@ -7,12 +7,12 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.control_loop import ControlLoop
-from arm2dof_mpc.control.estimator import StateEstimator
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
+from arm2dof_mpc.control.loop.control_loop import ControlLoop
+from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.simulation import simulate
+from arm2dof_mpc.sim.plant import make_plant
 from conftest import CONFIG, ROOT
 import numpy as np
 import pytest
@@ -153,7 +153,7 @@ def test_a_jump_is_solved_on_arrival():
 
 
 def _sample(step):
-    from arm2dof_mpc.control.control_loop import LoopSample
+    from arm2dof_mpc.control.loop.control_loop import LoopSample
 
     return LoopSample(np.zeros(4), np.zeros(4), 0.0, step)
 

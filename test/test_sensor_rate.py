@@ -5,8 +5,8 @@
 from __future__ import annotations
 
 from arm2dof_mpc.config import load_settings, Settings
-from arm2dof_mpc.control.control_loop import ControlLoop
-from arm2dof_mpc.control.supervisor import MeasurementSupervisor
+from arm2dof_mpc.control.loop.control_loop import ControlLoop
+from arm2dof_mpc.control.loop.supervisor import MeasurementSupervisor
 from arm2dof_mpc.errors import ConfigError, MessageError
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np

@@ -6,13 +6,14 @@ import math
 from pathlib import Path
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control import jit_cache, model
-from arm2dof_mpc.control.mpc import MpcController
-from arm2dof_mpc.control.nlp import FatropOrder, NlpSolver
-from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims
-from arm2dof_mpc.control.problem import ProblemParameters
-from arm2dof_mpc.control.rti import RtiSolver
-from arm2dof_mpc.control.solvers import make_solver
+from arm2dof_mpc.control import model
+from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.problem.parameters import ProblemParameters
+from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
+from arm2dof_mpc.control.solvers import jit_cache
+from arm2dof_mpc.control.solvers.factory import make_solver
+from arm2dof_mpc.control.solvers.nlp import FatropOrder, NlpSolver
+from arm2dof_mpc.control.solvers.rti import RtiSolver
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.simulation import simulate
 from conftest import CONVERGED
@@ -223,7 +224,7 @@ def test_jit_cache_compiles_once(tmp_path, monkeypatch):
 def test_left_out_points_never_come_near_an_object():
     """reachable_points keeps every point that any pose brings within the margin."""
     from arm2dof_mpc import model
-    from arm2dof_mpc.control.ocp import reachable_points
+    from arm2dof_mpc.control.problem.transcription import reachable_points
 
     rng = np.random.default_rng(3)
     angles = rng.uniform(-math.pi, math.pi, (20000, 2))
@@ -304,7 +305,7 @@ def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
 @pytest.mark.slow
 def test_rescued_solver_hands_a_failed_fast_solve_to_the_robust_one(near_ocp):
     """A Gauss-Newton solve cut short is continued with the exact Hessian."""
-    from arm2dof_mpc.control.nlp import RescuedSolver
+    from arm2dof_mpc.control.solvers.nlp import RescuedSolver
 
     s, ocp = near_ocp
     x = np.array([2.6, -0.9, 1.5, 2.0])

@@ -3,7 +3,7 @@
 """
 The feedback law's stage-wise sensitivity against the dense KKT solve, on closed-loop solutions.
 
-The integrated path (FeedbackLaw's default, control/stage_sensitivity.py) and the numpy
+The integrated path (FeedbackLaw's default, control/feedback/sensitivity.py) and the numpy
 Riccati reference (arm2dof_tools/riccati.py) against the dense KKT solve in NLP order
 (arm2dof_tools.stage_blocks.dense_reference), on the preparations of swing-ups and a
 holding run; and the verdicts (regular, a minimum) against a sound second-order test.
@@ -14,8 +14,8 @@ from __future__ import annotations
 import math
 
 from arm2dof_mpc.config import load_settings
-from arm2dof_mpc.control.advanced_step import FeedbackLaw
-from arm2dof_mpc.control.mpc import MpcController
+from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
+from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.runs.simulation import simulate
 from arm2dof_tools import riccati
 from arm2dof_tools.stage_blocks import (dense_reference, stage_problem, stage_reference, to_nlp,

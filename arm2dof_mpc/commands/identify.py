@@ -11,7 +11,7 @@ from typing import Any
 
 from arm2dof_mpc.commands.cli import add_set_argument, Command, load_config
 from arm2dof_mpc.config import ARM_NAMES
-from arm2dof_mpc.control.identification import CHI2_4_95, FITTED, identify, segments_of
+from arm2dof_mpc.control.estimation.identification import CHI2_4_95, FITTED, identify, segments_of
 from arm2dof_mpc.control.model import ArmParams
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.plotting import load_source

@@ -3,8 +3,8 @@
 """
 The paper's open-loop optimal control problem (section III-A): transcription, guesses, solve.
 
-The problem is the shared multiple-shooting transcription of `arm2dof_mpc.control.ocp` with the
-open-loop settings: N = `open_loop_steps` intervals of `dt`, unweighted cost, hard state
+The problem is the shared multiple-shooting transcription of `control/problem/transcription.py`
+with the open-loop settings: N = `open_loop_steps` intervals of `dt`, unweighted cost, hard state
 constraints on every node, x_k = target for the last `terminal_nodes` + 1 nodes.
 
 The NLP is non-convex (two local optima for the paper's setting: link 2 folded back, cost
@@ -37,9 +37,9 @@ from typing import Any, Callable, Sequence
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import ArmParams, NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims, reachable_points
-from arm2dof_mpc.control.problem import ProblemParameters
-from arm2dof_mpc.control.solvers import NlpSolver, SolveResult
+from arm2dof_mpc.control.problem.parameters import ProblemParameters
+from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims, reachable_points
+from arm2dof_mpc.control.solvers.factory import NlpSolver, SolveResult
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 
@@ -396,7 +396,7 @@ def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> n
     The plant integrates the true model with RK4 at `plant_dt` (finer than the
     controller's one step of `dt`), holding each torque for `dt`.
     """
-    from arm2dof_mpc.control.plant import make_plant
+    from arm2dof_mpc.sim.plant import make_plant
 
     plant = make_plant(settings, x0=x0, noise=False, model_arm=True)
     X = [plant.x.copy()]

@@ -16,20 +16,19 @@ import math
 import time
 from typing import Sequence
 
-from arm2dof_mpc.control.control_loop import ControlLoop, LoopSample
-from arm2dof_mpc.control.mpc import MpcStep
-from arm2dof_mpc.control.supervisor import COAST_ON_REJECT_PERIODS, MeasurementSupervisor, Solved
+from arm2dof_mpc.control.loop.control_loop import ControlLoop, LoopSample
+from arm2dof_mpc.control.loop.supervisor import (COAST_ON_REJECT_PERIODS, MeasurementSupervisor,
+                                                 Solved)
+from arm2dof_mpc.control.mpc.controller import MpcStep
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import plan_markers
 from arm2dof_mpc.ros.messages import (arrays_to_joint_state, ns_to_stamp, read_joint_state,
                                       torque_to_command)
-from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos,
-                                         spin_node)
+from arm2dof_mpc.ros.node_common import declare_settings, LogThrottle, output_qos, spin_node
 from arm2dof_mpc.ros.publisher_watch import TopicWatch
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
-                                JOINT_STATES, MEASUREMENT_DIAG_NAME, MPC_NODE, MPC_READY,
-                                SIM_NODE)
+                                JOINT_STATES, MEASUREMENT_DIAG_NAME, MPC_NODE, MPC_READY, SIM_NODE)
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
@@ -68,7 +67,7 @@ class MpcNode(Node):
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
         self.deadline_misses = 0
         self.throttle = LogThrottle(period=5.0)
-        # bad, missing and jumping measurements (control/supervisor.py); coasting runs on the timer
+        # bad, missing and jumping measurements (loop/supervisor.py); coasting runs on the timer
         self.supervisor = MeasurementSupervisor.from_settings(self.loop, s)
         self.status_ns: int | None = None  # last measurement status published
         self.stop_reported = False  # the ERROR status went out since commanding stopped

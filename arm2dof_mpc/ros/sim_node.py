@@ -7,14 +7,14 @@ from __future__ import annotations
 from collections import deque
 from typing import Any, Sequence
 
-from arm2dof_mpc.control.plant import make_plant, plant_arm
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import sim_markers
 from arm2dof_mpc.ros.messages import arrays_to_joint_state, command_to_torque, ns_to_stamp
-from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos,
-                                         sample_qos, spin_node)
+from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos, sample_qos,
+                                         spin_node)
 from arm2dof_mpc.ros.publisher_watch import TopicWatch
+from arm2dof_mpc.sim.plant import make_plant, plant_arm
 from arm2dof_mpc.topics import (COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, MPC_NODE,
                                 SIM_COUNTERS, SIM_DIAG_NAME, SIM_NODE, SIM_READY)
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue

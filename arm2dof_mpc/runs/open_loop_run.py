@@ -13,9 +13,9 @@ from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import NU
 from arm2dof_mpc.control.open_loop import (DEFAULT_MAX_ITER, final_errors, OpenLoopResult, replay,
                                            REPLAY_SEEDS, solve_open_loop)
-from arm2dof_mpc.control.plant import make_plant
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.sim.plant import make_plant
 import numpy as np
 
 __all__ = ['run_open_loop', 'replay_summary', 'trajectory_columns', 'TRAJECTORY_KEYS']

@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Callable
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.control_loop import ControlLoop
-from arm2dof_mpc.control.mpc import MpcController, MpcStep
-from arm2dof_mpc.control.plant import make_plant
+from arm2dof_mpc.control.loop.control_loop import ControlLoop
+from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.sim.plant import make_plant
 import numpy as np
 
 __all__ = ['SimulationResult', 'simulate', 'run_simulation']

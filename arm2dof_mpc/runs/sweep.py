@@ -132,7 +132,7 @@ def run_case(values: dict[str, Any], seed: int, duration: float) -> dict[str, An
     The controller of a case is built once per worker and reused for its seeds (it is reset
     between runs, which gives the same rows as a new controller: tested).
     """
-    from arm2dof_mpc.control.mpc import MpcController
+    from arm2dof_mpc.control.mpc.controller import MpcController
     from arm2dof_mpc.runs.simulation import simulate
 
     settings = Settings.from_dict(values, source='sweep case')

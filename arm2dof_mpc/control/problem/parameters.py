@@ -9,7 +9,7 @@ target, objects, weights, limits, per-node back-offs, a known torque offset); th
 `ParameterLayout` is the one place that lays those fields out in the NLP's parameter vector
 p: the transcription takes its symbols, everybody else packs and reads p through it by field
 name. Adding a field touches `ProblemParameters`, `FIELDS` here, the expression that uses
-the symbol (`control/ocp.py`) and the code that sets the value; nothing else.
+the symbol (`control/problem/transcription.py`) and the code that sets the value; nothing else.
 """
 
 from __future__ import annotations

@@ -24,11 +24,11 @@ from dataclasses import dataclass, replace
 import time
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.advanced_step import Sensitivity
-from arm2dof_mpc.control.estimate import as_estimate, Estimate
-from arm2dof_mpc.control.mpc import MpcController, MpcStep
-from arm2dof_mpc.control.variants import Variant
-from arm2dof_mpc.control.warm_start import is_jump
+from arm2dof_mpc.control.estimation.estimate import as_estimate, Estimate
+from arm2dof_mpc.control.feedback.feedback_law import Sensitivity
+from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
+from arm2dof_mpc.control.mpc.variants import Variant
+from arm2dof_mpc.control.mpc.warm_start import is_jump
 import numpy as np
 
 __all__ = ['AdvancedStep', 'PreparedPlan']

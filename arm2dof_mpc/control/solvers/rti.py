@@ -37,11 +37,11 @@ import time
 from typing import Any
 
 from arm2dof_mpc.config import HESSIANS
-from arm2dof_mpc.control import jit_cache
 from arm2dof_mpc.control.model import NU
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.solve_result import failed_result, SolveResult
-from arm2dof_mpc.control.stage_layout import StageLayout
+from arm2dof_mpc.control.problem.stage_layout import StageLayout
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers import jit_cache
+from arm2dof_mpc.control.solvers.result import failed_result, SolveResult
 from arm2dof_mpc.errors import ConfigError, last_line, SolverError
 import casadi as ca
 import numpy as np

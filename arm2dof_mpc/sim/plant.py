@@ -10,7 +10,7 @@ implements it for every simulated arm: the plant-side effects live there, in one
 measurement noise and its seed, snapshots). The physics of the true arm (its masses,
 lengths, joint friction, a payload) is an `Engine` that only integrates the state under a
 constant joint torque: `Rk4Engine` (the package's own model by fine RK4 steps) or MuJoCo
-(`plant_engine: mujoco`, control/mujoco_engine.py). `make_plant` builds the plant a
+(`plant_engine: mujoco`, sim/mujoco_engine.py). `make_plant` builds the plant a
 parameter file describes; nothing else constructs one.
 
 The plant may differ from the controller's model: `plant.m1 .. plant.g`, `plant.tau_max`,
@@ -213,7 +213,7 @@ def plant_arm(s: Settings) -> ArmParams:
 def _engine(s: Settings) -> Engine:
     """Build the physics engine of a parameter file's plant."""
     if s.plant_engine == 'mujoco':
-        from arm2dof_mpc.control.mujoco_engine import default_urdf, MujocoEngine
+        from arm2dof_mpc.sim.mujoco_engine import default_urdf, MujocoEngine
 
         # the package's URDF is the parameter file's arm: every value as for the RK4 plant;
         # a user's URDF is the truth, changed only by the plant.* values that are set

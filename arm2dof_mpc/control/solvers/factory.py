@@ -16,10 +16,10 @@ import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings, SOLVERS
-from arm2dof_mpc.control.nlp import NlpSolver, RescuedSolver
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.rti import RtiSolver
-from arm2dof_mpc.control.solve_result import Solver, SolveResult
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.nlp import NlpSolver, RescuedSolver
+from arm2dof_mpc.control.solvers.result import Solver, SolveResult
+from arm2dof_mpc.control.solvers.rti import RtiSolver
 from arm2dof_mpc.errors import ConfigError
 
 __all__ = ['make_solver', 'MpcSolvers', 'mpc_solvers', 'setup_solver', 'FailureInjector',

@@ -24,7 +24,8 @@ import math
 
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import ArmParams, NU, NX
-from arm2dof_mpc.control.problem import ParameterLayout, ProblemParameters, weight_matrix
+from arm2dof_mpc.control.problem.parameters import (ParameterLayout, ProblemParameters,
+                                                    weight_matrix)
 from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
@@ -112,7 +113,7 @@ class MultipleShooting:
         self.F = model.rk4_function(arm, dims.rk4_steps, h=dims.dt)
         self._assemble()
 
-    # ---- parameters: laid out by control/problem.py ----
+    # ---- parameters: laid out by control/problem/parameters.py ----
     def _declare_parameters(self) -> None:
         """Lay out the parameter vector p and its symbols by field name (`layout.sym[name]`)."""
         self.layout = ParameterLayout(self.dims.N, self.dims.n_obstacles, self.n_path)

@@ -18,17 +18,17 @@ import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.estimate import as_estimate, Estimate
-from arm2dof_mpc.control.estimator import prior_estimate
-from arm2dof_mpc.control.fallback import PlanFallback
+from arm2dof_mpc.control.estimation.estimate import as_estimate, Estimate
+from arm2dof_mpc.control.estimation.estimator import prior_estimate
 from arm2dof_mpc.control.model import NU
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.problem import ProblemParameters
-from arm2dof_mpc.control.schedule import WeightSchedule
-from arm2dof_mpc.control.solve_result import SolveResult
-from arm2dof_mpc.control.solvers import FailureInjector, MpcSolvers, setup_solver
-from arm2dof_mpc.control.variants import ProblemVariants, Variant
-from arm2dof_mpc.control.warm_start import cold_guess, WarmStarts
+from arm2dof_mpc.control.mpc.fallback import PlanFallback
+from arm2dof_mpc.control.mpc.schedule import WeightSchedule
+from arm2dof_mpc.control.mpc.variants import ProblemVariants, Variant
+from arm2dof_mpc.control.mpc.warm_start import cold_guess, WarmStarts
+from arm2dof_mpc.control.problem.parameters import ProblemParameters
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.factory import FailureInjector, MpcSolvers, setup_solver
+from arm2dof_mpc.control.solvers.result import SolveResult
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 

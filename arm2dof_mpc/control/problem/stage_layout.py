@@ -15,11 +15,11 @@ HPIPM interface allows no control on stage N, and the rate term couples u_{k-1} 
 across stages). The initial-state constraint x_0 = x_init (and the open loop's terminal
 x_k = x_target) become bounds on those states. `StageLayout` holds the index maps between w
 and z, the NLP constraints g and the stage-wise rows c, and the bounds in z order; the RTI
-QP (control/rti.py) and the feedback law (control/advanced_step.py) use it.
+QP (control/solvers/rti.py) and the feedback law (control/feedback/feedback_law.py) use it.
 
 `NodeIndex` is the other stage-wise view, per node and of constant shape: the NLP indices of
 x_k, u_k, s_k and of node k's gap, path and init rows (the stage data of the feedback law's
-sensitivity, control/stage_kkt.py, and the stage-wise arrays of a Riccati pass).
+sensitivity, control/solvers/stage_kkt.py, and the stage-wise arrays of a Riccati pass).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import math
 
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
 import casadi as ca
 import numpy as np
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.advanced_step import FeedbackLaw
-from arm2dof_mpc.control.ocp import MultipleShooting, OcpDims, reachable_points
-from arm2dof_mpc.control.solvers import FailureInjector, mpc_solvers, MpcSolvers
+from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
+from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims, reachable_points
+from arm2dof_mpc.control.solvers.factory import FailureInjector, mpc_solvers, MpcSolvers
 import numpy as np
 
 __all__ = ['Variant', 'ProblemVariants']

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.model import angle_errors, NU, NX
-from arm2dof_mpc.control.problem import weight_matrix
+from arm2dof_mpc.control.problem.parameters import weight_matrix
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 

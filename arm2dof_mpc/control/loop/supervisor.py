@@ -21,7 +21,7 @@ import math
 from typing import Any
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.control_loop import ControlLoop, LoopSample
+from arm2dof_mpc.control.loop.control_loop import ControlLoop, LoopSample
 from arm2dof_mpc.errors import MessageError
 import numpy as np
 

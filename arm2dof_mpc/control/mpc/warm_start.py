@@ -13,8 +13,8 @@ a guess begins" (the MPC's cold start and the advanced-step scheme's solve on ar
 from __future__ import annotations
 
 from arm2dof_mpc.control.model import NU, wrap_angle
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.solve_result import SolveResult
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.result import SolveResult
 import numpy as np
 
 __all__ = ['WarmStarts', 'Guess', 'is_jump', 'cold_guess', 'JUMP_ANGLE', 'JUMP_SPEED']

@@ -30,7 +30,7 @@ the right-hand side "dx_0 = dx_init" and no Lagrangian cross term (d/dp grad_w L
 
 H = exact Hessian of the Lagrangian f + lam_g' g (bound terms are linear), F = variables not
 fixed by a bound, A = active rows. sensitivity='stage' (the default,
-control/stage_sensitivity.py) solves it from node data by a sparse factorisation, linear in
+control/feedback/sensitivity.py) solves it from node data by a sparse factorisation, linear in
 N; sensitivity='dense' in NLP order with numpy (`DenseSensitivity`: cubic in N, 60-120 ms at
 N = 100; the reference in tests). The two agree to 1e-11 on closed-loop solutions
 (test/test_stage_sensitivity.py). The active set comes from
@@ -59,8 +59,8 @@ multipliers' change): a 2-variable box QP whose active bounds are enumerated (mi
 of the horizon wherever the rest of the active set holds (test/test_advanced_step.py);
 otherwise, and where it is not convex, HPIPM decides.
 
-HPIPM QP. The stage-wise QP of rti.StageQp (layout: control/stage_layout.py) linearised at the
-prepared solution:
+HPIPM QP. The stage-wise QP of rti.StageQp (layout: problem/stage_layout.py) linearised at
+the prepared solution:
 
     min 1/2 dz' H dz + grad_f' dz   s.t.  lbc - c <= J dz <= ubc - c,  lbz - z <= dz <= ubz - z
 
@@ -75,12 +75,12 @@ verify_qp=True adds rti.py's numpy KKT residual check). Its data are built on th
 HPIPM call for a prepared solution (most preparations never need them).
 
 Parts: `ActiveSet` (the active set at a solution), `StageSensitivity`
-(control/stage_sensitivity.py) or `DenseSensitivity` (the KKT data and its solve, and the
+(control/feedback/sensitivity.py) or `DenseSensitivity` (the KKT data and its solve, and the
 rows of the full check), `FeedbackQp` (the QP of the linearisation and its HPIPM call), and
 `FeedbackLaw`, which prepares a `Sensitivity` from them and feeds back.
 
-Use (control/scheme.py runs it in the loop): one FeedbackLaw per MultipleShooting problem
-(per problem variant of the MPC, control/variants.py); after a torque is applied, predict
+Use (loop/advanced_step.py runs it in the loop): one FeedbackLaw per MultipleShooting problem
+(per problem variant of the MPC, control/mpc/variants.py); after a torque is applied, predict
 the estimate to the next sample, solve the NLP there, prepare(); at the measurement,
 feedback(prep, x_hat) with x_hat in the solve's (centred) angles. prepare() and feedback()
 use separate CasADi buffers (the KKT functions; the linearisation and the QP), so one thread
@@ -94,11 +94,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import time
 
-from arm2dof_mpc.control import jit_cache
+from arm2dof_mpc.control.feedback.sensitivity import box_qp, StageSensitivity
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.rti import HPIPM_OPTIONS, QP_INF, QP_KKT_TOL, qp_residuals, StageQp
-from arm2dof_mpc.control.stage_sensitivity import box_qp, StageSensitivity
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers import jit_cache
+from arm2dof_mpc.control.solvers.rti import (HPIPM_OPTIONS, QP_INF, QP_KKT_TOL, qp_residuals,
+                                             StageQp)
 import casadi as ca
 import numpy as np
 
@@ -112,7 +113,7 @@ NEAR_BOUND = 1e-3
 # a predicted constraint violation / multiplier sign change below this is ignored (full check)
 CHECK_TOL = 1e-9
 CHECKS = ('u0', 'full')
-# 'stage': stage data and a sparse KKT solve (control/stage_sensitivity.py), linear in N, the
+# 'stage': stage data and a sparse KKT solve (control/feedback/sensitivity.py), linear in N, the
 # default; 'dense': the KKT matrix in NLP order (DenseSensitivity), the reference in tests
 SENSITIVITIES = ('stage', 'dense')
 # the QP reasons the QP in u_0 alone may answer (u_0's torque bounds switching)
@@ -139,7 +140,7 @@ class Sensitivity:
     S: np.ndarray | None = field(default=None, repr=False)        # (nw, 4) dw / dx_init
     chk_A: np.ndarray | None = field(default=None, repr=False)    # (m, 4) must stay <= b
     chk_b: np.ndarray | None = field(default=None, repr=False)    # (m,)
-    # ---- the QP in u_0 alone (stage-wise sensitivity; control/stage_sensitivity.py) ----
+    # ---- the QP in u_0 alone (stage-wise sensitivity; control/feedback/sensitivity.py) ----
     chk_f: np.ndarray | None = field(default=None, repr=False)    # (m, 2) the forces' part
     box: tuple | None = field(default=None, repr=False)           # (K_free, K_f, lam_u0)
     # ---- the solution, for the QP data (built on the first HPIPM call) ----
@@ -545,7 +546,7 @@ class FeedbackLaw:
         return sens
 
     def _prepare_stage(self, w, lam_x, lam_g, p) -> Sensitivity:
-        """K, the check rows and u_0's QP from the stage data (control/stage_sensitivity.py)."""
+        """K, the check rows and u_0's QP from the stage data (control/feedback/sensitivity.py)."""
         g = self.stage.evaluate(w, p, lam_g)
         act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, self.weak_tol)
         sol = self.stage.solve(w, lam_x, lam_g, act)

@@ -27,8 +27,8 @@ from __future__ import annotations
 from dataclasses import replace
 import math
 
-from arm2dof_mpc.control.estimate import Estimate
-from arm2dof_mpc.control.estimator import Segments, StateEstimator
+from arm2dof_mpc.control.estimation.estimate import Estimate
+from arm2dof_mpc.control.estimation.estimator import Segments, StateEstimator
 from arm2dof_mpc.control.model import NU, NX
 import numpy as np
 

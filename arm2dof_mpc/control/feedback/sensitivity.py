@@ -4,7 +4,7 @@
 The feedback law's sensitivity from stage data: S = dw / dx_init, the check rows, u_0's QP.
 
 At a converged solution with its active set (advanced_step.ActiveSet: active bounds and rows
-held as equalities, weakly active ones dropped) the KKT system of control/stage_kkt.py is
+held as equalities, weakly active ones dropped) the KKT system of control/solvers/stage_kkt.py is
 solved once for 6 right-hand sides:
 
     4 directions of x_init (the init rows' right-hand side), and
@@ -13,7 +13,7 @@ solved once for 6 right-hand sides:
 with u_0's torque bounds left free. Every solution of the linearisation with the rest of the
 active set held is then affine in (dx, f): dw = S_x dx + S_f f, and so are the multipliers.
 
-- The base sensitivity (u_0's active bounds held, as the dense path: control/advanced_step.py
+- The base sensitivity (u_0's active bounds held, as the dense path: feedback/feedback_law.py
   DenseSensitivity) follows by fixing those torques: f_F = -(S_f[u0_F, F])^-1 S_x[u0_F] dx.
 - The full active-set check ("inactive bounds and rows stay feasible, active multipliers
   keep their sign", u_0's bounds excluded) is one matrix in (dx, f): chk_x dx + chk_f f <=
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import itertools
 
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.stage_kkt import StageData, StageKkt
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers.stage_kkt import StageData, StageKkt
 import numpy as np
 
 __all__ = ['StageSensitivity', 'StageSolution', 'box_qp', 'RESIDUAL_TOL', 'BOX_TOL']

@@ -24,7 +24,7 @@ sparsity pattern for every active set:
     [ D_b E    0           -(I - D_b)] [ dlam_b ]   [ 0   ]
 
 (D = diag(a); E picks the bounded variables): a row not held gets the equation dlam = 0.
-For the held rows this is the KKT matrix of the dense path (control/advanced_step.py,
+For the held rows this is the KKT matrix of the dense path (control/feedback/feedback_law.py,
 DenseSensitivity) with some decoupled unit rows added, so the solutions agree; the pattern
 is fixed per problem, so the sparse factorisation's ordering is computed once. The matrix
 is stage-banded (each row couples node k with k+1 at most): a sparse QR (CasADi's `qr`
@@ -39,10 +39,10 @@ Pure numpy + casadi; no ROS.
 
 from __future__ import annotations
 
-from arm2dof_mpc.control import jit_cache
 from arm2dof_mpc.control.model import NU, NX
-from arm2dof_mpc.control.ocp import MultipleShooting
-from arm2dof_mpc.control.stage_layout import node_index, NodeIndex
+from arm2dof_mpc.control.problem.stage_layout import node_index, NodeIndex
+from arm2dof_mpc.control.problem.transcription import MultipleShooting
+from arm2dof_mpc.control.solvers import jit_cache
 import casadi as ca
 import numpy as np
 

@@ -24,13 +24,13 @@ import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.estimate import Estimate
-from arm2dof_mpc.control.estimator import Segments, StateEstimator
+from arm2dof_mpc.control.estimation.estimate import Estimate
+from arm2dof_mpc.control.estimation.estimator import Segments, StateEstimator
+from arm2dof_mpc.control.estimation.model_select import SelectingEstimator
+from arm2dof_mpc.control.loop.advanced_step import AdvancedStep
+from arm2dof_mpc.control.loop.safety import SafetyMonitor
 from arm2dof_mpc.control.model import NU
-from arm2dof_mpc.control.model_select import SelectingEstimator
-from arm2dof_mpc.control.mpc import MpcController, MpcStep
-from arm2dof_mpc.control.safety import SafetyMonitor
-from arm2dof_mpc.control.scheme import AdvancedStep
+from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
 import numpy as np
 
 __all__ = ['ControlLoop', 'LoopSample', 'Lookahead']

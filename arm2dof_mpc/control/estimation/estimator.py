@@ -10,7 +10,7 @@ from typing import Sequence
 
 from arm2dof_mpc.config import ESTIMATORS, Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.estimate import Estimate
+from arm2dof_mpc.control.estimation.estimate import Estimate
 from arm2dof_mpc.control.model import ArmParams, NU, NX
 from arm2dof_mpc.errors import ConfigError
 import casadi as ca
