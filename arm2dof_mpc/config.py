@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.paper import TABLE_I
 import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
@@ -120,15 +121,15 @@ def _plant(name: str, unit: str, doc: str, **kw: Any) -> Any:
 class ArmSettings:
     """The controller's model of the arm (paper Table I)."""
 
-    m1: float = _p(1.0, 'float', 'kg', 'mass of link 1', low=0.0, low_open=True)
-    m2: float = _p(1.0, 'float', 'kg', 'mass of link 2', low=0.0, low_open=True)
-    l1: float = _p(1.0, 'float', 'm', 'length of link 1', low=0.0, low_open=True)
-    l2: float = _p(1.0, 'float', 'm', 'length of link 2', low=0.0, low_open=True)
-    lc1: float = _p(0.5, 'float', 'm', 'pivot to centre of mass of link 1 (<= l1)',
+    m1: float = _p(TABLE_I['m1'], 'float', 'kg', 'mass of link 1', low=0.0, low_open=True)
+    m2: float = _p(TABLE_I['m2'], 'float', 'kg', 'mass of link 2', low=0.0, low_open=True)
+    l1: float = _p(TABLE_I['l1'], 'float', 'm', 'length of link 1', low=0.0, low_open=True)
+    l2: float = _p(TABLE_I['l2'], 'float', 'm', 'length of link 2', low=0.0, low_open=True)
+    lc1: float = _p(TABLE_I['lc1'], 'float', 'm', 'pivot to centre of mass of link 1 (<= l1)',
                     low=0.0, low_open=True)
-    lc2: float = _p(0.5, 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
+    lc2: float = _p(TABLE_I['lc2'], 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
                     low=0.0, low_open=True)
-    g: float = _p(9.81, 'float', 'm/s^2', 'gravity', low=0.0)
+    g: float = _p(TABLE_I['g'], 'float', 'm/s^2', 'gravity', low=0.0)
     I1: float | None = _p(None, 'float', 'kg m^2', 'moment of inertia of link 1 about its '
                           'pivot (joint 1)', low=0.0, low_open=True, optional=True,
                           unset='a uniform rod, m1 l1^2 / 3')
@@ -147,14 +148,6 @@ class ArmSettings:
                                 'known Coulomb joint friction, -c sign(omega) per joint (the '
                                 'model smooths the sign over 0.2 rad/s): planned with, '
                                 'simulated', length=2, low=0.0)
-
-    def params(self):
-        """Return these values as the model's ArmParams (the known payload folded in)."""
-        from arm2dof_mpc.control.model import ArmParams
-        return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
-                         lc2=self.lc2, g=self.g, I1=self.I1, I2=self.I2,
-                         viscous=tuple(self.viscous_friction),
-                         coulomb=tuple(self.coulomb_friction)).with_payload(self.payload)
 
 
 @dataclass
@@ -495,7 +488,7 @@ class Settings:
 
     The flat names of the ROS 2 parameter file (doc/design.md) build, change and read them:
     `Settings(horizon=30)`, `s.replace(**{'plant.m2': 1.2})`, `s.get('plant.m2')`, and, for
-    reading, `s.horizon` (every field of every group is also an attribute of Settings).
+    reading, through the group (`s.problem.horizon`) or by ROS name (`s.get('plant.m2')`).
     """
 
     def __init__(self, **values: Any) -> None:
@@ -509,11 +502,16 @@ class Settings:
         self.validate()
 
     def __getattr__(self, name: str) -> Any:
-        """Read a field of any group by its flat name (`s.horizon`)."""
+        """Refuse a flat read (`s.horizon`): each field is read through its group."""
         owner = _owners().get(name)
-        if owner is None or owner not in self.__dict__:
+        if owner is None:
             raise AttributeError(f'Settings has no parameter {name!r}')
-        return getattr(self.__dict__[owner], name)
+        raise AttributeError(f'Settings: read {name!r} through its group: settings.{owner}.{name} '
+                             f'(or settings.get({_ros_name(name)!r}))')
+
+    def _field(self, name: str) -> Any:
+        """Return a field of any group by its field name (`plant_m1`)."""
+        return getattr(self.__dict__[_owners()[name]], name)
 
     def __setattr__(self, name: str, value: Any) -> None:
         """Refuse a change in place: Settings change through replace() (validated)."""
@@ -563,51 +561,54 @@ class Settings:
             if name not in specs:
                 raise ConfigError(f'unknown parameter {name!r}')
         fields = _field_names()
-        values = {f: getattr(self, f) for f in _owners()}
+        values = {f: self._field(f) for f in _owners()}
         values.update({fields[n]: _coerce(n, specs[n], v, 'parameters')
                        for n, v in changes.items()})
         return Settings(**values)
 
     def to_dict(self) -> dict[str, Any]:
         """Flat ROS name -> value mapping (lists copied; None: an unset plant value)."""
-        return {name: (list(v) if isinstance(v := getattr(self, f), list) else v)
+        return {name: (list(v) if isinstance(v := self._field(f), list) else v)
                 for name, f in _field_names().items()}
 
     def get(self, name: str) -> Any:
         """Return a parameter by its ROS name (`plant.m1` as well as `m1`)."""
-        return getattr(self, _field_names()[name])
+        return self._field(_field_names()[name])
 
     def validate(self) -> None:
         """Check every value against its spec and the cross-parameter rules."""
         for name, spec in param_specs().items():
             _check(name, spec, self.get(name))
-        if self.lc1 > self.l1:
-            raise ConfigError(f'lc1 = {self.lc1:g} must be <= l1 = {self.l1:g} (m)')
-        if self.lc2 > self.l2:
-            raise ConfigError(f'lc2 = {self.lc2:g} must be <= l2 = {self.l2:g} (m)')
-        n = len(self.obstacle_r)
-        if len(self.obstacle_x) != n or len(self.obstacle_y) != n:
+        if self.arm.lc1 > self.arm.l1:
+            raise ConfigError(f'lc1 = {self.arm.lc1:g} must be <= l1 = {self.arm.l1:g} (m)')
+        if self.arm.lc2 > self.arm.l2:
+            raise ConfigError(f'lc2 = {self.arm.lc2:g} must be <= l2 = {self.arm.l2:g} (m)')
+        n = len(self.problem.obstacle_r)
+        if len(self.problem.obstacle_x) != n or len(self.problem.obstacle_y) != n:
             raise ConfigError(
                 'obstacle_x, obstacle_y and obstacle_r must have the same length '
-                f'(got {len(self.obstacle_x)}, {len(self.obstacle_y)}, {n})')
-        if self.preparation_budget >= 1.0 / self.rate_hz:
-            raise ConfigError(f'preparation_budget = {self.preparation_budget:g} must be < the '
-                              f'sample period 1/rate_hz = {1.0 / self.rate_hz:g} (s; 0: auto)')
-        if self.solve_budget > self.deadline:
-            raise ConfigError(f'solve_budget = {self.solve_budget:g} must be <= deadline = '
-                              f'{self.deadline:g} (s)')
-        if self.hold_enter > 0 and self.hold_exit < self.hold_enter:
-            raise ConfigError(f'hold_exit = {self.hold_exit:g} must be >= hold_enter = '
-                              f'{self.hold_enter:g} (rad)')
-        if self.terminal_nodes > self.open_loop_steps:
-            raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= '
-                              f'open_loop_steps = {self.open_loop_steps}')
-        k = self.sensor_rate_hz / self.rate_hz
-        if self.sensor_rate_hz and not (k >= 1 - 1e-9 and abs(k - round(k)) < 1e-6):
-            raise ConfigError(f'sensor_rate_hz = {self.sensor_rate_hz:g} must be an integer '
-                              f'multiple of rate_hz = {self.rate_hz:g} (Hz; 0: rate_hz)')
-        if self.plant_dt > 1.0 / self.sensor_rate:
-            raise ConfigError(f'plant_dt = {self.plant_dt:g} must be <= the sensor period '
+                f'(got {len(self.problem.obstacle_x)}, {len(self.problem.obstacle_y)}, {n})')
+        if self.timing.preparation_budget >= 1.0 / self.timing.rate_hz:
+            raise ConfigError(f'preparation_budget = {self.timing.preparation_budget:g} must be '
+                              f'< the sample period 1/rate_hz = {1.0 / self.timing.rate_hz:g} '
+                              '(s; 0: auto)')
+        if self.optimiser.solve_budget > self.timing.deadline:
+            raise ConfigError(f'solve_budget = {self.optimiser.solve_budget:g} must be <= '
+                              'deadline = '
+                              f'{self.timing.deadline:g} (s)')
+        if self.schedule.hold_enter > 0 and self.schedule.hold_exit < self.schedule.hold_enter:
+            raise ConfigError(f'hold_exit = {self.schedule.hold_exit:g} must be >= hold_enter = '
+                              f'{self.schedule.hold_enter:g} (rad)')
+        if self.open_loop.terminal_nodes > self.open_loop.open_loop_steps:
+            raise ConfigError(f'terminal_nodes = {self.open_loop.terminal_nodes} must be <= '
+                              f'open_loop_steps = {self.open_loop.open_loop_steps}')
+        k = self.timing.sensor_rate_hz / self.timing.rate_hz
+        if self.timing.sensor_rate_hz and not (k >= 1 - 1e-9 and abs(k - round(k)) < 1e-6):
+            raise ConfigError(f'sensor_rate_hz = {self.timing.sensor_rate_hz:g} must be an '
+                              'integer '
+                              f'multiple of rate_hz = {self.timing.rate_hz:g} (Hz; 0: rate_hz)')
+        if self.plant.plant_dt > 1.0 / self.sensor_rate:
+            raise ConfigError(f'plant_dt = {self.plant.plant_dt:g} must be <= the sensor period '
                               f'{1.0 / self.sensor_rate:g} (s; 1 / sensor_rate_hz or rate_hz)')
         arm = self.plant_arm()
         for link in ('1', '2'):
@@ -615,7 +616,7 @@ class Settings:
                 raise ConfigError(f'plant.lc{link} = {arm[f"lc{link}"]:g} must be <= plant.l{link}'
                                   f' = {arm[f"l{link}"]:g} (m; unset plant values are the '
                                   "controller's)")
-        for prefix, values in (('', {n: getattr(self, n) for n in ARM_NAMES}), ('plant.', arm)):
+        for prefix, values in (('', {n: self._field(n) for n in ARM_NAMES}), ('plant.', arm)):
             for link in ('1', '2'):
                 inertia, m, lc = (values[f'{n}{link}'] for n in ('I', 'm', 'lc'))
                 if inertia is not None and inertia < m * lc ** 2 * (1 - 1e-9):
@@ -629,18 +630,18 @@ class Settings:
     @property
     def obstacles(self) -> np.ndarray:
         """Objects as an (n, 3) array of rows [x, y, r]."""
-        return np.array([self.obstacle_x, self.obstacle_y, self.obstacle_r], float).T.reshape(
-            -1, 3)
+        p = self.problem
+        return np.array([p.obstacle_x, p.obstacle_y, p.obstacle_r], float).T.reshape(-1, 3)
 
     @property
     def x0(self) -> np.ndarray:
         """Return the initial state as an array."""
-        return np.array(self.initial_state, float)
+        return np.array(self.problem.initial_state, float)
 
     @property
     def xf(self) -> np.ndarray:
         """Return the target state as an array."""
-        return np.array(self.target, float)
+        return np.array(self.problem.target, float)
 
     @property
     def measurement_std(self) -> list:
@@ -652,40 +653,41 @@ class Settings:
     @property
     def sensor_rate(self) -> float:
         """[Hz] how often the sensor measures: sensor_rate_hz, 0 resolved to rate_hz."""
-        return self.sensor_rate_hz or self.rate_hz
+        return self.timing.sensor_rate_hz or self.timing.rate_hz
 
     @property
     def measurements_per_sample(self) -> int:
         """Return how many measurements the sensor takes per controller period (>= 1)."""
-        return max(1, int(round(self.sensor_rate / self.rate_hz)))
+        return max(1, int(round(self.sensor_rate / self.timing.rate_hz)))
 
     @property
     def preparation_time(self) -> float:
         """[s] the advanced-step preparation budget, `0` (auto) resolved from rate_hz."""
-        return self.preparation_budget or PREPARATION_SHARE / self.rate_hz
+        return self.timing.preparation_budget or PREPARATION_SHARE / self.timing.rate_hz
 
     @property
     def warm_hessian(self) -> str:
         """IPOPT Hessian of the warm solves, `auto` resolved by the horizon."""
-        if self.hessian != 'auto':
-            return self.hessian
-        return 'gauss-newton' if self.horizon <= GAUSS_NEWTON_MAX_HORIZON else 'exact'
+        if self.optimiser.hessian != 'auto':
+            return self.optimiser.hessian
+        return 'gauss-newton' if self.problem.horizon <= GAUSS_NEWTON_MAX_HORIZON else 'exact'
 
     def plant_arm(self) -> dict[str, float]:
         """Return the simulated arm's values: `plant.<name>` where set, else the controller's."""
-        return {n: (v if (v := getattr(self, f'plant_{n}')) is not None else getattr(self, n))
+        return {n: (v if (v := self._field(f'plant_{n}')) is not None else self._field(n))
                 for n in ARM_NAMES}
 
     @property
     def plant_torque_limit(self) -> float:
         """[N m] the simulated arm's torque limit (`plant.tau_max`, else `tau_max`)."""
-        return self.tau_max if self.plant_tau_max is None else self.plant_tau_max
+        limit = self.plant.plant_tau_max
+        return self.problem.tau_max if limit is None else limit
 
     @property
     def mismatched(self) -> list[str]:
         """Return the plant-only parameters that make the plant differ from the model."""
         return [f'plant.{n}' for n in (*ARM_NAMES, 'tau_max')
-                if getattr(self, f'plant_{n}') is not None] + [
+                if self._field(f'plant_{n}') is not None] + [
             n for n in ('plant.torque_disturbance', 'plant.input_delay', 'plant.viscous_friction',
                         'plant.coulomb_friction', 'plant.payload')
             if any(np.atleast_1d(self.get(n)) != 0)]
@@ -709,6 +711,11 @@ def param_specs() -> dict[str, ParamSpec]:
 def _field_names() -> dict[str, str]:
     """ROS name -> field name (`plant.m1` -> `plant_m1`)."""
     return {f.metadata['param'] or f.name: f.name for f in _fields()}
+
+
+def _ros_name(field: str) -> str:
+    """Field name -> ROS name (`plant_m1` -> `plant.m1`)."""
+    return {f: n for n, f in _field_names().items()}[field]
 
 
 @functools.lru_cache(maxsize=1)

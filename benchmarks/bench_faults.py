@@ -111,11 +111,11 @@ def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], lis
         for fault in fh.MEASUREMENT_FAULTS:
             run(fh.measurement_case, fault)
         run(fh.flood_case)
-        run(fh.gap_case, 0.3, settings.max_measurement_gap)
-        run(fh.gap_case, 1.5, settings.max_measurement_gap)
+        run(fh.gap_case, 0.3, settings.supervisor.max_measurement_gap)
+        run(fh.gap_case, 1.5, settings.supervisor.max_measurement_gap)
         run(fh.command_case)
         run(fh.reset_case)
-        run(fh.mpc_restart_case, settings.command_timeout)
+        run(fh.mpc_restart_case, settings.plant.command_timeout)
         run(fh.sim_restart_case)
         run(fh.quiet_case)
     finally:
@@ -159,7 +159,8 @@ def load_case(out: Path, settings: Settings, deadline: float, crashes: list[str]
               ) -> fh.CaseResult:
     """rate_hz 50 with N = 100 (dt 0.02): slower than the sample rate; no queue may build."""
     s = settings.replace(rate_hz=50.0, horizon=100, dt=0.02, deadline=deadline,
-                         solve_budget=min(deadline, settings.solve_budget), plant_dt=0.001)
+                         solve_budget=min(deadline, settings.optimiser.solve_budget),
+                         plant_dt=0.001)
     system = fh.FaultSystem(out, _params(out, s))
     res = fh.CaseResult(f'load: 50 Hz, N = 100, deadline {deadline * 1e3:g} ms',
                         'measurements at 50 Hz', 0)
@@ -253,8 +254,8 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
         falls = _entries(np.any(err > 1.0, axis=1))  # [rad] a fall, not a wobble
         # as the holding sweep counts them (the error leaves FALL_TOL = 0.5 rad), per minute
         sweep_falls = _entries(np.any(err > FALL_TOL, axis=1))
-        held_min = len(truth) / settings.rate_hz / 60.0
-        lines.append(f'soak: {minutes:g} min at {settings.rate_hz:g} Hz, reached after '
+        held_min = len(truth) / settings.timing.rate_hz / 60.0
+        lines.append(f'soak: {minutes:g} min at {settings.timing.rate_hz:g} Hz, reached after '
                      f'{(reach - t0) if reach else math.nan:.1f} s; after that '
                      f'{len(truth)} samples, {upright.mean() * 100 if truth else 0:.2f} % upright '
                      f'(max angle error {err.max(axis=0).round(3).tolist() if truth else "-"} '
@@ -303,10 +304,11 @@ def main(argv=None) -> int:
                          'the solver fail by itself and blurs what the faults do)')
     args = ap.parse_args(argv)
     settings = load_settings(args.config)
-    settings = settings.replace(solve_budget=args.solve_budget or settings.deadline)
+    settings = settings.replace(solve_budget=args.solve_budget or settings.timing.deadline)
     out = Path(args.out or tempfile.mkdtemp(prefix='bench_faults-'))
     parts = args.only or ['main', 'solver', 'recorder'] + (['soak'] if args.soak else [])
-    _say(f'bench_faults: {args.config} with solve_budget {settings.solve_budget:g} s, logs '
+    _say(f'bench_faults: {args.config} with solve_budget {settings.optimiser.solve_budget:g} s, '
+         'logs '
          f'and bags in {out}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} '
          f'cores; upright = both angles within {fh.UPRIGHT_TOL:g} rad of the target for the '
          'whole second')

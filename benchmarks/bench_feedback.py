@@ -108,7 +108,8 @@ def run(cfgs: list[str], solver: str, scheme: str, seeds: range, duration: float
     return {'feedback': np.concatenate(fb), 'preparation': np.concatenate(prep),
             'iterations': np.concatenate(iters) if iters else np.array([]),
             'paths': paths, 'qp': dict(qp.counts), 'overruns': overruns, 'runs': n,
-            'rate': s.rate_hz, 'sensor': s.sensor_rate, 'N': s.horizon, 'jit': s.jit}
+            'rate': s.timing.rate_hz, 'sensor': s.sensor_rate, 'N': s.problem.horizon,
+            'jit': s.optimiser.jit}
 
 
 def _row(solver: str, scheme: str, estimator: str, r: dict) -> str:

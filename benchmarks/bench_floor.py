@@ -89,15 +89,15 @@ def main(argv=None) -> int:
     ap.add_argument('--config', default=str(ROOT / 'config' / 'default.yaml'))
     args = ap.parse_args(argv)
     s = load_settings(args.config)
-    h = 1.0 / s.rate_hz
+    h = 1.0 / s.timing.rate_hz
     # the arm's state alone (no torque-error states): the floor of the state itself
     est = StateEstimator.from_settings(load_settings(args.config, ekf_torque_error=False))
     A, B = linearise(est, s.xf, h)
-    noise = np.broadcast_to(np.asarray(s.noise_std, float), (NX,))
+    noise = np.broadcast_to(np.asarray(s.plant.noise_std, float), (NX,))
     Rm = np.diag(np.maximum(noise, 1e-9) ** 2)
     print(f'# floor at the target {[round(float(v), 4) for v in s.xf]}, '
           f'{Path(args.config).name}: sample time {h:g} s, noise std '
-          f'{[float(v) for v in noise]}, tau_max {s.tau_max:g} N m')
+          f'{[float(v) for v in noise]}, tau_max {s.problem.tau_max:g} N m')
 
     growth = np.abs(np.linalg.eigvals(A))
     rates = np.log(growth[growth > 1]) / h
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     print('\n1. unstable modes: ' + ', '.join(modes))
 
     print('\n2. steady-state Kalman error std [theta1, theta2, omega1, omega2]')
-    qw = np.diag(np.broadcast_to(np.asarray(s.ekf_process_std, float), (NX,)) ** 2)
+    qw = np.diag(np.broadcast_to(np.asarray(s.estimation.ekf_process_std, float), (NX,)) ** 2)
     for name, Qw in (('configured ekf_process_std', qw), ('no process noise (floor)',
                                                           np.zeros((NX, NX)))):
         _, post = kalman(A, Qw + 1e-14 * np.eye(NX), Rm)
@@ -120,16 +120,17 @@ def main(argv=None) -> int:
     print('\n3. linear LQG without torque limit (Kalman filter + LQR on Q, R x factor)')
     print('   R factor  angle_rms_rad  tau_std_Nm        |tau| > tau_max')
     L, _ = kalman(A, qw, Rm)
-    Q = np.diag(s.q_diag)
+    Q = np.diag(s.problem.q_diag)
     for factor in R_FACTORS:
-        K = lqr(A, B, Q, factor * np.diag(s.r_diag))
+        K = lqr(A, B, Q, factor * np.diag(s.problem.r_diag))
         X, U = lqg_closed_loop(A, B, K, L, noise)
         rms = float(np.sqrt(np.mean(X[:, :2] ** 2)))
-        over = float(np.mean(np.any(np.abs(U) > s.tau_max, axis=1)))
+        over = float(np.mean(np.any(np.abs(U) > s.problem.tau_max, axis=1)))
         print(f'   {factor:8g}  {rms:13.3f}  {np.round(U.std(0), 2).tolist()!s:16s}  '
               f'{over:6.1%} of samples')
-    print(f'\n   Weights of {Path(args.config).name}: q_diag {list(s.q_diag)}, r_diag '
-          f'{list(s.r_diag)}. Higher gains (smaller R) hold the\n   angles closer only with '
+    print(f'\n   Weights of {Path(args.config).name}: q_diag {list(s.problem.q_diag)}, r_diag '
+          f'{list(s.problem.r_diag)}. Higher gains (smaller R) hold the\n   angles closer only '
+          'with '
           'torques beyond the limit in more samples; lower gains need the limit less often but '
           'hold\n   the arm less still.')
     return 0

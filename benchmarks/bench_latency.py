@@ -211,14 +211,15 @@ def main(argv=None) -> int:
         args.config = str(ROOT / 'config' / RATE_CONFIGS[args.rate])
     settings = load_settings(args.config)
     print(f'# latency: stamp -> command at the sim [ms]; {args.rounds} rounds of a bare relay '
-          f'and the system ({Path(args.config).name}, {settings.solver}, {settings.scheme}, '
-          f'{settings.rate_hz:g} Hz, N = {settings.horizon}, {args.duration:g} s)')
+          f'and the system ({Path(args.config).name}, {settings.optimiser.solver}, '
+          f'{settings.timing.scheme}, '
+          f'{settings.timing.rate_hz:g} Hz, N = {settings.problem.horizon}, {args.duration:g} s)')
     print('| round | run | median | p99 | max | commands | feedback ms median / max | '
           'deadline misses | reach s | min clearance m |')
     print('|---|---|---|---|---|---|---|---|---|---|')
     bare_all, sys_med, sys_p99, ok = [], [], [], True
     for k in range(args.rounds):
-        lat = bare_relay(args.duration, settings.rate_hz)
+        lat = bare_relay(args.duration, settings.timing.rate_hz)
         bare_all.append(lat)
         print(f'| {k + 1} | bare relay | {np.median(lat):.2f} | {np.percentile(lat, 99):.2f} | '
               f'{lat.max():.2f} | {lat.size} | - | - | - | - |', flush=True)

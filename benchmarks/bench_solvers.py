@@ -33,6 +33,7 @@ import time
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import open_loop
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.control.problem.transcription import MultipleShooting
 from arm2dof_mpc.control.solvers.factory import make_solver
@@ -160,7 +161,8 @@ def open_loop_rows(backends: list[str], repeats: int) -> list[dict]:
         for b in backends:
             solver_name = b.partition('+')[0]
             t0 = time.perf_counter()
-            ocp = MultipleShooting(s.arm.params(), open_loop.open_loop_dims(s), s.tau_max)
+            ocp = MultipleShooting(arm_params(s.arm), open_loop.open_loop_dims(s),
+                                   s.problem.tau_max)
             try:
                 solver = make_solver(ocp, solver_name, max_iter=open_loop.DEFAULT_MAX_ITER,
                                      warm=False, jit='+jit' in b)
@@ -168,7 +170,7 @@ def open_loop_rows(backends: list[str], repeats: int) -> list[dict]:
                 rows.append({'backend': b, 'case': case, 'success': False,
                              'status': f'build failed: {exc}'})
                 continue
-            prob = open_loop.OpenLoopProblem(s, s.arm.params(), ocp, solver,
+            prob = open_loop.OpenLoopProblem(s, arm_params(s.arm), ocp, solver,
                                              time.perf_counter() - t0)
             times, res = [], None
             for _ in range(repeats):

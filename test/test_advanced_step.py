@@ -130,7 +130,7 @@ def test_qp_path_follows_the_bound(far):
     u_clip = np.clip(info['u_lin'], -10, 10)
     assert np.abs(u - u_ref).max() < 0.05
     assert np.abs(u - u_ref).max() < 0.1 * np.abs(u_clip - u_ref).max()
-    assert np.all(np.abs(u) <= far.s.tau_max)
+    assert np.all(np.abs(u) <= far.s.problem.tau_max)
 
 
 def test_bound_at_prediction_runs_the_qp(far):
@@ -138,7 +138,7 @@ def test_bound_at_prediction_runs_the_qp(far):
     res, prep = far.prepared(HANGING)
     u, info = far.law.feedback(prep, HANGING + np.array([0.05, -0.05, 0.2, 0.2]))
     assert info['path'] == 'qp' and info['reason'] == 'bound at x_pred'
-    assert np.all(np.abs(u) <= far.s.tau_max)
+    assert np.all(np.abs(u) <= far.s.problem.tau_max)
 
 
 def test_torque_always_finite_and_bounded(far):
@@ -147,7 +147,7 @@ def test_torque_always_finite_and_bounded(far):
     rng = np.random.default_rng(0)
     for dx in list(rng.normal(0, [0.5, 0.5, 3, 3], (10, 4))) + [np.array([np.nan, 0, 0, 0])]:
         u, info = far.law.feedback(prep, HOLD + dx)
-        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= far.s.tau_max), info
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= far.s.problem.tau_max), info
 
 
 def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
@@ -210,7 +210,7 @@ def test_first_stage_qp_equals_the_exact_qp_over_the_horizon(far, x, dx):
     assert info['path'] == 'qp' and info['qp_method'] == 'first stage', info
     u_qp = exact_qp(far.law, prep, x + np.array(dx))
     np.testing.assert_allclose(u, u_qp, atol=1e-5)
-    assert np.all(np.abs(u) <= far.s.tau_max)
+    assert np.all(np.abs(u) <= far.s.problem.tau_max)
 
 
 def test_box_qp_matches_brute_force():

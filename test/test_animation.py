@@ -7,6 +7,7 @@ from __future__ import annotations
 import signal
 
 from arm2dof_mpc.config import Settings
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.ros.markers import sim_markers
 from arm2dof_mpc.ros.messages import ns_to_stamp
 from arm2dof_mpc.ros.processes import ChildProcess, script
@@ -52,7 +53,7 @@ def test_bag_holds_the_markers(demo_bag):
     assert solves > 0 and 0 <= len(msgs[MPC_MARKERS]) - solves <= 1, (
         len(msgs[MPC_MARKERS]), solves)
     for _, arr in msgs[SIM_MARKERS]:
-        assert len(arr.markers) == 2 + len(s.obstacle_r)
+        assert len(arr.markers) == 2 + len(s.problem.obstacle_r)
         assert {m.header.frame_id for m in arr.markers} == {'world'}
     drawn = 0
     for _, arr in msgs[MPC_MARKERS]:
@@ -63,7 +64,7 @@ def test_bag_holds_the_markers(demo_bag):
         if arr.markers[0].action == 2:   # Marker.DELETE
             assert len(arr.markers[0].points) == 0
         else:
-            assert len(arr.markers[0].points) == s.horizon + 1
+            assert len(arr.markers[0].points) == s.problem.horizon + 1
             drawn += 1
     assert drawn > 0
 
@@ -112,7 +113,7 @@ def test_objects_per_sample_follow_the_markers():
     s = Settings()
     moved = np.array([[0.45, 2.0, 0.4], [1.75, -1.75, 0.5]])
     stamps = np.arange(5, dtype=np.int64) * 100_000_000 + 10**18
-    entries = [(0, sim_markers(np.zeros(4), s.arm.params(), s.obstacles if k < 3 else moved,
+    entries = [(0, sim_markers(np.zeros(4), arm_params(s.arm), s.obstacles if k < 3 else moved,
                                ns_to_stamp(int(st)))) for k, st in enumerate(stamps[1:], 1)]
     got = objects_per_sample(entries, stamps, s.obstacles)
     assert np.allclose(got[0], s.obstacles) and np.allclose(got[2], s.obstacles)

@@ -24,9 +24,10 @@ LAYERS = {
     'commands': {'control', 'sim', 'runs', 'ros', 'commands'},
 }
 TOP = {'arm2dof_mpc', 'arm2dof_mpc.config', 'arm2dof_mpc.errors', 'arm2dof_mpc.topics',
-       'arm2dof_mpc.model'}
-# ... except the model itself (model.py is its public alias)
+       'arm2dof_mpc.model', 'arm2dof_mpc.paper'}
+# ... except the model itself, for model.py (its public alias) alone
 FOUNDATION = {'arm2dof_mpc.control.model'}
+FOUNDATION_USERS = {'arm2dof_mpc.model'}
 # the subsystems of control/ (doc/design.md): which others each may import; the arm model
 # (control/model.py) is everyone's, the simulated plant (sim/) may import nothing else of it
 SUBSYSTEMS = {
@@ -117,7 +118,7 @@ def test_layers_import_only_downwards():
         for dep in deps:
             dep_layer = _layer(dep)
             if dep_layer is not None and dep_layer not in allowed and not (
-                    layer is None and dep in FOUNDATION):
+                    name in FOUNDATION_USERS and dep in FOUNDATION):
                 bad.append(f'{name} -> {dep}')
     assert not bad, bad
 
@@ -271,3 +272,91 @@ def test_no_function_is_longer_than_60_lines():
                 if n > MAX_FUNCTION_LINES:
                     long.append(f'{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n}')
     assert not long, long
+
+
+# ---------------------------------------------------------------------------
+# one owner per setting: read through its group, each default declared once
+# ---------------------------------------------------------------------------
+
+def test_settings_are_read_through_their_group():
+    """A flat read (`s.horizon`) fails and says where the field lives; the group read works."""
+    from arm2dof_mpc.config import Settings
+
+    s = Settings(horizon=30)
+    assert s.problem.horizon == 30 and s.get('horizon') == 30
+    with pytest.raises(AttributeError, match=r'settings\.problem\.horizon'):
+        s.horizon  # noqa: B018
+    with pytest.raises(AttributeError, match=r"settings\.get\('plant\.m2'\)"):
+        s.plant_m2  # noqa: B018
+
+
+def _norm(v):
+    if isinstance(v, (list, tuple)):
+        return tuple(float(x) for x in v)
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+
+
+def repeated_defaults(name: str, source: str, defaults: dict) -> list[str]:
+    """Dataclass fields of a file whose literal default repeats a parameter's default."""
+    bad = []
+    for node in ast.walk(ast.parse(source)):
+        if not (isinstance(node, ast.ClassDef)
+                and any('dataclass' in ast.unparse(d) for d in node.decorator_list)):
+            continue
+        for st in node.body:
+            if not (isinstance(st, ast.AnnAssign) and st.value is not None
+                    and isinstance(st.target, ast.Name)):
+                continue
+            try:
+                v = _norm(ast.literal_eval(st.value))
+            except ValueError:
+                continue   # not a literal (a constant of the table, a factory)
+            if v is None or v is False or v == 0.0:
+                continue   # 'off' defaults say nothing of the table
+            last = st.target.id.split('_')[-1]
+            for param, d in defaults.items():
+                if param.split('.')[-1].split('_')[-1] == last and _norm(d) == v:
+                    bad.append(f'{name}:{st.lineno} {node.name}.{st.target.id} = {v!r} '
+                               f'repeats the default of {param}')
+    return bad
+
+
+def test_no_settings_default_is_declared_twice():
+    """No dataclass outside config.py repeats a default of the parameter table."""
+    from arm2dof_mpc.config import Settings
+
+    defaults = Settings().to_dict()
+    bad = [v for path in sorted(PACKAGE.rglob('*.py')) if path.name != 'config.py'
+           for v in repeated_defaults(str(path.relative_to(ROOT)), path.read_text(), defaults)]
+    assert not bad, bad
+    # the check finds the ways a default was once repeated
+    assert repeated_defaults('x.py', '@dataclass\nclass L:\n    trip_speed: float = 5.0\n',
+                             defaults)
+    assert not repeated_defaults('x.py', '@dataclass\nclass L:\n    trip_speed: float\n',
+                                 defaults)
+
+
+def test_config_imports_no_layer():
+    """config.py (the parameter table) imports no layer of the package: nothing but the top."""
+    deps = _graph()['arm2dof_mpc.config']
+    assert deps <= TOP, deps
+
+
+def test_the_control_loop_takes_any_estimator_of_the_protocol():
+    """The loop is typed with the Estimator protocol, which the package's EKF implements."""
+    import typing
+
+    from arm2dof_mpc.config import Settings
+    from arm2dof_mpc.control.estimation.estimate import Estimator
+    from arm2dof_mpc.control.estimation.estimator import StateEstimator
+    from arm2dof_mpc.control.loop import control_loop
+
+    hints = typing.get_type_hints(control_loop.ControlLoop.__init__,
+                                  vars(control_loop))
+    assert hints['estimator'] == Estimator | None
+    est = StateEstimator.from_settings(Settings())
+    assert isinstance(est, Estimator)
+    # every member the protocol names is one the EKF has (not only some of them)
+    members = [n for n in vars(Estimator) if not n.startswith('_')] + list(
+        Estimator.__annotations__)
+    assert members and all(hasattr(est, n) for n in members), members

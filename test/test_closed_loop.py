@@ -9,6 +9,7 @@ import subprocess
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.estimation.estimator import StateEstimator
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.control.problem.transcription import weight_matrix
 from arm2dof_mpc.errors import ConfigError
@@ -55,8 +56,8 @@ def test_noise_free_converges_within_limits(case, request):
     err = model.wrap_angle(X[-10:, :2] - np.array([math.pi, 0.0]))
     assert np.abs(err).max() < 0.02  # still there at the end
     assert m['min_clearance_m'] >= 0.0
-    assert m['max_abs_tau'] <= s.tau_max + 1e-9
-    assert m['max_abs_omega'] <= s.omega_max + 0.05
+    assert m['max_abs_tau'] <= s.problem.tau_max + 1e-9
+    assert m['max_abs_omega'] <= s.problem.omega_max + 0.05
     assert m['solver_failures'] == 0 and m['fallbacks'] == 0
 
 
@@ -67,7 +68,7 @@ def test_noisy_run_keeps_true_arm_clear_and_bounded(near):
     m = res.summary
     assert m['success']
     assert m['min_clearance_m'] >= 0.0
-    assert m['max_abs_tau'] <= s.tau_max + 1e-9
+    assert m['max_abs_tau'] <= s.problem.tau_max + 1e-9
     tau = np.column_stack([res.columns['tau1'], res.columns['tau2']])[:-1]
     assert np.all(np.isfinite(tau))
 
@@ -99,7 +100,7 @@ def test_infeasible_measurement_gives_bounded_torque(near, x):
         for _ in range(3):  # a jump, then warm-started solves from there
             step = mpc.solve(np.array(x))
             assert np.all(np.isfinite(step.u))
-            assert np.all(np.abs(step.u) <= s.tau_max)
+            assert np.all(np.abs(step.u) <= s.problem.tau_max)
     # the softened problem stays feasible: given the iterations it converges, with slack
     patient = MpcController(s.replace(max_iter=1000))
     patient.starts.forget()
@@ -119,7 +120,7 @@ def test_forced_solver_failure_falls_back_to_shifted_plan(far):
     capped.reset()
     capped.starts.warm = good.starts.warm        # same plan as the good controller
     capped.fallback.accept(first.X, first.U)
-    x1 = model.rk4_step(x, first.u, s.dt)
+    x1 = model.rk4_step(x, first.u, s.problem.dt)
     # perturbed: 1 iteration is not enough
     step = capped.solve(x1 + np.array([0.2, -0.2, 0.5, 0.5]))
     assert not step.success and step.fallback
@@ -129,7 +130,7 @@ def test_forced_solver_failure_falls_back_to_shifted_plan(far):
     np.testing.assert_allclose(step2.u, first.U[2])
     assert capped.fallbacks == 2 and capped.consecutive_failures == 2
     for u in (step.u, step2.u):
-        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= s.tau_max)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= s.problem.tau_max)
 
 
 def test_no_plan_and_failure_gives_zero_torque():
@@ -256,7 +257,7 @@ def test_mismatch_reaches_the_plant_not_the_controller():
     assert (p.engine.arm.m2, p.engine.arm.l2, p.tau_max) == (1.2, 0.8, 8.0)
     np.testing.assert_array_equal(p.set_torque([9.0, -9.0]), [8.0, -8.0])
     mpc = MpcController(s)
-    assert mpc.ocp.arm == s.arm.params() and mpc.ocp.arm.m2 == 1.0 and mpc.tau_max == 10.0
+    assert mpc.ocp.arm == arm_params(s.arm) and mpc.ocp.arm.m2 == 1.0 and mpc.tau_max == 10.0
     # the disturbance acts on the plant: at rest upright with zero torque, link 1 drifts
     p.reset(s.x0)
     p.set_torque([0.0, 0.0])

@@ -32,12 +32,16 @@ def test_default_file_is_the_paper_setting(default_config):
     """config/default.yaml holds exactly the defaults: Table I, far objects."""
     s = load_settings(default_config)
     assert s == Settings()
-    assert s.obstacle_x == [1.75, 1.75] and s.obstacle_y == [1.75, -1.75]
-    assert s.obstacle_r == [0.5, 0.5]
-    assert (s.m1, s.m2, s.l1, s.l2, s.lc1, s.lc2, s.g) == (1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 9.81)
-    assert (s.tau_max, s.omega_max, s.dt, s.open_loop_steps, s.terminal_nodes) == (
+    assert s.problem.obstacle_x == [1.75, 1.75] and s.problem.obstacle_y == [1.75, -1.75]
+    assert s.problem.obstacle_r == [0.5, 0.5]
+    assert (s.arm.m1, s.arm.m2, s.arm.l1, s.arm.l2, s.arm.lc1, s.arm.lc2, s.arm.g) == (1.0, 1.0,
+                                                                                       1.0, 1.0,
+                                                                                       0.5, 0.5,
+                                                                                       9.81)
+    assert (s.problem.tau_max, s.problem.omega_max, s.problem.dt, s.open_loop.open_loop_steps,
+            s.open_loop.terminal_nodes) == (
         10.0, 2.5, 0.1, 100, 10)
-    assert s.target[0] == pytest.approx(math.pi)
+    assert s.problem.target[0] == pytest.approx(math.pi)
 
 
 def test_near_file_moves_only_the_objects(near_config):
@@ -51,7 +55,7 @@ def test_near_file_moves_only_the_objects(near_config):
 
 def test_overrides_win_over_the_file(default_config):
     """Keyword overrides replace file values and are validated too."""
-    assert load_settings(default_config, seed=7).seed == 7
+    assert load_settings(default_config, seed=7).plant.seed == 7
     with pytest.raises(ConfigError, match='seed'):
         load_settings(default_config, seed=-1)
 
@@ -138,9 +142,9 @@ def test_plant_values_nest_under_plant_and_default_to_the_model(tmp_path):
     path.write_text(DEFAULT.read_text() + '    plant:\n      m2: 1.2\n      tau_max: 8.0\n'
                     '      input_delay: 0.025\n')
     s = load_settings(path)
-    assert s.plant_m2 == 1.2 and s.get('plant.m2') == 1.2 and s.m2 == 1.0
-    assert s.plant_arm()['m2'] == 1.2 and s.plant_arm()['l2'] == s.l2
-    assert s.plant_torque_limit == 8.0 and s.tau_max == 10.0
+    assert s.plant.plant_m2 == 1.2 and s.get('plant.m2') == 1.2 and s.arm.m2 == 1.0
+    assert s.plant_arm()['m2'] == 1.2 and s.plant_arm()['l2'] == s.arm.l2
+    assert s.plant_torque_limit == 8.0 and s.problem.tau_max == 10.0
     assert s.mismatched == ['plant.m2', 'plant.tau_max', 'plant.input_delay']
     assert Settings().mismatched == []
 

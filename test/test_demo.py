@@ -65,7 +65,7 @@ def test_demo_exits_cleanly(demo_run):
     progress = [float(re.match(r'demo: t = *([0-9.]+)', ln).group(1))
                 for ln in log.splitlines() if ln.startswith('demo: t = ')]
     assert progress and progress == sorted(set(progress)), log
-    assert progress[-1] >= DURATION - 0.5 / Settings().rate_hz, log
+    assert progress[-1] >= DURATION - 0.5 / Settings().timing.rate_hz, log
 
 
 @pytest.mark.slow
@@ -79,7 +79,7 @@ def test_swing_up_quality(demo_run):
     assert s['min_clearance_m'] >= 0.0, s
     # the run folder keeps the samples up to the requested duration: the last one kept is
     # within half a period of it at most, and the bag holds a later sample (the run lasted)
-    half = 0.5 / Settings().rate_hz
+    half = 0.5 / Settings().timing.rate_hz
     assert s['duration_s'] <= DURATION + half, s
     stamps = sorted(stamp_to_ns(m.header.stamp)
                     for _, m in read_messages(out / 'bag', [GROUND_TRUTH])[GROUND_TRUTH])
@@ -112,7 +112,7 @@ def test_rate_and_one_command_per_measurement(demo_run):
     stamps = np.array(sorted(stamp_to_ns(m.header.stamp) for _, m in msgs[JOINT_STATES]))
     # the sample period: a late timer tick on a loaded machine moves single spacings, the
     # median stays the period (the sim runs at rate_hz, not at a multiple or a fraction)
-    period = 1e9 / Settings().rate_hz
+    period = 1e9 / Settings().timing.rate_hz
     assert np.median(np.diff(stamps)) == pytest.approx(period, rel=0.1)
     s = json.loads((out / 'summary.json').read_text())
     window = (s['t0_stamp_ns'] - period / 2, s['t0_stamp_ns'] + s['duration_s'] * 1e9

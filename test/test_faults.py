@@ -27,8 +27,8 @@ from ros_probe import CONFIG
 # iterations only were tried: under load a cold solve then blocked mpc_node for up to 0.9 s
 # and the arm fell at once)
 SETTINGS = load_settings(CONFIG)
-SETTINGS = SETTINGS.replace(solve_budget=SETTINGS.deadline,
-                            preparation_budget=0.85 / SETTINGS.rate_hz)
+SETTINGS = SETTINGS.replace(solve_budget=SETTINGS.timing.deadline,
+                            preparation_budget=0.85 / SETTINGS.timing.rate_hz)
 UPRIGHT_WAIT = 120.0  # [s] swing-up (or a new one after a fall) on a loaded machine
 RUN_TIMEOUT = 120.0   # [s] generous bound of a wait for solves of a freshly started mpc_node
 PAUSE_SAMPLES = 10    # good samples solved on between two faults (about 1 s at 10 Hz)
@@ -44,9 +44,9 @@ def _system(out: Path, settings=SETTINGS, **kw) -> fh.FaultSystem:
 
 def _commands_ok(system: fh.FaultSystem, since: float = -math.inf) -> None:
     """Every command from mpc_node (seen in its estimate's effort too) is finite and bounded."""
-    assert system.bad_commands(since, tau_max=SETTINGS.tau_max) == 0
+    assert system.bad_commands(since, tau_max=SETTINGS.problem.tau_max) == 0
     for _, msg in system.witness.messages(ESTIMATED_STATE, since):
-        assert all(math.isfinite(v) and abs(v) <= SETTINGS.tau_max for v in msg.effort)
+        assert all(math.isfinite(v) and abs(v) <= SETTINGS.problem.tau_max for v in msg.effort)
 
 
 @pytest.fixture(scope='module')
@@ -134,14 +134,14 @@ def test_short_gap_coasts_on_the_prediction(upright):
     """0.2 s without measurements (+ a period < max_measurement_gap): coast, no stop."""
     # 0.2 s leaves 0.3 s to max_measurement_gap (0.5 s) for the samples a loaded machine
     # delays or drops around the gap (0.3 s left 0.2 s: a fresh clone at load 3 saw 0.5 s)
-    res = fh.gap_case(upright, 0.2, SETTINGS.max_measurement_gap)
+    res = fh.gap_case(upright, 0.2, SETTINGS.supervisor.max_measurement_gap)
     assert res.ok, res.line()
     assert res.bad_commands == 0
 
 
 def test_long_gap_stops_reports_error_and_resumes(upright):
     """1.5 s without measurements: coast, then no commands and ERROR; resume re-initialised."""
-    res = fh.gap_case(upright, 1.5, SETTINGS.max_measurement_gap)
+    res = fh.gap_case(upright, 1.5, SETTINGS.supervisor.max_measurement_gap)
     assert res.ok, res.line()
     assert res.bad_commands == 0
     assert 'commands stopped' in upright.node('mpc_node').output()
@@ -168,7 +168,7 @@ def test_sim_reset_detected_as_a_jump(upright):
 
 def test_mpc_killed_and_restarted(upright):
     """SIGKILL mpc_node: zero torque after the timeout; the new one cold-starts and swings up."""
-    res = fh.mpc_restart_case(upright, SETTINGS.command_timeout)
+    res = fh.mpc_restart_case(upright, SETTINGS.plant.command_timeout)
     assert res.ok, res.line()
     assert res.recovered_s is not None, res.line()
     _commands_ok(upright, res.window[0])

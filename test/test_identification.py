@@ -24,13 +24,13 @@ def recorded(settings: Settings, seconds: float = 5.0, seed: int = 3) -> dict:
     """Trajectory columns of the plant swung by a fixed torque pattern (no controller)."""
     plant = make_plant(settings, seed)
     rows = []
-    for k in range(int(round(seconds * settings.rate_hz)) + 1):
-        t = k / settings.rate_hz
+    for k in range(int(round(seconds * settings.timing.rate_hz)) + 1):
+        t = k / settings.timing.rate_hz
         z = plant.measure()
         u = np.array([6.0 * math.sin(2.1 * t), 3.0 * math.sin(3.3 * t + 1.0)])
         rows.append((t, plant.x.copy(), z, u))
         plant.set_torque(u)
-        plant.advance(1.0 / settings.rate_hz)
+        plant.advance(1.0 / settings.timing.rate_hz)
     cols = {'t': np.array([r[0] for r in rows])}
     for j, n in enumerate(NAMES):
         cols[n] = np.array([r[1][j] for r in rows])
@@ -151,10 +151,11 @@ def test_identify_writes_a_parameter_file_with_the_plant_kept(tmp_path):
     assert done.returncode == 0, done.stderr
     assert 'the runs contradict the file' in done.stdout and f'wrote {out}' in done.stdout
     fitted = Settings.from_dict(load_parameter_file(out))
-    assert fitted.m2 == pytest.approx(1.2, abs=0.05) and fitted.I2 == pytest.approx(0.4, abs=0.05)
+    assert fitted.arm.m2 == pytest.approx(1.2, abs=0.05)
+    assert fitted.arm.I2 == pytest.approx(0.4, abs=0.05)
     for name in ('m1', 'm2', 'l1', 'l2', 'lc1', 'lc2', 'g', 'I1', 'I2'):
         assert getattr(plant_arm(fitted), name) == pytest.approx(getattr(plant_arm(s), name))
-    assert fitted.plant_tau_max == 9.0
+    assert fitted.plant.plant_tau_max == 9.0
     assert fitted.mismatched   # the plant-only values now set outright
     # an existing file is not overwritten without --force
     again = arm2dof('identify', run, '--out', out)
@@ -206,7 +207,7 @@ def test_a_real_arms_bag_is_read_from_its_joint_states(tmp_path):
     out = tmp_path / 'arm.yaml'
     done = arm2dof('identify', tmp_path / 'bag', '--out', out, '--config', 'config/default.yaml')
     assert done.returncode == 0, done.stderr
-    assert Settings.from_dict(load_parameter_file(out)).m2 == pytest.approx(1.2, abs=0.05)
+    assert Settings.from_dict(load_parameter_file(out)).arm.m2 == pytest.approx(1.2, abs=0.05)
     # without a parameter file beside it: say so
     done = arm2dof('identify', tmp_path / 'bag', '--out', tmp_path / 'b.yaml')
     assert done.returncode == 2 and 'give the arm' in done.stderr

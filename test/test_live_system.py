@@ -16,6 +16,7 @@ import signal
 
 from arm2dof_mpc.config import param_specs, Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.ros.markers import arm_points, tip_path
 from arm2dof_mpc.ros.messages import arrays_to_joint_state, joint_state_to_arrays, stamp_to_ns
 from arm2dof_mpc.runs.bag import markers_to_objects
@@ -25,8 +26,8 @@ from arm2dof_mpc.topics import (GROUND_TRUTH, MPC_MARKERS, MPC_NODE, PREDICTED_T
 from arm2dof_tools.readme import README, readme_parameter_rows
 import numpy as np
 import pytest
-from rcl_interfaces.srv import (DescribeParameters, GetParameters, ListParameters,
-                                SetParameters, SetParametersAtomically)
+from rcl_interfaces.srv import (DescribeParameters, GetParameters, ListParameters, SetParameters,
+                                SetParametersAtomically)
 from rclpy.parameter import Parameter, parameter_value_to_python
 from ros_probe import CONFIG, isolated_env, private_domain, Probe, start_node
 from sensor_msgs.msg import JointState
@@ -116,7 +117,8 @@ def _plan_states(msg: JointTrajectory) -> np.ndarray:
 def _plan_clearance(msg: JointTrajectory, obstacles: np.ndarray, first_node: int) -> float:
     """Smallest clearance of the link-2 points of plan nodes first_node.. to the objects."""
     X = _plan_states(msg)[first_node:]
-    return model.min_clearance(X, SETTINGS.arm.params(), obstacles, SETTINGS.link_points)
+    return model.min_clearance(X, arm_params(SETTINGS.arm), obstacles,
+                               SETTINGS.problem.link_points)
 
 
 def test_markers_in_world_frame(system):
@@ -138,7 +140,7 @@ def test_markers_in_world_frame(system):
     truth = {stamp_to_ns(m.header.stamp): m for _, m in stores['truth']}
     checked = 0
     for arr in sim_arrays:
-        assert len(arr.markers) == 2 + len(SETTINGS.obstacle_r)
+        assert len(arr.markers) == 2 + len(SETTINGS.problem.obstacle_r)
         assert {m.header.frame_id for m in arr.markers} == {FRAME_ID}
         links = [m for m in arr.markers if m.ns == 'links']
         assert [m.type for m in links] == [Marker.LINE_STRIP] * 2
@@ -146,7 +148,7 @@ def test_markers_in_world_frame(system):
         assert np.allclose(markers_to_objects(arr), SETTINGS.obstacles)
         stamp = stamp_to_ns(arr.markers[0].header.stamp)
         if stamp in truth:  # the links are the true arm of the sample with the same stamp
-            pts = arm_points(joint_state_to_arrays(truth[stamp])[0], SETTINGS.arm.params())
+            pts = arm_points(joint_state_to_arrays(truth[stamp])[0], arm_params(SETTINGS.arm))
             drawn = [(p.x, p.y) for p in links[0].points] + [(p.x, p.y) for p in
                                                              links[1].points[1:]]
             assert np.allclose(drawn, pts, atol=1e-9)
@@ -158,10 +160,10 @@ def test_markers_in_world_frame(system):
         assert len(arr.markers) == 1
         m = arr.markers[0]
         assert m.header.frame_id == FRAME_ID and m.ns == 'plan' and m.type == Marker.LINE_STRIP
-        assert len(m.points) == SETTINGS.horizon + 1
+        assert len(m.points) == SETTINGS.problem.horizon + 1
         stamp = stamp_to_ns(m.header.stamp)
         if stamp in plans:
-            path = tip_path(_plan_states(plans[stamp]), SETTINGS.arm.params())
+            path = tip_path(_plan_states(plans[stamp]), arm_params(SETTINGS.arm))
             assert np.allclose([(p.x, p.y) for p in m.points], path, atol=1e-9)
             matched += 1
     assert matched >= 10
@@ -209,7 +211,7 @@ def test_parameter_descriptors_as_ros2_param_describe_shows_them(system):
 def test_move_object_at_run_time(system):
     """Move an object beside the upright arm: the plans keep the margin; bad values refused."""
     probe, stores, mpc, sim = system
-    margin = SETTINGS.obstacle_margin
+    margin = SETTINGS.problem.obstacle_margin
     new = np.array([MOVED['obstacle_x'], MOVED['obstacle_y'], MOVED['obstacle_r']]).T
     assert probe.spin_until(lambda: len(stores['plans']) >= 10, WAIT), mpc.output()
     before = [m for _, m in stores['plans'][-5:]]

@@ -8,6 +8,7 @@ import math
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.ros import live_params
 from arm2dof_mpc.ros import markers
@@ -26,7 +27,7 @@ def test_sim_markers_links_and_objects():
     s = Settings()
     x = [0.3, -0.4, 0.0, 0.0]
     arr = markers.sim_markers(x, ARM, s.obstacles, STAMP)
-    assert len(arr.markers) == 2 + len(s.obstacle_r)
+    assert len(arr.markers) == 2 + len(s.problem.obstacle_r)
     assert {m.header.frame_id for m in arr.markers} == {'world'}
     assert all(m.header.stamp == STAMP for m in arr.markers)
     link1, link2 = arr.markers[:2]
@@ -56,7 +57,7 @@ def test_apply_changes_validates():
     s = Settings()
     new = live_params.apply_changes(s, {'obstacle_x': [1.6, 1.75], 'q_diag': [1, 2, 3, 4]},
                                     'mpc')
-    assert new.obstacle_x == [1.6, 1.75] and s.obstacle_x == [1.75, 1.75]
+    assert new.problem.obstacle_x == [1.6, 1.75] and s.problem.obstacle_x == [1.75, 1.75]
     with pytest.raises(ConfigError, match='obstacle_r'):
         live_params.apply_changes(s, {'obstacle_r': [-0.5, 0.5]}, 'mpc')
     with pytest.raises(ConfigError, match='horizon: fixed while the node runs'):
@@ -101,8 +102,9 @@ def test_run_time_change_reparameterises_without_rebuild():
     first = mpc.solve(upright)
     moved = live_params.apply_changes(s, {'obstacle_x': [0.45, 1.75], 'obstacle_y': [2.0, -1.75],
                                           'obstacle_r': [0.4, 0.5]}, 'mpc')
-    before = model.min_clearance(first.X[3:], s.arm.params(), moved.obstacles, s.link_points)
-    assert before < s.obstacle_margin - 0.03  # the old plan would pass too close
+    before = model.min_clearance(first.X[3:], arm_params(s.arm), moved.obstacles,
+                                 s.problem.link_points)
+    assert before < s.problem.obstacle_margin - 0.03  # the old plan would pass too close
     mpc.update(moved)
     # the moved object comes within reach of link-2 points the far objects could not reach:
     # the controller switched to its prebuilt problem with every point; nothing was built
@@ -112,8 +114,9 @@ def test_run_time_change_reparameterises_without_rebuild():
     for _ in range(5):
         step = mpc.solve(upright)
     assert step.success
-    clearance = model.min_clearance(step.X[3:], s.arm.params(), moved.obstacles, s.link_points)
-    assert clearance >= s.obstacle_margin - 0.02
+    clearance = model.min_clearance(step.X[3:], arm_params(s.arm), moved.obstacles,
+                                    s.problem.link_points)
+    assert clearance >= s.problem.obstacle_margin - 0.02
     mpc.update(s)  # back: the smaller problem
     assert mpc.solvers.warm is solver
     assert mpc.solve(upright).success

@@ -8,7 +8,7 @@ from pathlib import Path
 import sys
 
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.model import ArmParams
+from arm2dof_mpc.control.model import arm_params, ArmParams
 from arm2dof_mpc.errors import ConfigError
 import numpy as np
 import pytest
@@ -307,7 +307,7 @@ def test_a_known_payload_is_on_the_package_urdfs_arm(engine_cls):
 
     s = Settings(plant_engine='mujoco').replace(payload=0.2)
     eng = make_plant(s).engine
-    arm = s.arm.params()
+    arm = arm_params(s.arm)
     for name in ('m2', 'lc2', 'I2'):
         assert getattr(eng.arm, name) == pytest.approx(getattr(arm, name), abs=1e-8), name
     for x, u in random_cases(20, seed=5):

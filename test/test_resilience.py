@@ -10,6 +10,7 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.loop.control_loop import ControlLoop
 from arm2dof_mpc.control.loop.supervisor import (COASTING, ERROR, MEASURED, MeasurementSupervisor,
                                                  OK, REJECT_KINDS, STOPPED, WARN)
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.control.solvers.factory import FailureInjector
 from arm2dof_mpc.errors import MessageError
@@ -206,7 +207,8 @@ def test_failure_injector():
     assert [st.fallback for st in steps] == [False, False, True, True, True, False, False,
                                              False]
     assert all(st.status == FailureInjector.STATUS for st in steps[2:5])
-    assert all(np.all(np.isfinite(st.u)) and np.all(np.abs(st.u) <= s.tau_max) for st in steps)
+    assert all(np.all(np.isfinite(st.u)) and np.all(np.abs(st.u) <= s.problem.tau_max)
+               for st in steps)
     assert inj.injected == 3 and mpc.fallbacks == 3 and mpc.consecutive_failures == 0
 
 
@@ -234,11 +236,11 @@ def test_used_up_plan_gives_zero_torque():
                  inject_solver_failures=20 + 3, inject_failures_after=1)
     mpc = MpcController(s)
     first = mpc.solve(np.zeros(4))
-    steps = [mpc.solve(np.zeros(4)) for _ in range(s.horizon + 3)]
+    steps = [mpc.solve(np.zeros(4)) for _ in range(s.problem.horizon + 3)]
     assert all(st.fallback for st in steps)
     np.testing.assert_allclose(steps[0].u, first.U[1])
-    np.testing.assert_allclose(steps[s.horizon - 2].u, first.U[s.horizon - 1])
-    for st in steps[s.horizon - 1:]:
+    np.testing.assert_allclose(steps[s.problem.horizon - 2].u, first.U[s.problem.horizon - 1])
+    for st in steps[s.problem.horizon - 1:]:
         np.testing.assert_array_equal(st.u, [0.0, 0.0])
 
 
@@ -291,14 +293,14 @@ def test_without_a_plan_the_fallback_brakes_excess_speed():
     mpc.starts.initial = None
     mpc.reset()
     plant = make_plant(s)
-    e0 = model.energy(plant.x, s.arm.params())
+    e0 = model.energy(plant.x, arm_params(s.arm))
     for _ in range(30):
         step = mpc.solve(plant.x)
-        assert step.fallback and np.all(np.abs(step.u) <= s.tau_max)
+        assert step.fallback and np.all(np.abs(step.u) <= s.problem.tau_max)
         assert float(step.u @ plant.x[2:]) <= 0.0  # never pushes along the motion
         plant.set_torque(step.u)
         plant.advance(0.1)
-    assert model.energy(plant.x, s.arm.params()) < e0 - 10.0  # [J]
+    assert model.energy(plant.x, arm_params(s.arm)) < e0 - 10.0  # [J]
 
 
 @pytest.mark.slow

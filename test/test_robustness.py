@@ -11,8 +11,9 @@ from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.estimation.estimator import StateEstimator, TorqueErrorModel
 from arm2dof_mpc.control.loop.safety import SafetyLimits, SafetyMonitor
-from arm2dof_mpc.control.model import ArmParams
+from arm2dof_mpc.control.model import arm_params, ArmParams
 from arm2dof_mpc.control.mpc.controller import MpcController, nominal_problem
+from arm2dof_mpc.control.problem.transcription import OcpDims
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.sim.plant import make_plant, plant_arm
 from conftest import CONFIG
@@ -47,7 +48,7 @@ def test_friction_acts_as_a_joint_torque():
     p.set_torque([1.0, -0.5])
     h = 1e-4
     x = p.advance(h)
-    x0 = np.array(s.initial_state)
+    x0 = np.array(s.problem.initial_state)
     tau = np.array([1.0, -0.5]) - b * x0[2:] - c * np.sign(x0[2:])
     ref = model.rk4_step(x0, tau, h)
     # the friction torque follows omega within the step: O(b h |qdd|) apart
@@ -73,7 +74,7 @@ def test_a_known_payload_is_the_controllers_model_and_the_plants_arm():
     """A known payload: the controller plans with the loaded arm, the plant carries it too."""
     s = Settings(**EXACT).replace(payload=0.2)
     loaded = ArmParams().with_payload(0.2)
-    assert s.arm.params() == loaded
+    assert arm_params(s.arm) == loaded
     assert plant_arm(s) == loaded
     assert s.mismatched == []
     # the filter's one-step prediction is the plant's step (the same arm; plant RK4 at 1 ms)
@@ -81,7 +82,7 @@ def test_a_known_payload_is_the_controllers_model_and_the_plants_arm():
     plant, est = make_plant(s), StateEstimator.from_settings(s)
     plant.set_torque([1.0, -0.5])
     x = plant.advance(0.1)
-    z = est.propagate(np.r_[s.initial_state, np.zeros(est.n - 4)], [1.0, -0.5], 0.1)[0]
+    z = est.propagate(np.r_[s.problem.initial_state, np.zeros(est.n - 4)], [1.0, -0.5], 0.1)[0]
     np.testing.assert_allclose(z[:4], x, atol=1e-5)
     # told on top of a plant-only payload: the plant carries both
     both = plant_arm(s.replace(**{'plant.payload': 0.3}))
@@ -91,7 +92,7 @@ def test_a_known_payload_is_the_controllers_model_and_the_plants_arm():
 def test_a_known_friction_is_the_controllers_model_and_the_plants_arm():
     """viscous_friction / coulomb_friction: planned and estimated with, simulated (sharp)."""
     s = Settings(**EXACT).replace(viscous_friction=[0.2, 0.1], coulomb_friction=[0.3, 0.0])
-    arm = s.arm.params()
+    arm = arm_params(s.arm)
     assert arm.viscous == (0.2, 0.1) and arm.coulomb == (0.3, 0.0)
     plant = make_plant(s)
     assert plant.engine.viscous == pytest.approx((0.2, 0.1))
@@ -107,7 +108,7 @@ def test_a_known_friction_is_the_controllers_model_and_the_plants_arm():
     plant, est = make_plant(s), StateEstimator.from_settings(s)
     plant.set_torque([1.0, -0.5])
     x = plant.advance(0.1)
-    z = est.propagate(np.r_[s.initial_state, np.zeros(est.n - 4)], [1.0, -0.5], 0.1)[0]
+    z = est.propagate(np.r_[s.problem.initial_state, np.zeros(est.n - 4)], [1.0, -0.5], 0.1)[0]
     np.testing.assert_allclose(z[:4], x, atol=1e-5)
     # plant-only friction comes on top of the known one
     both = make_plant(s.replace(**{'plant.viscous_friction': [0.1, 0.1]})).engine
@@ -117,7 +118,7 @@ def test_a_known_friction_is_the_controllers_model_and_the_plants_arm():
 def test_moments_of_inertia_are_the_controllers_and_the_plants():
     """I1, I2 set the arm's inertias (unset: uniform rods); plant.I1 / I2 the plant's only."""
     s = Settings(**EXACT).replace(I1=0.3, I2=0.45)
-    arm = s.arm.params()
+    arm = arm_params(s.arm)
     assert (arm.I1, arm.I2) == (0.3, 0.45)
     assert plant_arm(s) == arm and s.mismatched == []
     x, u = np.array([0.3, -0.7, 1.0, 0.5]), np.array([1.0, -2.0])
@@ -125,7 +126,7 @@ def test_moments_of_inertia_are_the_controllers_and_the_plants():
     # unset: the rod of the plant's own mass; a plant-only inertia leaves the controller's
     assert plant_arm(Settings().replace(**{'plant.m2': 1.2})).I2 == pytest.approx(0.4)
     s = Settings().replace(**{'plant.I2': 0.5})
-    assert plant_arm(s).I2 == 0.5 and s.arm.params().I2 == pytest.approx(1 / 3)
+    assert plant_arm(s).I2 == 0.5 and arm_params(s.arm).I2 == pytest.approx(1 / 3)
     assert 'plant.I2' in s.mismatched
     # the pivot's inertia includes m lc^2: less is no arm
     with pytest.raises(ConfigError, match=r'I2 = 0.2 must be >= m2 lc2\^2 = 0.25'):
@@ -149,9 +150,20 @@ def test_peak_speed_between_the_samples():
 
 # ---- the torque-error estimate ----
 
+def _dims(n_obstacles: int) -> OcpDims:
+    """Return a 5-interval transcription's dims with n objects (P = 5, one RK4 step)."""
+    return OcpDims(N=5, dt=0.1, n_obstacles=n_obstacles, link_points=5, rk4_steps=1)
+
+
+def _limits(**kw) -> SafetyLimits:
+    """Return the default file's safe-stop limits with some changed."""
+    return dataclasses.replace(SafetyLimits.from_settings(Settings()), **kw)
+
+
 def _ekf(**kw):
     return StateEstimator(ArmParams(), 0.1, 'ekf', [0.05] * 4, [5e-4, 5e-4, 5e-3, 5e-3],
-                          torque_error=TorqueErrorModel(**kw))
+                          torque_error=dataclasses.replace(
+                              TorqueErrorModel.from_settings(Settings()), **kw))
 
 
 def test_torque_error_estimate_finds_a_constant_disturbance():
@@ -176,7 +188,8 @@ def test_torque_error_estimate_finds_a_constant_disturbance():
 
 def test_torque_error_noise_is_the_swing_std_far_and_the_hold_std_near():
     """The torque error's std per sample: std far from the target, hold_std near, blended."""
-    te = TorqueErrorModel(std=(0.2, 0.2), hold_std=(0.01, 0.01), near=0.3)
+    te = dataclasses.replace(TorqueErrorModel.from_settings(Settings()), std=(0.2, 0.2),
+                             hold_std=(0.01, 0.01), near=0.3)
     np.testing.assert_allclose(np.diag(te.noise(0.1, 0.1, np.zeros(4))), 0.2 ** 2)
     np.testing.assert_allclose(np.diag(te.noise(0.1, 0.1, UPRIGHT)), 0.01 ** 2)
     half = np.array(UPRIGHT, float) + [0.45, 0.0, 0.0, 0.0]     # 1.5 near: halfway
@@ -222,9 +235,9 @@ def test_mpc_plans_with_the_torque_error():
 
 def test_cost_hessian_fields_are_read_off_the_cost():
     """The cached Gauss-Newton Hessian is keyed by what the cost's Hessian depends on."""
-    from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
+    from arm2dof_mpc.control.problem.transcription import MultipleShooting
 
-    ocp = MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=2), 10.0)
+    ocp = MultipleShooting(ArmParams(), _dims(2), 10.0)
     lay = ocp.layout
     fields = {name for name in lay.shapes if ocp.hessian_mask[lay.mask(name)].any()}
     # the weights, and the input gain the torque weight is on ((1 + g) u + d); not the
@@ -250,8 +263,8 @@ def test_speed_backoff_follows_the_estimate_covariance():
     assert mpc.backoffs(Estimate(np.zeros(4))) is None   # no covariance, no back-off
     step = mpc.solve(Estimate(np.zeros(4), P))           # swing-up from hanging
     assert step.success
-    assert np.max(np.abs(step.X[1:, 2])) <= s.omega_max - 0.4 + 1e-3
-    assert np.max(np.abs(step.X[1:, 3])) <= s.omega_max - 0.2 + 1e-3
+    assert np.max(np.abs(step.X[1:, 2])) <= s.problem.omega_max - 0.4 + 1e-3
+    assert np.max(np.abs(step.X[1:, 3])) <= s.problem.omega_max - 0.2 + 1e-3
 
 
 def test_first_plan_backs_off_by_the_prior():
@@ -265,9 +278,9 @@ def test_first_plan_backs_off_by_the_prior():
 
     s, mpc, speeds = first_speeds(omega_backoff=1.0)
     np.testing.assert_allclose(np.sqrt(np.diag(mpc.prior.P))[2:], 0.1)
-    assert speeds.max() <= s.omega_max - 0.1 + 1e-3
+    assert speeds.max() <= s.problem.omega_max - 0.1 + 1e-3
     _, _, plain = first_speeds(omega_backoff=0.0)   # without a back-off it rides the limit
-    assert plain.max() >= s.omega_max - 1e-3
+    assert plain.max() >= s.problem.omega_max - 1e-3
 
 
 def test_clearance_backoff_follows_the_angle_covariance():
@@ -280,8 +293,8 @@ def test_clearance_backoff_follows_the_angle_covariance():
     points = mpc.ocp.dims.points
 
     def clearances(theta):
-        return np.array(model.clearances(theta[0], theta[1], s.arm.params(), s.obstacles,
-                                         s.link_points, np, points=points))
+        return np.array(model.clearances(theta[0], theta[1], arm_params(s.arm), s.obstacles,
+                                         s.problem.link_points, np, points=points))
 
     x = np.array([2.3, -1.2, 0.0, 0.0])     # link 2 0.2-0.5 m from the upper object
     assert 0.15 < clearances(x).min() < 0.6
@@ -292,32 +305,32 @@ def test_clearance_backoff_follows_the_angle_covariance():
     J = np.column_stack([(clearances(x[:2] + h * e) - clearances(x[:2] - h * e)) / (2 * h)
                          for e in np.eye(2)])
     sigma = np.sqrt(np.einsum('ij,jk,ik->i', J, P[:2, :2], J))
-    np.testing.assert_allclose(b[1:, 4:], np.tile(2.0 * sigma, (s.horizon, 1)), rtol=1e-6)
+    np.testing.assert_allclose(b[1:, 4:], np.tile(2.0 * sigma, (s.problem.horizon, 1)), rtol=1e-6)
     assert np.all(b[0] == 0) and np.all(b[:, :4] == 0)
     # in a solve the rows are linearised at the warm start's states, and the plan keeps them:
     # from a noise-free swing-up's state where link 2 passes the object on the margin
     x = np.array([3.1418, -1.5158, 1.2637, 2.3737])
     step = mpc.solve(Estimate(x, P))
     assert step.success
-    backoff = mpc.ocp.layout.get(mpc.solution.p, 'backoff').reshape(s.horizon + 1, -1)
+    backoff = mpc.ocp.layout.get(mpc.solution.p, 'backoff').reshape(s.problem.horizon + 1, -1)
     assert np.all(backoff[1:, 4:] > 0)
     planned = np.array([clearances(xk) for xk in step.X[1:]])
-    room = planned - s.obstacle_margin - backoff[1:, 4:]
+    room = planned - s.problem.obstacle_margin - backoff[1:, 4:]
     slack = mpc.ocp.unpack(mpc.solution.w)[2][1:, 1]        # the clearance slack
     assert np.all(room + slack[:, None] >= -1e-6)
     assert np.min(room + slack[:, None]) < 1e-4               # held on the margin + back-off
     # without the back-off the same plan comes closer than that
     plain = MpcController(s.replace(obstacle_backoff=0.0)).solve(Estimate(x, P))
-    closer = np.array([clearances(xk) for xk in plain.X[1:]]) - s.obstacle_margin
+    closer = np.array([clearances(xk) for xk in plain.X[1:]]) - s.problem.obstacle_margin
     assert np.min(closer - backoff[1:, 4:]) < -0.01
 
 
 def test_speed_and_clearance_rows_have_their_own_slack():
     """A speed the plan cannot meet does not relax the clearances, nor the reverse."""
     import casadi as ca
-    from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
+    from arm2dof_mpc.control.problem.transcription import MultipleShooting
 
-    ocp = MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=2), 10.0)
+    ocp = MultipleShooting(ArmParams(), _dims(2), 10.0)
     assert ocp.ns == 2
     for k in range(1, 6):
         rows = ocp.g[ocp.g_blocks[k]['path'].start:ocp.g_blocks[k]['path'].stop]
@@ -336,15 +349,15 @@ def test_speed_and_clearance_rows_have_their_own_slack():
     cost = float(f(ocp.pack(X, U, S), p)) - float(f(ocp.pack(X, U), p))
     assert cost == pytest.approx(prob.slack_weight * 0.25)
     # no objects, no clearance rows: the speed slack only
-    assert MultipleShooting(ArmParams(), OcpDims(N=5, dt=0.1, n_obstacles=0), 10.0).ns == 1
+    assert MultipleShooting(ArmParams(), _dims(0), 10.0).ns == 1
 
 
 # ---- safe stop ----
 
 def test_safety_monitor_trips_brakes_and_resumes():
     """A runaway speed trips the monitor; the brake opposes the motion; calm again: resume."""
-    mon = SafetyMonitor(ArmParams(), 10.0, SafetyLimits(trip_speed=5.0, resume_speed=1.0,
-                                                        resume_samples=2))
+    mon = SafetyMonitor(ArmParams(), 10.0, _limits(trip_speed=5.0, resume_speed=1.0,
+                                                   resume_samples=2))
     assert not mon.check(np.array([0, 0, 4.9, 0.0]), 4.0)
     assert not mon.check(np.array([0, 0, 5.5, 0.0]), 4.0)      # one sample beyond
     assert mon.check(np.array([0, 0, 5.6, -1.0]), 4.0) and mon.stops == 1
@@ -358,7 +371,7 @@ def test_safety_monitor_trips_brakes_and_resumes():
 def test_safety_monitor_trips_on_a_torque_that_would_whip_a_link():
     """A torque the model says takes a joint beyond 1.5 trip_speed in a sample: brake now."""
     arm = ArmParams()
-    mon = SafetyMonitor(arm, 10.0, SafetyLimits(trip_speed=5.0))
+    mon = SafetyMonitor(arm, 10.0, _limits(trip_speed=5.0))
     x = np.array([3.5, 0.5, 0.1, 2.1])   # link 1 past upright, link 2 falling
 
     def one_step(tau):   # the same explicit step, from the model's accelerations
@@ -373,7 +386,7 @@ def test_safety_monitor_trips_on_a_torque_that_would_whip_a_link():
     assert w > 7.5 and mon.check_whip(w)             # beyond 1.5 x: brake
     assert mon.tripped and mon.stops == 1 and f'{w:.1f} rad/s' in mon.reason
     assert mon.check_whip(None) and mon.stops == 1   # braking: stays, counted once
-    off = SafetyMonitor(arm, 10.0, SafetyLimits(trip_speed=0.0))
+    off = SafetyMonitor(arm, 10.0, _limits(trip_speed=0.0))
     assert off.whip_speed(x, np.array([-10.0, 10.0]), 0.1) is None
 
 
@@ -416,8 +429,8 @@ def test_a_feedback_correction_that_would_whip_a_link_is_solved_again():
 
 def test_safety_monitor_trips_on_inconsistent_innovations():
     """Innovations far beyond a consistent filter's (mean NIS over the window) trip it too."""
-    mon = SafetyMonitor(ArmParams(), 10.0, SafetyLimits(trip_speed=0.0, trip_nis=30.0,
-                                                        window=3))
+    mon = SafetyMonitor(ArmParams(), 10.0, _limits(trip_speed=0.0, trip_nis=30.0,
+                                                   window=3))
     assert not any(mon.check(np.zeros(4), 4.0) for _ in range(10))
     results = [mon.check(np.zeros(4), 60.0) for _ in range(3)]
     assert results == [False, True, True] and 'inconsistent' in mon.reason

@@ -159,8 +159,9 @@ def test_declare_settings_reads_overrides(ros_context):
     node = _node(ros_context, m1=2, obstacle_x=[1, 2], horizon=5, seed=3)
     try:
         s = declare_settings(node, 'sim')
-        assert s.m1 == 2.0 and isinstance(s.m1, float) and s.obstacle_x == [1.0, 2.0]
-        assert s.seed == 3 and s.horizon == Settings().horizon
+        assert s.arm.m1 == 2.0 and isinstance(s.arm.m1, float)
+        assert s.problem.obstacle_x == [1.0, 2.0]
+        assert s.plant.seed == 3 and s.problem.horizon == Settings().problem.horizon
         assert node.has_parameter('seed') and not node.has_parameter('horizon')
         assert not node.has_parameter('open_loop_steps')
         desc = node.describe_parameter('m1')
@@ -195,13 +196,13 @@ def test_descriptors_are_typed_ranged_and_read_only(ros_context):
         res = node.set_parameters([Parameter('horizon', value=30)])[0]
         assert not res.successful and 'read-only' in res.reason
         # plant-only values belong to the sim: the controller neither declares nor uses them
-        assert not node.has_parameter('plant.m2') and s.plant_m2 is None
+        assert not node.has_parameter('plant.m2') and s.plant.plant_m2 is None
     finally:
         node.destroy_node()
     node = _node(ros_context, **{'plant.m2': 1.2})
     try:
         s = declare_settings(node, 'sim')
-        assert s.plant_m2 == 1.2 and s.plant_m1 is None and s.m2 == 1.0
+        assert s.plant.plant_m2 == 1.2 and s.plant.plant_m1 is None and s.arm.m2 == 1.0
         assert node.describe_parameter('plant.m1').type == Parameter.Type.DOUBLE.value
     finally:
         node.destroy_node()
@@ -217,7 +218,7 @@ def test_declare_settings_ekf_measurement_std_unset_or_set(ros_context):
         node = _node(ros_context, **over)
         try:
             s = declare_settings(node, 'mpc')
-            assert s.measurement_std == expect and s.noise_std == [0.1] * 4
+            assert s.measurement_std == expect and s.plant.noise_std == [0.1] * 4
             assert node.has_parameter('ekf_measurement_std')
         finally:
             node.destroy_node()

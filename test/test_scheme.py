@@ -56,8 +56,8 @@ def _solve_on_arrival(s, seed: int, duration: float) -> dict[str, np.ndarray]:
     plant = make_plant(s, seed)
     est = StateEstimator.from_settings(s)
     mpc = MpcController(s)
-    T = 1.0 / s.rate_hz
-    n = int(round(duration * s.rate_hz))
+    T = 1.0 / s.timing.rate_hz
+    n = int(round(duration * s.timing.rate_hz))
     rows, estimates = [], []
     u_applied, t_prev = None, None
     for k in range(n + 1):
@@ -121,7 +121,8 @@ def test_advanced_step_holds_like_on_arrival():
     # the correction is first-order in the state, and a change of the estimated torque error
     # since the preparation is cancelled at the input instead of planned for: the estimates
     # cross the reach box at most two samples apart
-    assert abs(a.summary['reach_time_s'] - b.summary['reach_time_s']) <= 2.0 / s.rate_hz + 1e-9
+    period = 1.0 / s.timing.rate_hz
+    assert abs(a.summary['reach_time_s'] - b.summary['reach_time_s']) <= 2.0 * period + 1e-9
     assert abs(a.summary['rms_error_after_reach_rad']
                - b.summary['rms_error_after_reach_rad']) < 0.01
     paths = set(a.columns['path'][:-1])
@@ -149,7 +150,7 @@ def test_a_jump_is_solved_on_arrival():
     before = loop.advanced.arrival_solves
     jumped = loop.sample(np.array([math.pi - 1.0, 0.4, 0.0, 0.0]), 0.1).step
     assert jumped.path == 'solve' and loop.advanced.arrival_solves == before + 1
-    assert np.all(np.isfinite(jumped.u)) and np.all(np.abs(jumped.u) <= s.tau_max)
+    assert np.all(np.isfinite(jumped.u)) and np.all(np.abs(jumped.u) <= s.problem.tau_max)
 
 
 def _sample(step):
@@ -170,7 +171,7 @@ def test_failed_preparation_falls_back_to_the_shifted_plan():
     for k in range(6):
         step = loop.sample(x, t).step
         paths.append(step.path)
-        assert np.all(np.isfinite(step.u)) and np.all(np.abs(step.u) <= s.tau_max)
+        assert np.all(np.isfinite(step.u)) and np.all(np.abs(step.u) <= s.problem.tau_max)
         loop.published(_sample(step), t + 0.001)
         loop.prepare(t + 0.1)
         t += 0.1
@@ -188,4 +189,4 @@ def test_overrunning_preparation_is_counted():
     assert res.summary['preparation_failures'] >= 5  # the solve ran out of its budget
     assert 'fallback' in set(res.columns['path'][:-1])
     tau = np.column_stack([res.columns['tau1'], res.columns['tau2']])[:-1].astype(float)
-    assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= s.tau_max)
+    assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= s.problem.tau_max)

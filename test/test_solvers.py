@@ -7,6 +7,7 @@ from pathlib import Path
 
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.control.problem.parameters import ProblemParameters
 from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
@@ -30,9 +31,9 @@ NOISE_FREE = {'noise_std': [0.0] * 4}
 def _mpc_ocp(cfg):
     """Return the settings of `cfg` and the MPC transcription (every link-2 point)."""
     s = load_settings(cfg)
-    dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
-                   link_points=s.link_points)
-    return s, MultipleShooting(s.arm.params(), dims, s.tau_max)
+    dims = OcpDims(N=s.problem.horizon, dt=s.problem.dt, n_obstacles=len(s.problem.obstacle_r),
+                   link_points=s.problem.link_points, rk4_steps=s.problem.rk4_steps)
+    return s, MultipleShooting(arm_params(s.arm), dims, s.problem.tau_max)
 
 
 @pytest.fixture(scope='module')
@@ -43,15 +44,15 @@ def near_ocp():
 
 def ocp_clearances(s, x):
     """Return link 2's clearances to the objects at the MPC's points in state x."""
-    obstacles = list(zip(s.obstacle_x, s.obstacle_y, s.obstacle_r))
-    return model.clearances(x[0], x[1], s.arm.params(), obstacles, s.link_points, np)
+    obstacles = list(zip(s.problem.obstacle_x, s.problem.obstacle_y, s.problem.obstacle_r))
+    return model.clearances(x[0], x[1], arm_params(s.arm), obstacles, s.problem.link_points, np)
 
 
 def _parameters(s, ocp, x, r_rate=(0.0, 0.0)):
     return ocp.parameters(ProblemParameters(
-        x_init=x, x_target=s.xf, obstacles=s.obstacles, Q=s.q_diag, R=s.r_diag,
-        obstacle_margin=s.obstacle_margin, omega_limit=s.omega_max,
-        slack_weight=s.slack_weight, r_rate=np.asarray(r_rate, float)))
+        x_init=x, x_target=s.xf, obstacles=s.obstacles, Q=s.problem.q_diag, R=s.problem.r_diag,
+        obstacle_margin=s.problem.obstacle_margin, omega_limit=s.problem.omega_max,
+        slack_weight=s.problem.slack_weight, r_rate=np.asarray(r_rate, float)))
 
 
 @pytest.fixture(scope='module')
@@ -72,7 +73,7 @@ def test_backend_swings_up_without_noise(solver):
     assert m['reach_time_s'] < 3.5
     assert m['rms_error_after_reach_rad'] < 0.05
     assert m['min_clearance_m'] > 0.0
-    assert m['max_abs_tau'] <= s.tau_max + 1e-9
+    assert m['max_abs_tau'] <= s.problem.tau_max + 1e-9
     # every solve converged: IPOPT may stop at its acceptable level (seen on a loaded fresh
     # clone: a rescued solve), RTI takes its one step per sample. FATROP (no rescue) may run
     # into its iteration limit in the first samples, while the torque-error estimate settles
@@ -154,7 +155,7 @@ def test_rti_warm_step_is_one_iteration(near_ocp):
     assert res.success and res.iterations == 1 and res.status == 'rti_step'
     assert np.all(np.isfinite(res.w)) and math.isfinite(res.cost)
     U = ocp.unpack(res.w)[1]
-    assert np.max(np.abs(U)) <= s.tau_max + 1e-9
+    assert np.max(np.abs(U)) <= s.problem.tau_max + 1e-9
 
 
 def test_rti_qp_failure_is_reported_and_controller_falls_back():
@@ -171,7 +172,7 @@ def test_rti_qp_failure_is_reported_and_controller_falls_back():
     step = mpc.solve(s.x0)
     assert step.fallback and not step.success
     assert step.status.startswith('QP failed')
-    assert np.all(np.isfinite(step.u)) and np.all(np.abs(step.u) <= s.tau_max)
+    assert np.all(np.isfinite(step.u)) and np.all(np.abs(step.u) <= s.problem.tau_max)
 
 
 def test_rti_non_finite_input_fails_cleanly(near_ocp):
@@ -230,17 +231,19 @@ def test_left_out_points_never_come_near_an_object():
     angles = rng.uniform(-math.pi, math.pi, (20000, 2))
     for cfg, expect_kept in ((FAR, ((5,), (5,))), (NEAR, ((3, 4, 5), (3, 4, 5)))):
         s = load_settings(cfg)
-        kept = reachable_points(s.arm.params(), s.obstacles, s.obstacle_margin, s.link_points)
+        kept = reachable_points(arm_params(s.arm), s.obstacles, s.problem.obstacle_margin,
+                                s.problem.link_points)
         assert kept == expect_kept
-        c = np.array(model.clearances(angles[:, 0], angles[:, 1], s.arm.params(), s.obstacles,
-                                      s.link_points))  # rows object-major, point-minor
-        for j in range(len(s.obstacle_r)):
-            for i in range(s.link_points + 1):
+        c = np.array(model.clearances(angles[:, 0], angles[:, 1], arm_params(s.arm), s.obstacles,
+                                      s.problem.link_points))  # rows object-major, point-minor
+        for j in range(len(s.problem.obstacle_r)):
+            for i in range(s.problem.link_points + 1):
                 if i not in kept[j]:
-                    assert c[j * (s.link_points + 1) + i].min() > s.obstacle_margin
+                    assert c[j * (s.problem.link_points + 1) + i].min() > s.problem.obstacle_margin
     # an object right at the shoulder is within reach of every point
     s = load_settings(FAR)
-    assert reachable_points(s.arm.params(), [[0.0, 1.0, 0.3], [1.75, -1.75, 0.5]], 0.1, 5)[0] == (
+    assert reachable_points(arm_params(s.arm), [[0.0, 1.0, 0.3], [1.75, -1.75, 0.5]], 0.1,
+                            5)[0] == (
         0, 1, 2, 3, 4, 5)
 
 
@@ -280,7 +283,7 @@ def test_gauss_newton_hessian_converges_to_the_exact_hessian_solution(near_ocp):
                          for c in ('theta1', 'theta2', 'omega1', 'omega2')])
     clear = np.array([min(ocp_clearances(s, x)) for x in X])
     k = int(np.argmin(clear))
-    assert clear[k] == pytest.approx(s.obstacle_margin, abs=1e-3)   # on the margin
+    assert clear[k] == pytest.approx(s.problem.obstacle_margin, abs=1e-3)   # on the margin
     before = NlpSolver(ocp, 'ipopt', warm=False, tol=1e-8, max_iter=500).solve(
         MpcController(s).cold_guess(X[k - 1]), _parameters(s, ocp, X[k - 1]))
     assert before.success, before.status

@@ -87,7 +87,7 @@ def _print_table(result: Any) -> None:
 
 def _pinned_plant(settings: Any) -> dict[str, float]:
     """plant.* of the runs' simulated arm, set outright so that it stays the same arm."""
-    if settings.plant_urdf:   # a user's URDF is the simulated arm: unchanged by the fit
+    if settings.plant.plant_urdf:   # a user's URDF is the simulated arm: unchanged by the fit
         return {}
     arm = ArmParams(**settings.plant_arm())
     return {f'plant.{n}': float(getattr(arm, n)) for n in ARM_NAMES}

@@ -50,10 +50,10 @@ def run(args: argparse.Namespace) -> int:
     print(f'open loop: {summary["message"]}; reached at {summary["reach_time_s"]:.1f} s, '
           f'min clearance {summary["min_clearance_m"]:.3f} m')
     if 'replay_final_error_nominal_rad' in summary:
-        print(f'replay on the plant (RK4 at {settings.plant_dt:g} s): final angle error '
+        print(f'replay on the plant (RK4 at {settings.plant.plant_dt:g} s): final angle error '
               f'{summary["replay_final_error_nominal_rad"]:.3g} rad from the exact x0, '
               f'median {summary["replay_final_error_noisy_median_rad"]:.3g} rad with noise '
-              f'std {settings.noise_std[0]:g} on x0')
+              f'std {settings.plant.noise_std[0]:g} on x0')
     print(f'wrote {out}: ' + ', '.join(['summary.json', 'trajectory.csv'] + summary['figures']))
     return 0
 

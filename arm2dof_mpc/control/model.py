@@ -16,13 +16,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 import functools
 import math
-from typing import Any
+from typing import Any, TYPE_CHECKING
 
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.paper import TABLE_I
 import casadi as ca
 import numpy as np
 
-__all__ = ['ArmParams', 'forward_dynamics', 'mass_matrix', 'bias_forces', 'friction_torques',
+if TYPE_CHECKING:
+    from arm2dof_mpc.config import ArmSettings
+
+__all__ = ['ArmParams', 'arm_params', 'forward_dynamics', 'mass_matrix', 'bias_forces',
+           'friction_torques',
            'dynamics_expr', 'dynamics_function', 'rk4_step', 'rk4_expr', 'rk4_function',
            'elbow', 'tip', 'link2_points',
            'energy', 'clearances', 'min_clearance', 'wrap_angle', 'angle_errors', 'NX', 'NU',
@@ -39,13 +44,13 @@ COULOMB_SMOOTHING = 0.2
 class ArmParams:
     """Arm parameters (paper Table I); I1, I2 are about each link's own pivot."""
 
-    m1: float = 1.0     # [kg]
-    m2: float = 1.0     # [kg]
-    l1: float = 1.0     # [m]
-    l2: float = 1.0     # [m]
-    lc1: float = 0.5    # [m] pivot -> centre of mass of link 1
-    lc2: float = 0.5    # [m] elbow -> centre of mass of link 2
-    g: float = 9.81     # [m/s^2]
+    m1: float = TABLE_I['m1']     # [kg]
+    m2: float = TABLE_I['m2']     # [kg]
+    l1: float = TABLE_I['l1']     # [m]
+    l2: float = TABLE_I['l2']     # [m]
+    lc1: float = TABLE_I['lc1']   # [m] pivot -> centre of mass of link 1
+    lc2: float = TABLE_I['lc2']   # [m] elbow -> centre of mass of link 2
+    g: float = TABLE_I['g']       # [m/s^2]
     I1: float | None = None  # [kg m^2] default m1 l1^2 / 3 (uniform rod about its end)
     I2: float | None = None  # [kg m^2] default m2 l2^2 / 3
     viscous: tuple = (0.0, 0.0)  # [N m s/rad] joint friction torque -b omega, per joint
@@ -104,6 +109,13 @@ class ArmParams:
 #   V = -m1 g lc1 cos(th1) - m2 g (l1 cos(th1) + lc2 cos(th1 + th2))
 # (the paper's printed eq. (9) has m1 for m2 in the Coriolis term and l2 for lc2 in gravity)
 # ---------------------------------------------------------------------------
+
+def arm_params(arm: ArmSettings) -> ArmParams:
+    """Return a parameter file's arm (its `arm` group) as ArmParams, the payload folded in."""
+    return ArmParams(m1=arm.m1, m2=arm.m2, l1=arm.l1, l2=arm.l2, lc1=arm.lc1, lc2=arm.lc2,
+                     g=arm.g, I1=arm.I1, I2=arm.I2, viscous=tuple(arm.viscous_friction),
+                     coulomb=tuple(arm.coulomb_friction)).with_payload(arm.payload)
+
 
 def mass_matrix(theta2: Any, p: ArmParams, lib: Any = ca) -> tuple:
     """Entries (M11, M12, M22) of the symmetric inertia matrix."""

@@ -36,7 +36,7 @@ from typing import Any, Callable, Sequence
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.model import ArmParams, NU, NX
+from arm2dof_mpc.control.model import arm_params, ArmParams, NU, NX
 from arm2dof_mpc.control.problem.parameters import ProblemParameters
 from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims, reachable_points
 from arm2dof_mpc.control.solvers.factory import NlpSolver, SolveResult
@@ -82,24 +82,26 @@ class OpenLoopProblem:
         obs = s.obstacles if obstacles is None else obstacles
         return self.ocp.parameters(ProblemParameters(
             x_init=s.x0, x_target=s.xf, obstacles=obs, Q=np.ones(NX), R=np.ones(NU),
-            obstacle_margin=0.0, omega_limit=s.omega_max, slack_weight=0.0))
+            obstacle_margin=0.0, omega_limit=s.problem.omega_max, slack_weight=0.0))
 
 
 def open_loop_dims(settings: Settings) -> OcpDims:
     """Return the open-loop transcription: hard constraints on nodes 0..N, terminal nodes."""
     s = settings
-    return OcpDims(N=s.open_loop_steps, dt=s.dt, n_obstacles=len(s.obstacle_r),
-                   link_points=s.link_points, soft=False, first_constrained_node=0,
-                   terminal_nodes=s.terminal_nodes,
-                   checked_points=reachable_points(s.arm.params(), s.obstacles, 0.0,
-                                                   s.link_points))
+    return OcpDims(N=s.open_loop.open_loop_steps, dt=s.problem.dt,
+                   n_obstacles=len(s.problem.obstacle_r),
+                   link_points=s.problem.link_points, rk4_steps=1,  # the paper's RK4 step
+                   soft=False, first_constrained_node=0,
+                   terminal_nodes=s.open_loop.terminal_nodes,
+                   checked_points=reachable_points(arm_params(s.arm), s.obstacles, 0.0,
+                                                   s.problem.link_points))
 
 
 def build_problem(settings: Settings, max_iter: int = DEFAULT_MAX_ITER) -> OpenLoopProblem:
     """Transcribe the open-loop OCP of `settings` and build its IPOPT solver."""
     t0 = time.perf_counter()
-    arm = settings.arm.params()
-    ocp = MultipleShooting(arm, open_loop_dims(settings), settings.tau_max)
+    arm = arm_params(settings.arm)
+    ocp = MultipleShooting(arm, open_loop_dims(settings), settings.problem.tau_max)
     solver = NlpSolver(ocp, 'ipopt', max_iter=max_iter, warm=False)
     return OpenLoopProblem(settings, arm, ocp, solver, time.perf_counter() - t0)
 
@@ -146,7 +148,7 @@ def folded_guess(prob: OpenLoopProblem, fold: float, swing: float) -> np.ndarray
     X[t >= T] = xf
     X[0] = x0
     U = inverse_dynamics(X, np.stack([a1, a2], axis=1), prob.arm)[:-1]
-    U = np.clip(U, -s.tau_max, s.tau_max)
+    U = np.clip(U, -s.problem.tau_max, s.problem.tau_max)
     return prob.ocp.pack(X, U)
 
 
@@ -256,10 +258,10 @@ def check_solution(settings: Settings, X: np.ndarray, U: np.ndarray,
     Initial state, terminal hold, torque and speed limits, object clearance of every node,
     and each node following from the previous one by one RK4 step of the model.
     """
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     X = np.asarray(X, float)
     U = np.asarray(U, float)
-    N = settings.open_loop_steps
+    N = settings.open_loop.open_loop_steps
     if X.shape != (N + 1, NX) or U.shape != (N, NU):
         return [f'shape X {X.shape}, U {U.shape}; expected ({N + 1}, 4), ({N}, 2)']
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
@@ -268,20 +270,21 @@ def check_solution(settings: Settings, X: np.ndarray, U: np.ndarray,
     e0 = np.max(np.abs(X[0] - settings.x0))
     if e0 > tol:
         out.append(f'x_0 differs from initial_state by {e0:.2e}')
-    first = N - settings.terminal_nodes
-    ef = np.max(np.abs(X[first:] - settings.xf)) if settings.terminal_nodes else 0.0
+    first = N - settings.open_loop.terminal_nodes
+    ef = np.max(np.abs(X[first:] - settings.xf)) if settings.open_loop.terminal_nodes else 0.0
     if ef > tol:
         out.append(f'terminal nodes differ from target by {ef:.2e}')
-    et = np.max(np.abs(U)) - settings.tau_max
+    et = np.max(np.abs(U)) - settings.problem.tau_max
     if et > tol:
         out.append(f'torque exceeds tau_max by {et:.2e} N m')
-    ew = np.max(np.abs(X[:, 2:])) - settings.omega_max
+    ew = np.max(np.abs(X[:, 2:])) - settings.problem.omega_max
     if ew > tol:
         out.append(f'speed exceeds omega_max by {ew:.2e} rad/s')
-    c = model.min_clearance(X, arm, settings.obstacles, settings.link_points)
+    c = model.min_clearance(X, arm, settings.obstacles, settings.problem.link_points)
     if c < -tol:
         out.append(f'link 2 inside an object by {-c:.2e} m')
-    gap = max(float(np.max(np.abs(model.rk4_step(X[k], U[k], settings.dt, arm) - X[k + 1])))
+    gap = max(float(np.max(np.abs(model.rk4_step(X[k], U[k], settings.problem.dt,
+                                                 arm) - X[k + 1])))
               for k in range(N))
     if gap > tol:
         out.append(f'dynamics violated by {gap:.2e} (RK4 gap)')
@@ -290,13 +293,14 @@ def check_solution(settings: Settings, X: np.ndarray, U: np.ndarray,
 
 def _pre_check(settings: Settings) -> str | None:
     """Reason why the problem is infeasible on its face (start or target pose), or None."""
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     for what, x in (('initial_state', settings.x0), ('target', settings.xf)):
-        c = model.min_clearance(x[None, :], arm, settings.obstacles, settings.link_points)
+        c = model.min_clearance(x[None, :], arm, settings.obstacles, settings.problem.link_points)
         if c < 0:
             return f'{what} puts link 2 {-c:.3g} m inside an object (obstacle_x/_y/_r)'
-        if np.max(np.abs(x[2:])) > settings.omega_max:
-            return f'{what} has a joint speed above omega_max = {settings.omega_max:g} rad/s'
+        if np.max(np.abs(x[2:])) > settings.problem.omega_max:
+            return (f'{what} has a joint speed above omega_max = '
+                    f'{settings.problem.omega_max:g} rad/s')
     return None
 
 
@@ -341,9 +345,9 @@ def solve_open_loop(settings: Settings, guesses: Sequence[str] | None = None,
                           f'allowed: {", ".join(GUESS_NAMES)}')
     reason = _pre_check(settings)
     if reason is not None:  # no solver needed to see it
-        N = settings.open_loop_steps
+        N = settings.open_loop.open_loop_steps
         return OpenLoopResult(False, INFEASIBLE_ENDPOINT, f'infeasible: {reason}', None,
-                              np.arange(N + 1) * settings.dt, np.full((N + 1, NX), np.nan),
+                              np.arange(N + 1) * settings.problem.dt, np.full((N + 1, NX), np.nan),
                               np.full((N, NU), np.nan), math.nan, 0, 0.0, 0.0, [], [reason])
     prob = problem if problem is not None else build_problem(settings, max_iter)
     attempts: list[Attempt] = []
@@ -382,7 +386,7 @@ def solve_open_loop(settings: Settings, guesses: Sequence[str] | None = None,
 
 def final_errors(x: np.ndarray, settings: Settings) -> tuple[float, float]:
     """(angle error norm [rad], tip distance to the target tip [m]) of state x."""
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     e = model.wrap_angle(x[:2] - settings.xf[:2])
     tip = np.array(model.tip(x[0], x[1], arm), float)
     goal = np.array(model.tip(settings.xf[0], settings.xf[1], arm), float)

@@ -277,7 +277,7 @@ class _DemoRun:
         """Print a progress line per second of samples; end after `duration` of them."""
         duration, monitor = self.duration, self.monitor
         wall_end = time.monotonic() + duration + SIM_START
-        half_period = 0.5 / self.settings.rate_hz
+        half_period = 0.5 / self.settings.timing.rate_hz
         next_line = 1.0
         while True:
             monitor.spin(0.05)
@@ -329,8 +329,8 @@ def _write_run(run: _DemoRun, out: Path, bag: Path, domain: int, config_path: st
     figures = []
     if plots:
         from arm2dof_mpc.runs.plotting import plot_run
-        figures = plot_run(columns, settings, out, f'ROS 2 demo ({settings.solver}, '
-                                                   f'estimator {settings.estimator})',
+        figures = plot_run(columns, settings, out, f'ROS 2 demo ({settings.optimiser.solver}, '
+                                                   f'estimator {settings.estimation.estimator})',
                            failed=None if summary['success'] else 'target not reached')
     summary.update({'config': config_path, 'exit_codes': run.codes, 'recorded': recorded,
                     'bag': str(bag), 'figures': [p.name for p in figures],

@@ -44,9 +44,10 @@ def apply_changes(settings: Settings, changes: Mapping[str, Any], role: str) -> 
             + ', '.join(allowed))
         raise ConfigError(f'{fixed[0]}: {kind}')
     new = settings.replace(**{n: plain_value(v) for n, v in changes.items()})
-    if len(new.obstacle_r) != len(settings.obstacle_r):
+    if len(new.problem.obstacle_r) != len(settings.problem.obstacle_r):
         raise ConfigError(f'the number of objects cannot change while the node runs '
-                          f'({len(settings.obstacle_r)} -> {len(new.obstacle_r)}: the '
+                          f'({len(settings.problem.obstacle_r)} -> '
+                          f'{len(new.problem.obstacle_r)}: the '
                           'problem would have to be rebuilt; restart the node)')
     return new
 
@@ -79,7 +80,7 @@ def parameters_callback(node: Any, role: str,
             return SetParametersResult(successful=False, reason=str(exc))
         node.settings = new
         node.get_logger().info('parameters changed: ' + ', '.join(
-            f'{n} = {getattr(new, n)}' for n in changes))
+            f'{n} = {new.get(n)}' for n in changes))
         return SetParametersResult(successful=True)
 
     return callback

@@ -19,6 +19,7 @@ from typing import Sequence
 from arm2dof_mpc.control.loop.control_loop import ControlLoop, LoopSample
 from arm2dof_mpc.control.loop.supervisor import (COAST_ON_REJECT_PERIODS, MeasurementSupervisor,
                                                  Solved)
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcStep
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
@@ -62,8 +63,8 @@ class MpcNode(Node):
         self.loop = ControlLoop(s)
         self.controller = self.loop.controller
         build_s = time.perf_counter() - t0
-        self.deadline_ms = s.deadline * 1e3
-        self.period_ns = int(round(1e9 / s.rate_hz))
+        self.deadline_ms = s.timing.deadline * 1e3
+        self.period_ns = int(round(1e9 / s.timing.rate_hz))
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
         self.deadline_misses = 0
         self.throttle = LogThrottle(period=5.0)
@@ -88,18 +89,19 @@ class MpcNode(Node):
         self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', out)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, out)
         self.marker_pub = self.create_publisher(MarkerArray, '~/markers', out)
-        self.arm = s.arm.params()
+        self.arm = arm_params(s.arm)
         self.state_sub = self.create_subscription(JointState, JOINT_STATES,
                                                   self.joint_state_callback, qos)
         # a second /joint_states publisher, from the graph on a timer of its own
         self.publisher_watch = TopicWatch(self, self.state_sub, preferred=SIM_NODE)
-        self.watchdog = self.create_timer(1.0 / s.rate_hz, self.watchdog_callback)
+        self.watchdog = self.create_timer(1.0 / s.timing.rate_hz, self.watchdog_callback)
         # objects, target and weights at run time: re-parameterised, never rebuilt
         self.add_on_set_parameters_callback(parameters_callback(
             self, 'mpc', lambda old, new: self.controller.update(new)))
         self.get_logger().info(
-            f'{MPC_READY} ({s.solver}, {s.scheme}, N = {s.horizon}, dt = {s.dt:g} s, estimator '
-            f'{s.estimator}, deadline {self.deadline_ms:g} ms, built in {build_s:.2f} s)')
+            f'{MPC_READY} ({s.optimiser.solver}, {s.timing.scheme}, N = {s.problem.horizon}, '
+            f'dt = {s.problem.dt:g} s, estimator {s.estimation.estimator}, deadline '
+            f'{self.deadline_ms:g} ms, built in {build_s:.2f} s)')
 
     # ------------------------------------------------------------------
     def joint_state_callback(self, msg: JointState) -> None:
@@ -203,7 +205,7 @@ class MpcNode(Node):
         msg = JointTrajectory()
         msg.header.stamp = ns_to_stamp(stamp_ns)
         msg.joint_names = list(JOINT_NAMES)
-        dt = self.settings.dt
+        dt = self.settings.problem.dt
         for k, xk in enumerate(step.X):
             if not np.all(np.isfinite(xk)):
                 break

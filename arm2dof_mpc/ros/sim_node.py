@@ -38,8 +38,8 @@ class SimNode(Node):
         self.settings = declare_settings(self, 'sim')
         s = self.settings
         self.plant = make_plant(s)
-        self.timeout_ns = int(s.command_timeout * 1e9)
-        self.period_ns = int(round(1e9 / s.rate_hz))
+        self.timeout_ns = int(s.plant.command_timeout * 1e9)
+        self.period_ns = int(round(1e9 / s.timing.rate_hz))
         self.counts = dict.fromkeys(SIM_COUNTERS, 0)
         # latency: stamp of the latest published sample to the arrival of a valid command [ms]
         self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -65,9 +65,9 @@ class SimNode(Node):
         self.add_on_set_parameters_callback(parameters_callback(self, 'sim'))
         self.diag_timer = self.create_timer(DIAG_PERIOD, self.diag_callback)
         self.get_logger().info(
-            f'{SIM_READY} {s.sensor_rate:g} Hz from x0 = {list(s.initial_state)}, '
-            f'noise std {list(s.noise_std)}, seed {s.seed}, command timeout '
-            f'{s.command_timeout:g} s, physics {s.plant_engine}' + _mismatch(s))
+            f'{SIM_READY} {s.sensor_rate:g} Hz from x0 = {list(s.problem.initial_state)}, '
+            f'noise std {list(s.plant.noise_std)}, seed {s.plant.seed}, command timeout '
+            f'{s.plant.command_timeout:g} s, physics {s.plant.plant_engine}' + _mismatch(s))
 
     # ---- time ----
     def _now_ns(self) -> int:
@@ -83,7 +83,7 @@ class SimNode(Node):
                 self.command_ns = None
                 self.counts['timeouts'] += 1
                 self.get_logger().warning(
-                    f'no valid command for {self.settings.command_timeout:g} s: '
+                    f'no valid command for {self.settings.plant.command_timeout:g} s: '
                     'applying zero torque')
         self._integrate(t_ns)
 
@@ -135,7 +135,7 @@ class SimNode(Node):
             self.counts['saturated'] += 1
             if self.throttle.ready('saturated', now):
                 self.get_logger().warning(
-                    f'command {list(u)} beyond tau_max = {self.settings.tau_max:g} N m: '
+                    f'command {list(u)} beyond tau_max = {self.settings.problem.tau_max:g} N m: '
                     f'saturated ({self.counts["saturated"]} so far)')
         if self.command_ns is None and self.counts['commands'] > 0:
             self.get_logger().info('valid commands again')
@@ -173,7 +173,7 @@ class SimNode(Node):
         self.sample_ns = None
         self.counts['resets'] += 1
         response.success = True
-        response.message = f'arm reset to x0 = {list(self.settings.initial_state)}'
+        response.message = f'arm reset to x0 = {list(self.settings.problem.initial_state)}'
         self.get_logger().info(response.message)
         return response
 

@@ -15,6 +15,7 @@ from typing import Any, Mapping, Sequence
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.results import STATE_COLUMNS
 import numpy as np
@@ -73,7 +74,7 @@ def animate_run(columns: Mapping[str, Any], settings: Settings, out_path: str | 
     n = len(t)
     if n == 0:
         raise ConfigError('the run has no samples to animate')
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     if objects is None:
         objects = [settings.obstacles] * n
     paths = _tip_paths(plans, arm) if plans is not None else [None] * n
@@ -98,7 +99,7 @@ def animate_run(columns: Mapping[str, Any], settings: Settings, out_path: str | 
         for (body, edge), (cx, cy, r) in zip(circles, objects[k]):
             body.center = edge.center = (cx, cy)
             body.set_radius(r)
-            edge.set_radius(r + settings.obstacle_margin)
+            edge.set_radius(r + settings.problem.obstacle_margin)
         text.set_text(f't = {t[k]:4.1f} s   theta = ({X[k, 0]:+.2f}, {X[k, 1]:+.2f}) rad')
         return [link1, link2, joints, trace, plan_line, text]
 
@@ -138,7 +139,7 @@ def _scene(ax: Any, settings: Settings, arm: model.ArmParams, span: float,
     circles: list[tuple[Any, Any]] = []
     for cx, cy, r in objects:
         body = Circle((cx, cy), r, color='0.55', alpha=0.6)
-        edge = Circle((cx, cy), r + settings.obstacle_margin, fill=False, color='0.4',
+        edge = Circle((cx, cy), r + settings.problem.obstacle_margin, fill=False, color='0.4',
                       linestyle=':', linewidth=1.0)
         ax.add_patch(body)
         ax.add_patch(edge)

@@ -18,6 +18,7 @@ from typing import Any, Iterable, Sequence
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.errors import BagError
 from arm2dof_mpc.runs.results import STATE_COLUMNS, summarize, time_figures
 from arm2dof_mpc.runs.run_folder import find_run_parameters
@@ -454,9 +455,9 @@ def _summary(run: _Run, msgs: dict, settings: Settings) -> dict[str, Any]:
     objects = objects_per_sample(msgs.get(SIM_MARKERS, []), stamps, settings.obstacles)
     moved = [float(t[i]) for i in range(1, len(stamps)) if not _same(objects[i], objects[i - 1])]
     if moved or not _same(objects[0], settings.obstacles):
-        arm = settings.arm.params()
+        arm = arm_params(settings.arm)
         summary['min_clearance_m'] = min(
-            model.min_clearance(run.X[i:i + 1], arm, objects[i], settings.link_points)
+            model.min_clearance(run.X[i:i + 1], arm, objects[i], settings.problem.link_points)
             for i in range(len(stamps)))
         summary['objects_moved_at_s'] = moved
     return summary

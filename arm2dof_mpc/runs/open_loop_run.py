@@ -10,7 +10,7 @@ from typing import Any, Sequence
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.model import NU
+from arm2dof_mpc.control.model import arm_params, NU
 from arm2dof_mpc.control.open_loop import (DEFAULT_MAX_ITER, final_errors, OpenLoopResult,
                                            REPLAY_SEEDS, solve_open_loop)
 from arm2dof_mpc.runs import results
@@ -37,7 +37,7 @@ def replay(settings: Settings, U: np.ndarray, x0: np.ndarray | None = None) -> n
     X = [plant.x.copy()]
     for u in U:
         plant.set_torque(u)
-        X.append(plant.advance(settings.dt).copy())
+        X.append(plant.advance(settings.problem.dt).copy())
     return np.array(X)
 
 
@@ -49,13 +49,13 @@ def replay_summary(settings: Settings, U: np.ndarray,
     Nominal: from the exact initial state. Noisy: from the initial state plus Gaussian noise
     of std `noise_std` (the paper's 0.25), seeds seed .. seed + seeds - 1.
     """
-    arm = settings.arm.params()
-    t = np.arange(len(U) + 1) * settings.dt
+    arm = arm_params(settings.arm)
+    t = np.arange(len(U) + 1) * settings.problem.dt
     Xn = replay(settings, U)
     en, dn = final_errors(Xn[-1], settings)
     noisy_err, noisy_tip, first = [], [], None
     for k in range(seeds):
-        x0 = make_plant(settings, settings.seed + k, model_arm=True).measure()
+        x0 = make_plant(settings, settings.plant.seed + k, model_arm=True).measure()
         Xs = replay(settings, U, x0)
         e, d = final_errors(Xs[-1], settings)
         noisy_err.append(e)
@@ -63,13 +63,13 @@ def replay_summary(settings: Settings, U: np.ndarray,
         if first is None:
             first = Xs
     keys: dict[str, Any] = {
-        'replay_plant_dt_s': settings.plant_dt,
+        'replay_plant_dt_s': settings.plant.plant_dt,
         'replay_final_error_nominal_rad': en,
         'replay_final_tip_distance_nominal_m': dn,
         'replay_min_clearance_nominal_m': model.min_clearance(Xn, arm, settings.obstacles,
-                                                              settings.link_points),
-        'replay_noise_std': list(settings.noise_std),
-        'replay_seeds': [settings.seed + k for k in range(seeds)],
+                                                              settings.problem.link_points),
+        'replay_noise_std': list(settings.plant.noise_std),
+        'replay_seeds': [settings.plant.seed + k for k in range(seeds)],
         'replay_final_error_noisy_rad': noisy_err[0] if noisy_err else None,
         'replay_final_tip_distance_noisy_m': noisy_tip[0] if noisy_tip else None,
         'replay_final_error_noisy_median_rad': float(np.median(noisy_err)) if seeds else None,
@@ -125,7 +125,7 @@ def run_open_loop(settings: Settings, out_dir: str | Path, *, do_replay: bool = 
         'cost': res.cost if math.isfinite(res.cost) else None,
         'build_time_s': res.build_s,
         'attempts': [a.as_dict() for a in res.attempts],
-        'horizon_s': settings.open_loop_steps * settings.dt,
+        'horizon_s': settings.open_loop.open_loop_steps * settings.problem.dt,
         'config': config_path,
     })
     if res.problems:

@@ -21,6 +21,7 @@ from typing import Any, Mapping
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.results import read_trajectory, STATE_COLUMNS as STATE
 from arm2dof_mpc.runs.run_folder import find_run_parameters
@@ -119,7 +120,7 @@ def _snapshot_figure(plt, t, X, settings: Settings, title: str):
     """
     from matplotlib.patches import Circle
 
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     picks = snapshot_times(t, X, settings, n=SNAPSHOTS)
     ok = np.flatnonzero(np.all(np.isfinite(X[:, :2]), axis=1))
     end = picks[-1] if len(picks) else (ok[-1] if ok.size else 0)
@@ -129,7 +130,8 @@ def _snapshot_figure(plt, t, X, settings: Settings, title: str):
     fig, ax = plt.subplots(figsize=(6.4, 5.6))
     for cx, cy, r in settings.obstacles:
         ax.add_patch(Circle((cx, cy), r, facecolor='0.8', edgecolor='0.3'))
-        ax.add_patch(Circle((cx, cy), r + settings.obstacle_margin, fill=False, color='0.4',
+        ax.add_patch(Circle((cx, cy), r + settings.problem.obstacle_margin, fill=False,
+                            color='0.4',
                             linestyle=':', linewidth=1.0))
     cmap = plt.get_cmap('viridis')
     t_end = float(t[end]) if len(t) else 1.0
@@ -138,7 +140,7 @@ def _snapshot_figure(plt, t, X, settings: Settings, title: str):
         tips = np.array([model.tip(x[0], x[1], arm) for x in X[ok]])
         ax.scatter(tips[:, 0], tips[:, 1], c=t[ok], cmap=cmap, norm=norm, s=4, zorder=2)
     for i in picks:
-        _draw_arm(ax, X[i], arm, settings.link_points, color=cmap(norm(t[i])))
+        _draw_arm(ax, X[i], arm, settings.problem.link_points, color=cmap(norm(t[i])))
         tx, ty = model.tip(X[i][0], X[i][1], arm)
         ax.annotate(f'{t[i]:.1f} s', (tx, ty), textcoords='offset points', xytext=(4, 4),
                     fontsize=7, color=cmap(norm(t[i])))
@@ -178,7 +180,8 @@ def _solve_figure(plt, t, times: dict, slack, settings: Settings, prefix: str):
     rows = 2 if slack is not None and np.any(np.isfinite(slack)) else 1
     fig, axes = plt.subplots(rows, 1, figsize=(8, 2.8 * rows), sharex=True, squeeze=False)
     ax = axes[0, 0]
-    ax.axhline(settings.deadline * 1e3, label=f'deadline {settings.deadline * 1e3:g} ms',
+    ax.axhline(settings.timing.deadline * 1e3,
+               label=f'deadline {settings.timing.deadline * 1e3:g} ms',
                **LIMIT_STYLE)
     finite = np.concatenate([v[np.isfinite(v)] for v in times.values()])
     parts = []
@@ -188,7 +191,7 @@ def _solve_figure(plt, t, times: dict, slack, settings: Settings, prefix: str):
         if fin.size:   # (a run whose every sample lacks this time: nothing to summarise)
             parts.append(f'{label.split(" (")[0]} median {np.median(fin):.2f}, '
                          f'max {fin.max():.1f} ms')
-    top = max(settings.deadline * 1e3, float(finite.max()) if finite.size else 0.0)
+    top = max(settings.timing.deadline * 1e3, float(finite.max()) if finite.size else 0.0)
     positive = finite[finite > 0]
     if positive.size:  # log scale: 0.1 ms against a 100 ms deadline stays readable
         ax.set_yscale('log')
@@ -260,13 +263,14 @@ def plot_run(columns: Mapping[str, Any], settings: Settings, out_dir: str | Path
                                                     'theta2 [rad]\n(target +- pi)'],
                        prefix + 'joint angles', target=settings.xf[:2]), 'angles.png')
     save(_state_figure(plt, columns, t, STATE[2:], ['omega1 [rad/s]', 'omega2 [rad/s]'],
-                       prefix + 'joint speeds', limit=settings.omega_max), 'speeds.png')
+                       prefix + 'joint speeds', limit=settings.problem.omega_max), 'speeds.png')
 
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
     for ax, name in zip(axes, ('tau1', 'tau2')):
         ax.step(t, _col(columns, name), where='post', color='tab:blue', label='applied')
-        ax.axhline(settings.tau_max, label=f'limit +-{settings.tau_max:g}', **LIMIT_STYLE)
-        ax.axhline(-settings.tau_max, **LIMIT_STYLE)
+        ax.axhline(settings.problem.tau_max, label=f'limit +-{settings.problem.tau_max:g}',
+                   **LIMIT_STYLE)
+        ax.axhline(-settings.problem.tau_max, **LIMIT_STYLE)
         ax.set_ylabel(f'{name} [N m]')
         ax.grid(True, alpha=0.3)
         ax.legend(loc='best', fontsize=8)
@@ -295,11 +299,11 @@ def plot_replay(columns: Mapping[str, Any], reference: Mapping[str, Any], settin
         ax.plot(_col(reference, 't'), _around(_col(reference, name), centre), color='tab:blue',
                 linewidth=2.0, label='optimised (RK4 at dt)')
         ax.plot(t, _around(_col(columns, f'nominal_{name}'), centre), color='tab:orange',
-                linestyle='--', label=f'plant (RK4 at {settings.plant_dt:g} s)')
+                linestyle='--', label=f'plant (RK4 at {settings.plant.plant_dt:g} s)')
         noisy = _around(_col(columns, f'noisy_{name}'), centre)
         if noisy is not None:
             ax.plot(t, noisy, color='tab:red', linewidth=1.0,
-                    label=f'plant, noisy x0 (std {settings.noise_std[0]:g})')
+                    label=f'plant, noisy x0 (std {settings.plant.noise_std[0]:g})')
         ax.axhline(settings.xf[STATE.index(name)], color='tab:green', linestyle=':')
         ax.set_ylabel(f'{name} [rad]\n(target +- pi)')
         ax.grid(True, alpha=0.3)

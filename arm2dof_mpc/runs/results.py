@@ -12,6 +12,7 @@ from typing import Any, Mapping
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 import numpy as np
 
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
@@ -56,17 +57,17 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
         rms = float(np.sqrt(np.mean(err ** 2)))
     else:
         rms = None
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     speeds = np.abs(X[:, 2:])
     out: dict[str, Any] = {
         'success': tr is not None,
         'reach_time_s': tr,
         'rms_error_after_reach_rad': rms,
         'min_clearance_m': _finite_or_none(
-            model.min_clearance(X, arm, settings.obstacles, settings.link_points)),
+            model.min_clearance(X, arm, settings.obstacles, settings.problem.link_points)),
         'max_abs_omega': float(np.max(speeds)) if len(X) else None,
         'max_abs_tau': float(np.nanmax(np.abs(tau))) if np.any(np.isfinite(tau)) else None,
-        'omega_excess_share': (float(np.mean(np.any(speeds > settings.omega_max, axis=1)))
+        'omega_excess_share': (float(np.mean(np.any(speeds > settings.problem.omega_max, axis=1)))
                                if len(X) else None),
     }
     out.update(holding_keys(t, X, tau, settings, tr))
@@ -79,7 +80,7 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
                         'solve_ms_max': float(np.max(s)),
                         'solves': int(s.size)})
             if deadline_misses is None:
-                deadline_misses = int(np.sum(s > settings.deadline * 1e3))
+                deadline_misses = int(np.sum(s > settings.timing.deadline * 1e3))
     if deadline_misses is not None:
         out['deadline_misses'] = int(deadline_misses)
     if solver_failures is not None:

@@ -52,11 +52,11 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     transport_delay.
     """
     s = settings
-    compute_delay = s.transport_delay if compute_delay is None else compute_delay
+    compute_delay = s.timing.transport_delay if compute_delay is None else compute_delay
     plant = make_plant(s, seed, track_peak=True)
     loop = ControlLoop(s, controller)
-    T = 1.0 / s.rate_hz
-    n = int(round(duration * s.rate_hz))
+    T = 1.0 / s.timing.rate_hz
+    n = int(round(duration * s.timing.rate_hz))
     cols: dict[str, list] = {c: [] for c in (
         *results.TRUE_COLUMNS, *results.columns_of('meas_'), *results.columns_of('est_'),
         *SAMPLE_COLUMNS)}
@@ -74,7 +74,7 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         step = sample.step
         on_arrival = step.path in ('solve', 'brake')   # computed when the measurement came
         feedback = step.solve_s if on_arrival else step.feedback_s
-        d = compute_delay if s.deterministic or on_arrival else compute_delay + feedback
+        d = compute_delay if s.timing.deterministic or on_arrival else compute_delay + feedback
         d = min(max(d, 0.0), T)
         if d > 0:
             plant.advance(d)  # the previous torque acts while the solve or feedback runs
@@ -153,13 +153,14 @@ def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: flo
     fallback = arr['fallback'][:-1]
     extra = {'fallbacks': loop.controller.fallbacks, 'safe_stops': loop.safety.stops,
              'seed': seed, 'duration_s': duration,
-             'solver': s.solver, 'estimator': s.estimator, 'scheme': s.scheme,
+             'solver': s.optimiser.solver, 'estimator': s.estimation.estimator,
+             'scheme': s.timing.scheme,
              'max_slack': (float(np.nanmax(arr['slack']))
                            if np.any(np.isfinite(arr['slack'])) else None),
              'est_rms_error': _rms(arr, 'est_'), 'meas_rms_error': _rms(arr, 'meas_'),
              # the TRUE speed between the samples too (looked at every PEAK_DT)
              'max_abs_omega_between': float(np.max(arr['omega_peak'])),
-             'omega_excess_between_share': float(np.mean(arr['omega_peak'] > s.omega_max))}
+             'omega_excess_between_share': float(np.mean(arr['omega_peak'] > s.problem.omega_max))}
     extra.update(results.time_figures(fb, arr['preparation_ms'][:-1], s))
     if loop.advanced is not None:
         adv = loop.advanced
@@ -169,7 +170,7 @@ def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: flo
                       'qp_share': adv.paths.get('qp', 0) / max(len(fb), 1)})
     summary = results.summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
                                 solver_failures=int(np.sum(fallback)),
-                                deadline_misses=int(np.sum(fb > s.deadline * 1e3)),
+                                deadline_misses=int(np.sum(fb > s.timing.deadline * 1e3)),
                                 extra=extra)
     return arr, summary
 
@@ -190,8 +191,8 @@ def run_simulation(settings: Settings, out: Path, seed: int, duration: float,
     figures = []
     if plots:
         from arm2dof_mpc.runs.plotting import plot_run
-        title = (f'closed loop, seed {res.summary["seed"]}, {settings.solver}, '
-                 f'estimator {settings.estimator}')
+        title = (f'closed loop, seed {res.summary["seed"]}, {settings.optimiser.solver}, '
+                 f'estimator {settings.estimation.estimator}')
         figures = plot_run(res.columns, settings, out, title,
                            failed=None if res.summary['success'] else 'target not reached')
     summary = dict(res.summary, config=config_path, figures=[p.name for p in figures])

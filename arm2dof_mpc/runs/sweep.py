@@ -83,7 +83,7 @@ class SweepPlan:
         values = dict(self.base)
         values['deterministic'] = True
         if self.start == 'target':
-            values['initial_state'] = list(values.get('target', Settings().target))
+            values['initial_state'] = list(values.get('target', Settings().problem.target))
         values.update(case)
         return Settings.from_dict(values, source='sweep case')
 

@@ -26,7 +26,7 @@ from typing import Any, Protocol
 
 from arm2dof_mpc.config import ARM_NAMES, Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.model import ArmParams, NU, NX
+from arm2dof_mpc.control.model import arm_params, ArmParams, NU, NX
 import casadi as ca
 import numpy as np
 
@@ -80,7 +80,7 @@ class Rk4Engine:
     """The package's model (plus joint friction) by RK4 steps of at most plant_dt."""
 
     arm: ArmParams
-    plant_dt: float = 1e-3                    # [s]
+    plant_dt: float                           # [s]
     viscous: tuple[float, float] = (0.0, 0.0)  # [N m s/rad] -b omega per joint
     coulomb: tuple[float, float] = (0.0, 0.0)  # [N m] -c sign(omega) per joint (smoothed)
 
@@ -207,25 +207,25 @@ def plant_arm(s: Settings) -> ArmParams:
     both point masses at the tip of link 2 (`ArmParams.with_payload`); no friction (the
     engine adds the known and the plant-only friction, unsmoothed).
     """
-    return ArmParams(**s.plant_arm()).with_payload(s.payload + s.plant_payload)
+    return ArmParams(**s.plant_arm()).with_payload(s.arm.payload + s.plant.plant_payload)
 
 
 def _engine(s: Settings) -> Engine:
     """Build the physics engine of a parameter file's plant."""
-    if s.plant_engine == 'mujoco':
+    if s.plant.plant_engine == 'mujoco':
         from arm2dof_mpc.sim.mujoco_engine import default_urdf, MujocoEngine
 
         # the package's URDF is the parameter file's arm: every value as for the RK4 plant;
         # a user's URDF is the truth, changed only by the plant.* values that are set
-        overrides = (s.plant_arm() if not s.plant_urdf else
+        overrides = (s.plant_arm() if not s.plant.plant_urdf else
                      {n: v for n in ARM_NAMES if (v := s.get(f'plant.{n}')) is not None})
-        known = 0.0 if s.plant_urdf else 1.0   # a user's URDF has its own friction, load
-        return MujocoEngine(s.plant_urdf or default_urdf(), overrides,
+        known = 0.0 if s.plant.plant_urdf else 1.0   # a user's URDF has its own friction, load
+        return MujocoEngine(s.plant.plant_urdf or default_urdf(), overrides,
                             viscous=tuple(_friction(s, 'viscous', known)),
                             coulomb=tuple(_friction(s, 'coulomb', known)),
-                            payload=s.plant_payload + known * s.payload,
-                            timestep=s.plant_dt)
-    return Rk4Engine(plant_arm(s), s.plant_dt, tuple(_friction(s, 'viscous')),
+                            payload=s.plant.plant_payload + known * s.arm.payload,
+                            timestep=s.plant.plant_dt)
+    return Rk4Engine(plant_arm(s), s.plant.plant_dt, tuple(_friction(s, 'viscous')),
                      tuple(_friction(s, 'coulomb')))
 
 
@@ -246,9 +246,10 @@ def make_plant(s: Settings, seed: int | None = None, *, x0=None, noise: bool = T
     track_peak: the largest true speed between the samples is kept (`take_peak`).
     """
     start = s.x0 if x0 is None else x0
-    std = s.noise_std if noise else np.zeros(NX)
-    seed = s.seed if seed is None else seed
+    std = s.plant.noise_std if noise else np.zeros(NX)
+    seed = s.plant.seed if seed is None else seed
     if model_arm:
-        return SimulatedArm(Rk4Engine(s.arm.params(), s.plant_dt), start, s.tau_max, std, seed)
+        return SimulatedArm(Rk4Engine(arm_params(s.arm), s.plant.plant_dt), start,
+                            s.problem.tau_max, std, seed)
     return SimulatedArm(_engine(s), start, s.plant_torque_limit, std, seed,
-                        s.plant_torque_disturbance, s.plant_input_delay, track_peak)
+                        s.plant.plant_torque_disturbance, s.plant.plant_input_delay, track_peak)

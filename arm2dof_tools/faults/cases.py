@@ -204,7 +204,7 @@ def gap_case(system: FaultSystem, seconds: float, max_gap: float) -> CaseResult:
         # stopped: no command from a period after mpc_node reported ERROR to the gap's end
         errors = [t for t, st in system.witness.statuses(MEASUREMENT_DIAG_NAME, t0, end)
                   if st.level == bytes([2])]
-        period = 1.0 / system.settings.rate_hz
+        period = 1.0 / system.settings.timing.rate_hz
         quiet = ([m for t, m in system.witness.messages(COMMANDS, errors[0] + period, end)]
                  if errors else [])
         error = bool(errors)

@@ -1,16 +1,19 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""What an estimator knows of the arm at one instant, as the MPC and the scheme consume it."""
+"""What an estimator knows of the arm at one instant, and what every estimator offers the loop."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol, runtime_checkable, Sequence
 
 from arm2dof_mpc.control.model import NU, NX
 import numpy as np
 
-__all__ = ['Estimate', 'as_estimate']
+__all__ = ['Estimate', 'Estimator', 'Segments', 'as_estimate']
+
+# [(duration [s], torque [N m])]: the torques that acted over an interval, in order
+Segments = Sequence[tuple[float, np.ndarray]]
 
 
 @dataclass(frozen=True)
@@ -64,3 +67,52 @@ class Estimate:
 def as_estimate(value: Any) -> Estimate:
     """Return an Estimate as it is, or a bare state (4,) as an estimate without covariance."""
     return value if isinstance(value, Estimate) else Estimate(np.asarray(value, float))
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    """
+    What the control loop needs of an estimator (control/estimation/estimator.py's EKF).
+
+    The filter state z is the arm's state first (`state_part`), then whatever the estimator
+    adds (a torque error, an input gain); Pz its covariance.
+    """
+
+    mode: str                          # 'ekf' (a filter with a covariance) or 'none'
+    z: np.ndarray | None               # None until the first measurement
+    Pz: np.ndarray
+    last_nis: float | None             # the last correction's normalised innovation
+    default_prior: tuple               # (prior, std) that reset() starts from
+
+    @property
+    def initialised(self) -> bool:
+        """Tell whether a measurement has been taken."""
+
+    def reset(self, prior=None, prior_std=None) -> None:
+        """Forget everything (the next measurement initialises)."""
+
+    def correct(self, z) -> np.ndarray:
+        """Fuse one measurement; return the new filter state."""
+
+    def predicted(self, segments: Segments) -> tuple[np.ndarray, np.ndarray]:
+        """Return the filter state and covariance after `segments`, changing nothing."""
+
+    def advance(self, segments: Segments,
+                prediction: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Propagate over `segments` (or take their given prediction)."""
+
+    def propagate(self, z, u, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Return z after dt under torque u, and the Jacobian of that step."""
+
+    def rate(self, z, u) -> np.ndarray:
+        """Return dz/dt under torque u."""
+
+    def process_noise(self, h: float, z=None) -> np.ndarray:
+        """Return the covariance the process adds over h [s]."""
+
+    def estimate_of(self, z: np.ndarray, Pz: np.ndarray | None = None,
+                    u_next: np.ndarray | None = None) -> Estimate:
+        """Return filter state z as the Estimate the MPC consumes."""
+
+    def state_part(self, z: np.ndarray) -> np.ndarray:
+        """Return the arm's state (4,) of filter state z."""

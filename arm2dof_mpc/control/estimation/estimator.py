@@ -6,12 +6,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Sequence
 
 from arm2dof_mpc.config import ESTIMATORS, Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.estimation.estimate import Estimate
-from arm2dof_mpc.control.model import ArmParams, NU, NX
+from arm2dof_mpc.control.estimation.estimate import Estimate, Segments
+from arm2dof_mpc.control.model import arm_params, ArmParams, NU, NX
 from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
@@ -23,7 +22,6 @@ PRIOR_QUANTILE = 0.999   # the first measurement is fused with the prior below t
 D = slice(NX, NX + NU)            # the torque error d in the filter state z
 G = slice(NX + NU, NX + 2 * NU)   # the input gain g
 # [(duration [s], torque (2,))]: the torques that acted, in order, over a prediction
-Segments = Sequence[tuple[float, np.ndarray]]
 
 
 def chi2_quantile(q: float, dof: int) -> float:
@@ -109,6 +107,9 @@ class MeasurementModel:
         return x
 
 
+GAIN_REVERT = 60.0  # [s] the input gain's mean reversion (slow: a gain is a property of the arm)
+
+
 @dataclass(frozen=True)
 class TorqueErrorModel:
     """
@@ -124,19 +125,30 @@ class TorqueErrorModel:
     linearly up to 2 `near`.
     """
 
-    std: tuple[float, float] = (0.15, 0.15)    # [N m] per sample while swinging
-    hold_std: tuple[float, float] = (0.05, 0.05)  # [N m] per sample near the target
-    target: tuple = (math.pi, 0.0, 0.0, 0.0)   # the state near which hold_std applies
-    near: float = 0.3                         # [rad]
-    prior_std: float = 1.0                    # [N m] at the first measurement
-    tau_revert: float = 10.0                  # [s] mean reversion (inf: none)
-    limit: float = 5.0                        # [N m] |d| clipped to this
+    std: tuple[float, float]       # [N m] per sample while swinging (ekf_torque_std)
+    hold_std: tuple[float, float]  # [N m] per sample near the target (ekf_torque_hold_std)
+    target: tuple                  # the state near which hold_std applies
+    near: float                    # [rad] (ekf_torque_near)
+    prior_std: float               # [N m] at the first measurement (ekf_torque_prior_std)
+    tau_revert: float              # [s] mean reversion, inf: none (ekf_torque_revert)
+    limit: float                   # [N m] |d| clipped to this (ekf_torque_limit)
     # the input gain g: the arm gets (1 + g) u + d (a heavier arm, a weaker motor, a lower
     # torque limit all answer the command less, whatever its sign); None: no gain states
-    gain_std: float | None = 0.005            # per sample
-    gain_prior_std: float = 0.05              # at the first measurement
-    gain_revert: float = 60.0                 # [s]
-    gain_limit: float = 0.5                   # |g| clipped to this
+    gain_std: float | None         # per sample (ekf_gain_std; 0 in the file: None)
+    gain_prior_std: float          # at the first measurement (ekf_gain_prior_std)
+    gain_limit: float              # |g| clipped to this (ekf_gain_limit)
+    gain_revert: float = GAIN_REVERT  # [s]
+
+    @classmethod
+    def from_settings(cls, s: Settings) -> TorqueErrorModel:
+        """Return the torque-error model a parameter file describes (its `estimation` group)."""
+        e = s.estimation
+        return cls(std=tuple(e.ekf_torque_std), hold_std=tuple(e.ekf_torque_hold_std),
+                   target=tuple(s.problem.target), near=e.ekf_torque_near,
+                   prior_std=e.ekf_torque_prior_std, tau_revert=e.ekf_torque_revert,
+                   limit=e.ekf_torque_limit,
+                   gain_std=e.ekf_gain_std if e.ekf_gain_std > 0 else None,
+                   gain_prior_std=e.ekf_gain_prior_std, gain_limit=e.ekf_gain_limit)
 
     @property
     def size(self) -> int:
@@ -201,16 +213,8 @@ class StateEstimator:
     def from_settings(cls, s: Settings) -> StateEstimator:
         """Build the estimator a parameter file describes (sample time 1 / rate_hz)."""
         e = s.estimation
-        torque = None
-        if e.ekf_torque_error:
-            torque = TorqueErrorModel(
-                std=tuple(e.ekf_torque_std), hold_std=tuple(e.ekf_torque_hold_std),
-                target=tuple(s.target), near=e.ekf_torque_near,
-                prior_std=e.ekf_torque_prior_std, tau_revert=e.ekf_torque_revert,
-                limit=e.ekf_torque_limit,
-                gain_std=e.ekf_gain_std if e.ekf_gain_std > 0 else None,
-                gain_prior_std=e.ekf_gain_prior_std, gain_limit=e.ekf_gain_limit)
-        est = cls(s.arm.params(), 1.0 / s.timing.rate_hz, e.estimator, s.measurement_std,
+        torque = TorqueErrorModel.from_settings(s) if e.ekf_torque_error else None
+        est = cls(arm_params(s.arm), 1.0 / s.timing.rate_hz, e.estimator, s.measurement_std,
                   e.ekf_process_std, torque_error=torque)
         est.default_prior = (s.x0, e.ekf_prior_std)
         est.reset(*est.default_prior)

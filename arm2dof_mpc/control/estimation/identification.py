@@ -39,7 +39,7 @@ from typing import Any, Mapping, Sequence
 
 from arm2dof_mpc.config import ARM_NAMES
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.model import ArmParams, NX
+from arm2dof_mpc.control.model import arm_params, ArmParams, NX
 from arm2dof_mpc.errors import ConfigError, SolverError
 import casadi as ca
 import numpy as np
@@ -127,16 +127,16 @@ def identify(segments: Sequence[Segment], settings: Any) -> Identification:
     if n_int < MIN_INTERVALS:
         raise ConfigError(f'identification needs at least {MIN_INTERVALS} sample intervals '
                           f'with measurements and torques; the runs have {n_int}')
-    file_arm = settings.arm.params()
+    file_arm = arm_params(settings.arm)
     problem = _Problem(segments, file_arm, np.asarray(settings.measurement_std, float),
-                       np.asarray(settings.ekf_process_std, float))
+                       np.asarray(settings.estimation.ekf_process_std, float))
     z, cost = problem.solve(free=True)
     theta = z[-len(FITTED):]
     _, cost_file = problem.solve(free=False, z0=z)
     std = problem.std(z) * np.array([getattr(file_arm, n) for n in FITTED])
     arm = _arm(file_arm, theta)
-    values = _file_values(arm, settings.payload)
-    unloaded = ArmParams(**{n: getattr(settings, n) for n in ARM_NAMES})   # without payload
+    values = _file_values(arm, settings.arm.payload)
+    unloaded = ArmParams(**{n: getattr(settings.arm, n) for n in ARM_NAMES})   # without payload
     bare = {n: getattr(unloaded, n) for n in FITTED}
     return Identification(arm=arm, values=values, std=dict(zip(FITTED, map(float, std))),
                           file_values=bare, misfit=cost, misfit_file=cost_file,

@@ -62,7 +62,7 @@ class AdvancedStep:
     def __init__(self, controller: MpcController, settings: Settings) -> None:
         self.controller = controller
         self.budget = settings.preparation_time        # [s]
-        self.tolerance = 0.5 / settings.rate_hz         # [s] sample times that match
+        self.tolerance = 0.5 / settings.timing.rate_hz         # [s] sample times that match
         controller.variant.law()  # built now (0.1 s), not in the first preparation
         self.reset()
 
@@ -154,7 +154,7 @@ class AdvancedStep:
             path = 'fallback'
         # torque errors estimated since the preparation are cancelled at the input: the arm
         # then gets the torque the plan was made for
-        if prep.estimate is not None and mpc.settings.plan_with_torque_error:
+        if prep.estimate is not None and mpc.settings.problem.plan_with_torque_error:
             u = np.clip(est.command_for(prep.estimate.torque_to_arm(u)), -mpc.tau_max,
                         mpc.tau_max)
         u = np.where(np.isfinite(u), u, prep.u0)

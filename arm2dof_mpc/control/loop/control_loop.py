@@ -24,8 +24,8 @@ import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.estimation.estimate import Estimate
-from arm2dof_mpc.control.estimation.estimator import Segments, StateEstimator
+from arm2dof_mpc.control.estimation.estimate import Estimate, Estimator, Segments
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
 from arm2dof_mpc.control.loop.advanced_step import AdvancedStep
 from arm2dof_mpc.control.loop.safety import SafetyMonitor
 from arm2dof_mpc.control.model import NU
@@ -80,7 +80,7 @@ class Lookahead:
         return (abs(t - self.t) <= AHEAD_TOL * period
                 and np.array_equal(np.asarray(u, float).ravel(), self.u))
 
-    def at(self, t: float, est: StateEstimator) -> tuple[np.ndarray, np.ndarray]:
+    def at(self, t: float, est: Estimator) -> tuple[np.ndarray, np.ndarray]:
         """Return the prediction (x, P) moved to the actual sample time t."""
         eps = t - self.t
         return self.x + self.rate * eps, self.P + est.process_noise(max(eps, 0.0), self.x)
@@ -96,15 +96,15 @@ class ControlLoop:
     """Estimator + MPC with exact bookkeeping of which torque acted when."""
 
     def __init__(self, settings: Settings, controller: MpcController | None = None,
-                 estimator: StateEstimator | None = None) -> None:
+                 estimator: Estimator | None = None) -> None:
         self.settings = settings
         self.controller = controller if controller is not None else MpcController(settings)
-        self.estimator = (estimator if estimator is not None
-                          else StateEstimator.from_settings(settings))
-        self.compensate = settings.delay_compensation
-        self.period = 1.0 / settings.rate_hz
+        self.estimator: Estimator = (estimator if estimator is not None
+                                     else StateEstimator.from_settings(settings))
+        self.compensate = settings.timing.delay_compensation
+        self.period = 1.0 / settings.timing.rate_hz
         self.advanced = (AdvancedStep(self.controller, settings)
-                         if settings.scheme == 'advanced-step' else None)
+                         if settings.timing.scheme == 'advanced-step' else None)
         self.safety = SafetyMonitor.from_settings(settings)
         self.reset()
 

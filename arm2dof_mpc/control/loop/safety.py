@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
-from arm2dof_mpc.control.model import ArmParams, NU, NX
+from arm2dof_mpc.control.model import arm_params, ArmParams, NU, NX
 import numpy as np
 
 __all__ = ['SafetyMonitor', 'SafetyLimits']
@@ -36,12 +36,19 @@ __all__ = ['SafetyMonitor', 'SafetyLimits']
 class SafetyLimits:
     """When the monitor trips and when it lets the MPC go on (0 or less: that trip off)."""
 
-    trip_speed: float = 5.0      # [rad/s] measured |omega| beyond this on 2 samples in a row
-    trip_nis: float = 0.0        # mean NIS of the last `window` samples beyond this
-    window: int = 5              # [samples]
-    brake_time: float = 0.3      # [s] the brake removes the speed in about this time
-    resume_speed: float = 1.0    # [rad/s] measured |omega| below this ...
-    resume_samples: int = 3      # ... on this many samples in a row: resume
+    trip_speed: float      # [rad/s] measured |omega| beyond this on 2 samples in a row
+    trip_nis: float        # mean NIS of the last `window` samples beyond this
+    window: int            # [samples]
+    brake_time: float      # [s] the brake removes the speed in about this time
+    resume_speed: float    # [rad/s] measured |omega| below this ...
+    resume_samples: int    # ... on this many samples in a row: resume
+
+    @classmethod
+    def from_settings(cls, s: Settings) -> SafetyLimits:
+        """Return the limits of a parameter file (its `supervisor` group's safe_* values)."""
+        v = s.supervisor
+        return cls(v.safe_stop_speed, v.safe_stop_nis, v.safe_stop_window,
+                   v.safe_stop_brake_time, v.safe_resume_speed, v.safe_resume_samples)
 
 
 class SafetyMonitor:
@@ -57,10 +64,7 @@ class SafetyMonitor:
     @classmethod
     def from_settings(cls, s: Settings) -> SafetyMonitor:
         """Build the monitor of a parameter file."""
-        v = s.supervisor
-        return cls(s.arm.params(), s.tau_max, SafetyLimits(
-            v.safe_stop_speed, v.safe_stop_nis, v.safe_stop_window, v.safe_stop_brake_time,
-            v.safe_resume_speed, v.safe_resume_samples))
+        return cls(arm_params(s.arm), s.problem.tau_max, SafetyLimits.from_settings(s))
 
     def reset(self) -> None:
         """Not tripped; no history (the count of stops stays)."""

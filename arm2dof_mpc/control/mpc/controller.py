@@ -80,10 +80,11 @@ class Solution:
 def nominal_problem(s: Settings) -> ProblemParameters:
     """Return the problem a parameter file describes (state and torques filled per solve)."""
     return ProblemParameters(
-        x_init=s.x0, x_target=s.xf, obstacles=s.obstacles, Q=np.asarray(s.q_diag, float),
-        R=np.asarray(s.r_diag, float), obstacle_margin=s.obstacle_margin,
-        omega_limit=s.omega_max - s.omega_margin, slack_weight=s.slack_weight,
-        r_rate=np.asarray(s.r_rate, float))
+        x_init=s.x0, x_target=s.xf, obstacles=s.obstacles, Q=np.asarray(s.problem.q_diag, float),
+        R=np.asarray(s.problem.r_diag, float), obstacle_margin=s.problem.obstacle_margin,
+        omega_limit=s.problem.omega_max - s.problem.omega_margin,
+        slack_weight=s.problem.slack_weight,
+        r_rate=np.asarray(s.problem.r_rate, float))
 
 
 class TurnUnwinder:
@@ -120,8 +121,8 @@ class MpcController:
     def __init__(self, settings: Settings) -> None:
         s = settings
         self.settings = s
-        self.N = s.horizon
-        self.tau_max = s.tau_max
+        self.N = s.problem.horizon
+        self.tau_max = s.problem.tau_max
         # TEST HOOK inject_solver_failures: one count across every solver of every variant
         self.injector = FailureInjector.from_settings(s)
         self.variants = ProblemVariants(s, self.injector)
@@ -129,8 +130,8 @@ class MpcController:
         self.problem = nominal_problem(s)
         self.variant = self.variants.for_objects(self.problem.obstacles,
                                                  self.problem.obstacle_margin)
-        self.starts = WarmStarts(s.fallback_cold_start)
-        self.fallback = PlanFallback(s.horizon, s.tau_max, s.omega_max)
+        self.starts = WarmStarts(s.optimiser.fallback_cold_start)
+        self.fallback = PlanFallback(s.problem.horizon, s.problem.tau_max, s.problem.omega_max)
         self.unwinder = TurnUnwinder()
         self.reset()
         # the plan before the first measurement backs off by the prior's covariance
@@ -170,8 +171,9 @@ class MpcController:
     def update(self, settings: Settings) -> None:
         """Follow a run-time change of the parameters (objects, target, weights, margins)."""
         fresh = nominal_problem(settings)
-        self.schedule.set_weights(settings.q_diag, settings.r_diag, settings.hold_q_diag,
-                                  settings.hold_r_diag)
+        self.schedule.set_weights(settings.problem.q_diag, settings.problem.r_diag,
+                                  settings.schedule.hold_q_diag,
+                                  settings.schedule.hold_r_diag)
         self.set_problem(**{name: getattr(fresh, name) for name in PROBLEM_FIELDS})
 
     def parameters(self, x: np.ndarray | Estimate, X_guess: np.ndarray | None = None
@@ -186,7 +188,7 @@ class MpcController:
         Q, R = self.schedule.weights()
         prob = self.problem.replace(x_init=est.x, u_prev=self.u_prev, Q=Q, R=R,
                                     backoff=self.backoffs(est, X_guess))
-        if self.settings.plan_with_torque_error:
+        if self.settings.problem.plan_with_torque_error:
             prob = prob.replace(tau_offset=est.tau_error, tau_gain=est.tau_gain)
         return self.ocp.parameters(prob)
 
@@ -205,18 +207,19 @@ class MpcController:
         """
         s = self.settings
         P = est.P_next if est.P_next is not None else est.P
-        if P is None or (s.omega_backoff <= 0 and s.obstacle_backoff <= 0):
+        if P is None or (s.problem.omega_backoff <= 0 and s.problem.obstacle_backoff <= 0):
             return None
         sd = np.sqrt(np.maximum(np.diag(P)[2:4], 0.0))     # [rad/s] omega1, omega2
         b = np.zeros((self.N + 1, self.ocp.n_path))
-        b[1:, 0:2] = s.omega_backoff * sd[0]   # the rows of omega1 (upper, lower), then omega2
-        b[1:, 2:4] = s.omega_backoff * sd[1]
-        if s.obstacle_backoff > 0 and self.ocp.n_path > 4:
+        # the rows of omega1 (upper, lower), then omega2
+        b[1:, 0:2] = s.problem.omega_backoff * sd[0]
+        b[1:, 2:4] = s.problem.omega_backoff * sd[1]
+        if s.problem.obstacle_backoff > 0 and self.ocp.n_path > 4:
             theta = (np.asarray(X_guess, float)[1:, :2] if X_guess is not None
                      else np.tile(est.x[:2], (self.N, 1)))
             J = self.ocp.clearance_jacobian(theta, self.problem.obstacles)   # (N, n_c, 2)
             var = np.einsum('kij,jl,kil->ki', J, P[:2, :2], J)
-            b[1:, 4:] = s.obstacle_backoff * np.sqrt(np.maximum(var, 0.0))
+            b[1:, 4:] = s.problem.obstacle_backoff * np.sqrt(np.maximum(var, 0.0))
         return b
 
     # ------------------------------------------------------------------
@@ -284,7 +287,7 @@ class MpcController:
         w0, lam_x0, lam_g0, cold = self.starts.choose(ocp, x, self.consecutive_failures)
         solver = self.solvers.cold if cold else self.solvers.warm
         # the clearance back-off is linearised at the warm start's states (only when it is on)
-        X_guess = ocp.unpack(w0)[0] if self.settings.obstacle_backoff > 0 else None
+        X_guess = ocp.unpack(w0)[0] if self.settings.problem.obstacle_backoff > 0 else None
         p = self.parameters(est, X_guess)
         try:
             res: SolveResult = solver.solve(w0, p, lam_x0, lam_g0)

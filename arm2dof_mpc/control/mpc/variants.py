@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims, reachable_points
 from arm2dof_mpc.control.solvers.factory import FailureInjector, mpc_solvers, MpcSolvers
 import numpy as np
@@ -48,9 +49,10 @@ class ProblemVariants:
         s = settings
         self.settings = s
         self.injector = injector
-        self.all_points = tuple(tuple(range(s.link_points + 1)) for _ in s.obstacle_r)
-        self.pruned = reachable_points(s.arm.params(), s.obstacles, s.obstacle_margin,
-                                       s.link_points)
+        self.all_points = tuple(tuple(range(s.problem.link_points + 1))
+                                for _ in s.problem.obstacle_r)
+        self.pruned = reachable_points(arm_params(s.arm), s.obstacles, s.problem.obstacle_margin,
+                                       s.problem.link_points)
         self._built: dict[tuple, Variant] = {}
         self.get(self.pruned)
         self.get(self.all_points)
@@ -59,18 +61,19 @@ class ProblemVariants:
         """Return the variant constraining `points` (built on the first call)."""
         if points not in self._built:
             s = self.settings
-            dims = OcpDims(N=s.horizon, dt=s.dt, n_obstacles=len(s.obstacle_r),
-                           link_points=s.link_points, soft=True, first_constrained_node=1,
-                           checked_points=points, rk4_steps=s.rk4_steps)
-            ocp = MultipleShooting(s.arm.params(), dims, s.tau_max)
+            dims = OcpDims(N=s.problem.horizon, dt=s.problem.dt,
+                           n_obstacles=len(s.problem.obstacle_r),
+                           link_points=s.problem.link_points, soft=True, first_constrained_node=1,
+                           checked_points=points, rk4_steps=s.problem.rk4_steps)
+            ocp = MultipleShooting(arm_params(s.arm), dims, s.problem.tau_max)
             self._built[points] = Variant(points, ocp, mpc_solvers(ocp, s, self.injector),
-                                          s.jit)
+                                          s.optimiser.jit)
         return self._built[points]
 
     def for_objects(self, obstacles: np.ndarray, margin: float) -> Variant:
         """Return the variant that constrains every point within reach of these objects."""
-        need = reachable_points(self.settings.arm.params(), obstacles, margin,
-                                self.settings.link_points)
+        need = reachable_points(arm_params(self.settings.arm), obstacles, margin,
+                                self.settings.problem.link_points)
         covered = all(set(n) <= set(k) for n, k in zip(need, self.pruned))
         return self.get(self.pruned if covered else self.all_points)
 

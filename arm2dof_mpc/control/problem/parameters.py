@@ -56,9 +56,9 @@ class ProblemParameters:
     obstacles: np.ndarray               # (n, 3) circles, rows [x, y, r] [m]
     Q: np.ndarray                       # (4, 4) state weight (or its diagonal)
     R: np.ndarray                       # (2, 2) torque weight (or its diagonal)
+    slack_weight: float                 # L1 penalty of the softened state constraints
     obstacle_margin: float = 0.0        # [m] link 2 kept this far outside every circle
     omega_limit: float = math.inf       # [rad/s] |omega_i| bound of the planned states
-    slack_weight: float = 1e4           # L1 penalty of the softened state constraints
     r_rate: np.ndarray = field(default_factory=lambda: np.zeros(NU))   # weight on u_k - u_k-1
     u_prev: np.ndarray = field(default_factory=lambda: np.zeros(NU))   # [N m] torque before u_0
     # [N m] torque acting on the arm besides the command (an estimated torque error): the

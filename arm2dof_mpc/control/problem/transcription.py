@@ -41,11 +41,11 @@ class OcpDims:
     N: int                          # number of intervals
     dt: float                       # [s] interval length (one RK4 step)
     n_obstacles: int
-    link_points: int = 5            # P
+    link_points: int                # P
+    rk4_steps: int                  # RK4 sub-steps per interval (1: the paper's)
     soft: bool = True               # slack on the state constraints
     first_constrained_node: int = 1  # state constraints on nodes first..N
     terminal_nodes: int = 0         # x_k = xf for k = N - terminal_nodes .. N (0: none)
-    rk4_steps: int = 1              # RK4 sub-steps per interval (1: the paper's)
     # per object, the link-2 points (0 = elbow .. P = tip) whose clearance is constrained;
     # None: all of them. `reachable_points` leaves out those that can never come near.
     checked_points: tuple[tuple[int, ...], ...] | None = None

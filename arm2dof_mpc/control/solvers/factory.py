@@ -64,20 +64,22 @@ def mpc_solvers(ocp: MultipleShooting, settings: Settings,
     """
     s = settings
     # [s] wall time (advanced-step: also within the preparation's), or iterations only
-    budget = None if s.deterministic else (
-        min(s.solve_budget, s.preparation_time) if s.scheme == 'advanced-step'
-        else s.solve_budget)
-    kw = {'max_iter': s.max_iter, 'max_wall_time': budget, 'jit': s.jit, 'tol': MPC_TOL}
-    if s.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
+    budget = None if s.timing.deterministic else (
+        min(s.optimiser.solve_budget, s.preparation_time) if s.timing.scheme == 'advanced-step'
+        else s.optimiser.solve_budget)
+    kw = {'max_iter': s.optimiser.max_iter, 'max_wall_time': budget, 'jit': s.optimiser.jit,
+          'tol': MPC_TOL}
+    if s.optimiser.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':
         fast = make_solver(ocp, 'ipopt', warm=True, hessian='gauss-newton', **dict(
-            kw, max_iter=min(s.max_iter, GAUSS_NEWTON_ITER),
+            kw, max_iter=min(s.optimiser.max_iter, GAUSS_NEWTON_ITER),
             max_wall_time=None if budget is None else FAST_SHARE * budget))
         robust = make_solver(ocp, 'ipopt', warm=True, **dict(
             kw, max_wall_time=None if budget is None else (1 - FAST_SHARE) * budget))
         warm: Solver = RescuedSolver(fast, robust)
     else:
-        warm = make_solver(ocp, s.solver, warm=True, **kw)
-    cold = make_solver(ocp, s.solver, warm=False, **kw) if s.solver != 'rti' else warm
+        warm = make_solver(ocp, s.optimiser.solver, warm=True, **kw)
+    solver = s.optimiser.solver
+    cold = make_solver(ocp, solver, warm=False, **kw) if solver != 'rti' else warm
     if injector is not None and injector.active:
         same = cold is warm
         warm = _FailingSolver(warm, injector)
@@ -92,8 +94,9 @@ def setup_solver(ocp: MultipleShooting, settings: Settings) -> Solver:
     IPOPT whatever the back-end: RTI's and FATROP's own cold starts fail on long horizons
     (measured at N >= 80).
     """
-    return make_solver(ocp, 'ipopt', warm=False, max_iter=max(settings.max_iter, SETUP_MAX_ITER),
-                       max_wall_time=None, jit=settings.jit)
+    return make_solver(ocp, 'ipopt', warm=False, max_iter=max(settings.optimiser.max_iter,
+                                                              SETUP_MAX_ITER),
+                       max_wall_time=None, jit=settings.optimiser.jit)
 
 
 # ---------------------------------------------------------------------------
