@@ -226,11 +226,7 @@ class MpcController:
     def reset(self) -> None:
         """Forget the warm start and the plan (e.g. after the arm was reset)."""
         self.starts.reset()
-        self.fallback.reset()
-        self.unwinder.reset()
-        self.schedule.reset()
-        self.consecutive_failures = 0
-        self.solution: Solution | None = None
+        self._forget_plan()
         self.u_prev = np.zeros(NU)   # [N m] the torque acting before u_0 (torque-rate term)
         self.fallbacks = 0
         self.failures = 0
@@ -239,11 +235,15 @@ class MpcController:
     def restart(self) -> None:
         """Forget the warm start, the plan and the phase, keep the counts (after a safe stop)."""
         self.starts.forget()
+        self._forget_plan()
+
+    def _forget_plan(self) -> None:
+        """Forget the plan, its fallback, the turns taken off and the weight phase."""
         self.fallback.reset()
         self.unwinder.reset()
         self.schedule.reset()
         self.consecutive_failures = 0
-        self.solution = None
+        self.solution: Solution | None = None
 
     def braking(self, u: np.ndarray, why: str, t0: float) -> MpcStep:
         """Return the step of a sample in which the arm is braked instead of driven."""
