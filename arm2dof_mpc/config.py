@@ -51,6 +51,11 @@ RETIRED: dict[str, str] = {
                       'error) cover a torque-proportional error',
     'ekf_model_error': 'the acceleration-proportional process noise did not help once the EKF '
                        'estimates the torque error (ekf_torque_error) and gain (ekf_gain_std)',
+    'safe_stop_nis': 'the safe stop on the mean normalised innovation never picked out a '
+                     'mismatched arm (the torque-error EKF keeps the innovations consistent): '
+                     'at 4 or 8 it added falls and runs inside an object, at 16 it never '
+                     'tripped; safe_stop_speed and the one-step speed check stop a runaway arm',
+    'safe_stop_window': 'belonged to safe_stop_nis (retired)',
 }
 
 
@@ -358,12 +363,6 @@ class SupervisorSettings:
                                 "(the model's prediction; a feedback correction that would go "
                                 'beyond this is solved again first); 0: off',
                                 low=0.0, used_by='mpc')
-    safe_stop_nis: float = _p(0.0, 'float', '-',
-                              'safe stop: brake when the mean normalised innovation of the last '
-                              'safe_stop_window measurements is beyond this (a consistent '
-                              'filter: about 4); 0: off', low=0.0, used_by='mpc')
-    safe_stop_window: int = _p(5, 'int', 'samples', 'safe stop: window of the innovation test',
-                               low=1, high=1000, used_by='mpc')
     safe_stop_brake_time: float = _p(0.3, 'float', 's',
                                      'safe stop: the brake tau = -M(q) omega / this',
                                      low=0.0, low_open=True, used_by='mpc')

@@ -69,8 +69,6 @@
     ekf_gain_prior_std: 0.05  # [-] EKF: std of the input gain error at the first measurement
     ekf_gain_limit: 0.5  # [-] EKF: the input gain error estimate is kept within this
     safe_stop_speed: 5.0  # [rad/s] safe stop: brake instead of the MPC when a measured joint speed is beyond this on two samples in a row (or 1.5 x once), or when the torque would take a joint beyond 1.5 x this within a sample (the model's prediction; a feedback correction that would go beyond this is solved again first); 0: off
-    safe_stop_nis: 0.0  # [-] safe stop: brake when the mean normalised innovation of the last safe_stop_window measurements is beyond this (a consistent filter: about 4); 0: off
-    safe_stop_window: 5  # [samples] safe stop: window of the innovation test
     safe_stop_brake_time: 0.3  # [s] safe stop: the brake tau = -M(q) omega / this
     safe_resume_speed: 1.0  # [rad/s] safe stop: the MPC resumes once the measured speeds stayed below this for safe_resume_samples samples
     safe_resume_samples: 3  # [samples] safe stop: see safe_resume_speed

@@ -358,14 +358,14 @@ def test_safety_monitor_trips_brakes_and_resumes():
     """A runaway speed trips the monitor; the brake opposes the motion; calm again: resume."""
     mon = SafetyMonitor(ArmParams(), 10.0, _limits(trip_speed=5.0, resume_speed=1.0,
                                                    resume_samples=2))
-    assert not mon.check(np.array([0, 0, 4.9, 0.0]), 4.0)
-    assert not mon.check(np.array([0, 0, 5.5, 0.0]), 4.0)      # one sample beyond
-    assert mon.check(np.array([0, 0, 5.6, -1.0]), 4.0) and mon.stops == 1
+    assert not mon.check(np.array([0, 0, 4.9, 0.0]))
+    assert not mon.check(np.array([0, 0, 5.5, 0.0]))      # one sample beyond
+    assert mon.check(np.array([0, 0, 5.6, -1.0])) and mon.stops == 1
     u = mon.brake(np.array([0.3, 0.2, 5.6, -1.0]))
     assert u[0] == -10.0 and u[1] > 0 and np.all(np.abs(u) <= 10.0)   # against the motion
-    assert mon.check(np.array([0, 0, 0.5, 0.2]), 4.0)           # calm once: still braking
-    assert not mon.check(np.array([0, 0, 0.4, 0.1]), 4.0) and mon.resumed
-    assert mon.check(np.array([0, 0, 9.0, 0.0]), 4.0) and mon.stops == 2  # 1.5 x: at once
+    assert mon.check(np.array([0, 0, 0.5, 0.2]))           # calm once: still braking
+    assert not mon.check(np.array([0, 0, 0.4, 0.1])) and mon.resumed
+    assert mon.check(np.array([0, 0, 9.0, 0.0])) and mon.stops == 2  # 1.5 x: at once
 
 
 def test_safety_monitor_trips_on_a_torque_that_would_whip_a_link():
@@ -425,12 +425,3 @@ def test_a_feedback_correction_that_would_whip_a_link_is_solved_again():
     est = loop.estimator
     tau = (1.0 + est.tau_gain) * out.step.u + est.tau_error   # what the arm gets
     assert loop.safety.whip_speed(est.x, tau, 0.1) is None
-
-
-def test_safety_monitor_trips_on_inconsistent_innovations():
-    """Innovations far beyond a consistent filter's (mean NIS over the window) trip it too."""
-    mon = SafetyMonitor(ArmParams(), 10.0, _limits(trip_speed=0.0, trip_nis=30.0,
-                                                   window=3))
-    assert not any(mon.check(np.zeros(4), 4.0) for _ in range(10))
-    results = [mon.check(np.zeros(4), 60.0) for _ in range(3)]
-    assert results == [False, True, True] and 'inconsistent' in mon.reason

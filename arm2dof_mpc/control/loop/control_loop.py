@@ -213,7 +213,7 @@ class ControlLoop:
                 self.u_applied = u_t
         t0 = time.perf_counter()
         x_hat = est.correct(z).copy()
-        if self.safety.check(z, est.last_nis):   # brake an arm the model does not explain
+        if self.safety.check(z):   # brake a runaway arm
             step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
             return self._sample(x_hat, x_hat, step)
         if self.safety.resumed:

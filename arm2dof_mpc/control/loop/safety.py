@@ -4,24 +4,20 @@
 Safe failure: stop driving an arm the controller does not understand, and brake it.
 
 A controller whose model is badly wrong pumps energy into the arm until it spins. The
-`SafetyMonitor` watches what does not depend on that model: the measured joint speeds, and
-the consistency of the measurements with the estimator's predictions (the normalised
-innovations). It trips when a measured speed is far beyond the limit (`trip_speed`, on two
-samples in a row, or 1.5 x that once), when the torque about to be sent would take a joint
-beyond 1.5 `trip_speed` within one sample (the model's one-step prediction from the
-estimate: an arm falling past what the torque limit holds, whipped around; the loop first
-solves again a feedback correction that would go beyond `trip_speed`), or when the
-innovations of the last `window` samples are far larger than a consistent filter gives
-(their mean NIS beyond `trip_nis`). While tripped the loop does not run the MPC: the arm
-is braked (the model's gravity torque held, each joint's speed damped with its inertia over
-brake_time, clipped), and the stop is reported (ERROR on /diagnostics, `safe_stops`).
+`SafetyMonitor` watches what does not depend on that model: the measured joint speeds. It
+trips when a measured speed is far beyond the limit (`trip_speed`, on two samples in a row,
+or 1.5 x that once), or when the torque about to be sent would take a joint beyond 1.5
+`trip_speed` within one sample (the model's one-step prediction from the estimate: an arm
+falling past what the torque limit holds, whipped around; the loop first solves again a
+feedback correction that would go beyond `trip_speed`). While tripped the loop does not run
+the MPC: the arm is braked (the model's gravity torque held, each joint's speed damped with
+its inertia over brake_time, clipped), and the stop is reported (ERROR on /diagnostics, `safe_stops`).
 Once the measured speeds stayed below `resume_speed` for `resume_samples` samples the MPC
 takes over again from a cold start.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 from arm2dof_mpc.config import Settings
@@ -37,8 +33,6 @@ class SafetyLimits:
     """When the monitor trips and when it lets the MPC go on (0 or less: that trip off)."""
 
     trip_speed: float      # [rad/s] measured |omega| beyond this on 2 samples in a row
-    trip_nis: float        # mean NIS of the last `window` samples beyond this
-    window: int            # [samples]
     brake_time: float      # [s] the brake removes the speed in about this time
     resume_speed: float    # [rad/s] measured |omega| below this ...
     resume_samples: int    # ... on this many samples in a row: resume
@@ -47,12 +41,12 @@ class SafetyLimits:
     def from_settings(cls, s: Settings) -> SafetyLimits:
         """Return the limits of a parameter file (its `supervisor` group's safe_* values)."""
         v = s.supervisor
-        return cls(v.safe_stop_speed, v.safe_stop_nis, v.safe_stop_window,
-                   v.safe_stop_brake_time, v.safe_resume_speed, v.safe_resume_samples)
+        return cls(v.safe_stop_speed, v.safe_stop_brake_time, v.safe_resume_speed,
+                   v.safe_resume_samples)
 
 
 class SafetyMonitor:
-    """Trip on an inconsistent estimate or a runaway speed; brake; resume when calm."""
+    """Trip on a runaway speed (measured or one sample on); brake; resume when calm."""
 
     def __init__(self, arm: ArmParams, tau_max: float, limits: SafetyLimits) -> None:
         self.arm = arm
@@ -70,13 +64,12 @@ class SafetyMonitor:
         """Not tripped; no history (the count of stops stays)."""
         self.tripped = False
         self.reason = ''
-        self._nis: deque[float] = deque(maxlen=max(1, self.limits.window))
         self._fast = 0     # samples in a row beyond trip_speed
         self._calm = 0     # samples in a row below resume_speed while tripped
 
-    def check(self, z: np.ndarray, nis: float | None) -> bool:
+    def check(self, z: np.ndarray) -> bool:
         """
-        Look at one measurement z (the full state) and its NIS; return whether tripped.
+        Look at one measurement z (the full state); return whether tripped.
 
         Returns True while the MPC must not drive the arm (the loop brakes); the sample that
         ends a stop returns False (and `resumed` tells the loop to start the MPC cold).
@@ -88,20 +81,12 @@ class SafetyMonitor:
             self._calm = self._calm + 1 if speed < lim.resume_speed else 0
             if self._calm >= lim.resume_samples:
                 self.tripped, self.reason, self.resumed = False, '', True
-                self._nis.clear()
                 self._fast = 0
             return self.tripped
-        if nis is not None:
-            self._nis.append(float(nis))
         self._fast = self._fast + 1 if lim.trip_speed > 0 and speed > lim.trip_speed else 0
         if self._fast >= 2 or (lim.trip_speed > 0 and speed > 1.5 * lim.trip_speed):
             return self._trip(f'measured joint speed {speed:.1f} rad/s beyond '
                               f'{lim.trip_speed:g} rad/s')
-        if (lim.trip_nis > 0 and len(self._nis) == self._nis.maxlen
-                and float(np.mean(self._nis)) > lim.trip_nis):
-            return self._trip(f'measurements inconsistent with the model (mean NIS '
-                              f'{np.mean(self._nis):.0f} > {lim.trip_nis:g} over '
-                              f'{len(self._nis)} samples)')
         return False
 
     def check_whip(self, speed: float | None) -> bool:
