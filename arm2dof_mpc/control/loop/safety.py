@@ -11,9 +11,9 @@ or 1.5 x that once), or when the torque about to be sent would take a joint beyo
 falling past what the torque limit holds, whipped around; the loop first solves again a
 feedback correction that would go beyond `trip_speed`). While tripped the loop does not run
 the MPC: the arm is braked (the model's gravity torque held, each joint's speed damped with
-its inertia over brake_time, clipped), and the stop is reported (ERROR on /diagnostics, `safe_stops`).
-Once the measured speeds stayed below `resume_speed` for `resume_samples` samples the MPC
-takes over again from a cold start.
+its inertia over brake_time, clipped), and the stop is reported (ERROR on /diagnostics,
+`safe_stops`). Once the measured speeds stayed below `resume_speed` for `resume_samples`
+samples the MPC takes over again from a cold start.
 """
 
 from __future__ import annotations
