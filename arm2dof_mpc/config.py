@@ -17,10 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from arm2dof_mpc.errors import ConfigError
+from arm2dof_mpc.paper import TABLE_I
 import numpy as np
 
 __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'param_specs',
-           'nested', 'check_value', 'ARM_NAMES', 'SOLVERS', 'SCHEMES', 'ESTIMATORS', 'HESSIANS',
+           'nested', 'check_value', 'check_retired', 'RETIRED', 'ARM_NAMES', 'SOLVERS',
+           'SCHEMES', 'ESTIMATORS', 'HESSIANS',
            'PLANT_ENGINES',
            'GAUSS_NEWTON_MAX_HORIZON']
 
@@ -33,6 +35,28 @@ HESSIANS = ('gauss-newton', 'exact')
 GAUSS_NEWTON_MAX_HORIZON = 40
 ESTIMATORS = ('ekf', 'none')
 PLANT_ENGINES = ('rk4', 'mujoco')
+
+# parameters that were tried and retired (doc/performance.md, "Tried, not kept"): name -> why
+# and what replaced it. A file or --set that still names one is an error, not a silent ignore.
+RETIRED: dict[str, str] = {
+    'ekf_model_select': 'a plain EKF beside the torque-error one helped only for a file that is '
+                        'the arm exactly and lost on an arm a few percent off; the torque-error '
+                        'EKF is the estimator',
+    'ekf_select_window': 'belonged to ekf_model_select (retired)',
+    'ekf_select_backoff': 'belonged to ekf_model_select (retired)',
+    'ekf_torque_quiet_std': 'the innovation-chosen quiet torque-error noise did not help; '
+                            'ekf_torque_std and ekf_torque_hold_std set that noise',
+    'ekf_nis_window': 'belonged to ekf_torque_quiet_std (retired)',
+    'ekf_torque_rel': 'never measured to help; ekf_torque_std and ekf_gain_std (the input gain '
+                      'error) cover a torque-proportional error',
+    'ekf_model_error': 'the acceleration-proportional process noise did not help once the EKF '
+                       'estimates the torque error (ekf_torque_error) and gain (ekf_gain_std)',
+    'safe_stop_nis': 'the safe stop on the mean normalised innovation never picked out a '
+                     'mismatched arm (the torque-error EKF keeps the innovations consistent): '
+                     'at 4 or 8 it added falls and runs inside an object, at 16 it never '
+                     'tripped; safe_stop_speed and the one-step speed check stop a runaway arm',
+    'safe_stop_window': 'belonged to safe_stop_nis (retired)',
+}
 
 
 @dataclass(frozen=True)
@@ -102,15 +126,15 @@ def _plant(name: str, unit: str, doc: str, **kw: Any) -> Any:
 class ArmSettings:
     """The controller's model of the arm (paper Table I)."""
 
-    m1: float = _p(1.0, 'float', 'kg', 'mass of link 1', low=0.0, low_open=True)
-    m2: float = _p(1.0, 'float', 'kg', 'mass of link 2', low=0.0, low_open=True)
-    l1: float = _p(1.0, 'float', 'm', 'length of link 1', low=0.0, low_open=True)
-    l2: float = _p(1.0, 'float', 'm', 'length of link 2', low=0.0, low_open=True)
-    lc1: float = _p(0.5, 'float', 'm', 'pivot to centre of mass of link 1 (<= l1)',
+    m1: float = _p(TABLE_I['m1'], 'float', 'kg', 'mass of link 1', low=0.0, low_open=True)
+    m2: float = _p(TABLE_I['m2'], 'float', 'kg', 'mass of link 2', low=0.0, low_open=True)
+    l1: float = _p(TABLE_I['l1'], 'float', 'm', 'length of link 1', low=0.0, low_open=True)
+    l2: float = _p(TABLE_I['l2'], 'float', 'm', 'length of link 2', low=0.0, low_open=True)
+    lc1: float = _p(TABLE_I['lc1'], 'float', 'm', 'pivot to centre of mass of link 1 (<= l1)',
                     low=0.0, low_open=True)
-    lc2: float = _p(0.5, 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
+    lc2: float = _p(TABLE_I['lc2'], 'float', 'm', 'elbow to centre of mass of link 2 (<= l2)',
                     low=0.0, low_open=True)
-    g: float = _p(9.81, 'float', 'm/s^2', 'gravity', low=0.0)
+    g: float = _p(TABLE_I['g'], 'float', 'm/s^2', 'gravity', low=0.0)
     I1: float | None = _p(None, 'float', 'kg m^2', 'moment of inertia of link 1 about its '
                           'pivot (joint 1)', low=0.0, low_open=True, optional=True,
                           unset='a uniform rod, m1 l1^2 / 3')
@@ -129,14 +153,6 @@ class ArmSettings:
                                 'known Coulomb joint friction, -c sign(omega) per joint (the '
                                 'model smooths the sign over 0.2 rad/s): planned with, '
                                 'simulated', length=2, low=0.0)
-
-    def params(self):
-        """Return these values as the model's ArmParams (the known payload folded in)."""
-        from arm2dof_mpc.control.model import ArmParams
-        return ArmParams(m1=self.m1, m2=self.m2, l1=self.l1, l2=self.l2, lc1=self.lc1,
-                         lc2=self.lc2, g=self.g, I1=self.I1, I2=self.I2,
-                         viscous=tuple(self.viscous_friction),
-                         coulomb=tuple(self.coulomb_friction)).with_payload(self.payload)
 
 
 @dataclass
@@ -284,19 +300,18 @@ class TimingSettings:
 
 @dataclass
 class EstimationSettings:
-    """The state estimator (its measurement model is noise_std)."""
+    """The state estimator (its measurement model: ekf_measurement_std, unset noise_std)."""
 
     estimator: str = _p('ekf', 'str', '-', 'state estimator: ekf, or none (raw measurement)',
                         choices=ESTIMATORS, used_by='mpc')
+    ekf_measurement_std: list | None = _p(None, 'floats', 'rad, rad, rad/s, rad/s',
+                                          'the measurement noise std per state the estimator '
+                                          "assumes (a real sensor's, or a deliberately wrong "
+                                          'one)', length=4, low=0.0, optional=True,
+                                          unset='noise_std', used_by='mpc')
     ekf_process_std: list = _p([5e-4, 5e-4, 5e-3, 5e-3], 'floats', 'rad, rad, rad/s, rad/s',
                                'EKF process noise std per sample', length=4, low=0.0,
                                low_open=True, used_by='mpc')
-    ekf_model_error: float = _p(0.0, 'float', '-',
-                                "EKF: relative error of the model's accelerations, for an arm "
-                                'whose masses or lengths may differ from these: process noise '
-                                'of this share of |acceleration| per joint (0.4 measured for '
-                                '20 % off; slower reaches on an exact model); 0 = off',
-                                low=0.0, high=10.0, used_by='mpc')
     ekf_prior_std: list = _p([0.02, 0.02, 0.02, 0.02], 'floats', 'rad, rad, rad/s, rad/s',
                              'EKF: std of the prior initial_state, fused with a consistent '
                              'first measurement', length=4, low=0.0, low_open=True,
@@ -308,16 +323,6 @@ class EstimationSettings:
     ekf_torque_std: list = _p([0.15, 0.15], 'floats', 'N m',
                               'EKF: std per sample of the torque error change while the arm '
                               'swings', length=2, low=0.0, low_open=True, used_by='mpc')
-    ekf_torque_quiet_std: list = _p([0.0, 0.0], 'floats', 'N m',
-                                    'EKF: std per sample of the torque error change while the '
-                                    'arm swings and the innovations are consistent (their mean '
-                                    'NIS per component over ekf_nis_window samples <= 1); '
-                                    'ekf_torque_std from 2 on, blended between; 0: off '
-                                    '(ekf_torque_std always)', length=2, low=0.0,
-                                    used_by='mpc')
-    ekf_nis_window: float = _p(5.0, 'float', 'samples',
-                               'EKF: time constant of the mean NIS that ekf_torque_quiet_std '
-                               'is chosen by', low=1.0, used_by='mpc')
     ekf_torque_hold_std: list = _p([0.05, 0.05], 'floats', 'N m',
                                    'EKF: std per sample of the torque error change near the '
                                    'target (both angles within ekf_torque_near; blended up '
@@ -325,10 +330,6 @@ class EstimationSettings:
                                    used_by='mpc')
     ekf_torque_near: float = _p(0.3, 'float', 'rad', 'EKF: see ekf_torque_hold_std',
                                 low=0.0, used_by='mpc')
-    ekf_torque_rel: float = _p(0.0, 'float', '-',
-                               'EKF: the torque error std per sample grows by this share of '
-                               '|torque| (a mass error is nearly proportional to it)',
-                               low=0.0, high=1.0, used_by='mpc')
     ekf_torque_prior_std: float = _p(1.0, 'float', 'N m',
                                      'EKF: std of the torque error at the first measurement',
                                      low=0.0, low_open=True, used_by='mpc')
@@ -339,24 +340,6 @@ class EstimationSettings:
     ekf_torque_limit: float = _p(5.0, 'float', 'N m',
                                  'EKF: the torque error estimate is kept within this',
                                  low=0.0, low_open=True, used_by='mpc')
-    ekf_model_select: float = _p(0.0, 'float', '-',
-                                 'EKF (with ekf_torque_error): beside the torque-error filter '
-                                 "a plain filter of this file's arm runs; the plan takes the "
-                                 "plain one's estimate while the log-likelihood of its "
-                                 'innovations (over ekf_select_window samples) is no more '
-                                 "than this below the torque-error filter's (nats; 3 "
-                                 "measured: for a file that is the arm's exactly, see "
-                                 'doc/performance.md); 0: off (the torque-error filter always)',
-                                 low=0.0, used_by='mpc')
-    ekf_select_window: float = _p(10.0, 'float', 'samples',
-                                  'EKF: time constant of the log-likelihood sums '
-                                  'ekf_model_select compares', low=1.0, used_by='mpc')
-    ekf_select_backoff: float = _p(0.6, 'float', '-',
-                                   'EKF: while the plan takes the plain filter '
-                                   '(ekf_model_select), its covariance is the torque-error '
-                                   "filter's with the standard deviations times this (the "
-                                   "back-offs of an arm that is probably the file's)",
-                                   low=0.0, low_open=True, high=1.0, used_by='mpc')
     ekf_gain_std: float = _p(0.005, 'float', '-',
                              'EKF (with ekf_torque_error): std per sample of the input gain '
                              'error g, the arm getting (1 + g) u + d (a heavier arm, a weaker '
@@ -380,12 +363,6 @@ class SupervisorSettings:
                                 "(the model's prediction; a feedback correction that would go "
                                 'beyond this is solved again first); 0: off',
                                 low=0.0, used_by='mpc')
-    safe_stop_nis: float = _p(0.0, 'float', '-',
-                              'safe stop: brake when the mean normalised innovation of the last '
-                              'safe_stop_window measurements is beyond this (a consistent '
-                              'filter: about 4); 0: off', low=0.0, used_by='mpc')
-    safe_stop_window: int = _p(5, 'int', 'samples', 'safe stop: window of the innovation test',
-                               low=1, high=1000, used_by='mpc')
     safe_stop_brake_time: float = _p(0.3, 'float', 's',
                                      'safe stop: the brake tau = -M(q) omega / this',
                                      low=0.0, low_open=True, used_by='mpc')
@@ -405,7 +382,8 @@ class PlantSettings:
     """The simulated arm and its sensor; plant.* values are the plant's only (YAML: `plant:`)."""
 
     noise_std: list = _p([0.25, 0.25, 0.25, 0.25], 'floats', 'rad, rad, rad/s, rad/s',
-                         'measurement noise std per state (also the EKF measurement model)',
+                         "the simulated sensor's noise std per state (mpc_node: the EKF's "
+                         'while ekf_measurement_std is unset)',
                          length=4, low=0.0)
     seed: int = _p(0, 'int', '-', 'seed of the measurement noise generator', low=0,
                    used_by='sim')
@@ -509,7 +487,7 @@ class Settings:
 
     The flat names of the ROS 2 parameter file (doc/design.md) build, change and read them:
     `Settings(horizon=30)`, `s.replace(**{'plant.m2': 1.2})`, `s.get('plant.m2')`, and, for
-    reading, `s.horizon` (every field of every group is also an attribute of Settings).
+    reading, through the group (`s.problem.horizon`) or by ROS name (`s.get('plant.m2')`).
     """
 
     def __init__(self, **values: Any) -> None:
@@ -523,11 +501,16 @@ class Settings:
         self.validate()
 
     def __getattr__(self, name: str) -> Any:
-        """Read a field of any group by its flat name (`s.horizon`)."""
+        """Refuse a flat read (`s.horizon`): each field is read through its group."""
         owner = _owners().get(name)
-        if owner is None or owner not in self.__dict__:
+        if owner is None:
             raise AttributeError(f'Settings has no parameter {name!r}')
-        return getattr(self.__dict__[owner], name)
+        raise AttributeError(f'Settings: read {name!r} through its group: settings.{owner}.{name} '
+                             f'(or settings.get({_ros_name(name)!r}))')
+
+    def _field(self, name: str) -> Any:
+        """Return a field of any group by its field name (`plant_m1`)."""
+        return getattr(self.__dict__[_owners()[name]], name)
 
     def __setattr__(self, name: str, value: Any) -> None:
         """Refuse a change in place: Settings change through replace() (validated)."""
@@ -556,6 +539,7 @@ class Settings:
     def from_dict(cls, values: dict[str, Any], source: str = 'parameters') -> Settings:
         """Build from a flat name -> value mapping (ROS names, `plant.m1`); unknown: error."""
         specs = param_specs()
+        check_retired(values, source)
         unknown = sorted(set(values) - set(specs))
         if unknown:
             raise ConfigError(f'{source}: unknown parameter {unknown[0]!r} '
@@ -571,55 +555,59 @@ class Settings:
     def replace(self, **changes: Any) -> Settings:
         """Return a validated copy with some parameters (by their ROS names) changed."""
         specs = param_specs()
+        check_retired(changes)
         for name in changes:
             if name not in specs:
                 raise ConfigError(f'unknown parameter {name!r}')
         fields = _field_names()
-        values = {f: getattr(self, f) for f in _owners()}
+        values = {f: self._field(f) for f in _owners()}
         values.update({fields[n]: _coerce(n, specs[n], v, 'parameters')
                        for n, v in changes.items()})
         return Settings(**values)
 
     def to_dict(self) -> dict[str, Any]:
         """Flat ROS name -> value mapping (lists copied; None: an unset plant value)."""
-        return {name: (list(v) if isinstance(v := getattr(self, f), list) else v)
+        return {name: (list(v) if isinstance(v := self._field(f), list) else v)
                 for name, f in _field_names().items()}
 
     def get(self, name: str) -> Any:
         """Return a parameter by its ROS name (`plant.m1` as well as `m1`)."""
-        return getattr(self, _field_names()[name])
+        return self._field(_field_names()[name])
 
     def validate(self) -> None:
         """Check every value against its spec and the cross-parameter rules."""
         for name, spec in param_specs().items():
             _check(name, spec, self.get(name))
-        if self.lc1 > self.l1:
-            raise ConfigError(f'lc1 = {self.lc1:g} must be <= l1 = {self.l1:g} (m)')
-        if self.lc2 > self.l2:
-            raise ConfigError(f'lc2 = {self.lc2:g} must be <= l2 = {self.l2:g} (m)')
-        n = len(self.obstacle_r)
-        if len(self.obstacle_x) != n or len(self.obstacle_y) != n:
+        if self.arm.lc1 > self.arm.l1:
+            raise ConfigError(f'lc1 = {self.arm.lc1:g} must be <= l1 = {self.arm.l1:g} (m)')
+        if self.arm.lc2 > self.arm.l2:
+            raise ConfigError(f'lc2 = {self.arm.lc2:g} must be <= l2 = {self.arm.l2:g} (m)')
+        n = len(self.problem.obstacle_r)
+        if len(self.problem.obstacle_x) != n or len(self.problem.obstacle_y) != n:
             raise ConfigError(
                 'obstacle_x, obstacle_y and obstacle_r must have the same length '
-                f'(got {len(self.obstacle_x)}, {len(self.obstacle_y)}, {n})')
-        if self.preparation_budget >= 1.0 / self.rate_hz:
-            raise ConfigError(f'preparation_budget = {self.preparation_budget:g} must be < the '
-                              f'sample period 1/rate_hz = {1.0 / self.rate_hz:g} (s; 0: auto)')
-        if self.solve_budget > self.deadline:
-            raise ConfigError(f'solve_budget = {self.solve_budget:g} must be <= deadline = '
-                              f'{self.deadline:g} (s)')
-        if self.hold_enter > 0 and self.hold_exit < self.hold_enter:
-            raise ConfigError(f'hold_exit = {self.hold_exit:g} must be >= hold_enter = '
-                              f'{self.hold_enter:g} (rad)')
-        if self.terminal_nodes > self.open_loop_steps:
-            raise ConfigError(f'terminal_nodes = {self.terminal_nodes} must be <= '
-                              f'open_loop_steps = {self.open_loop_steps}')
-        k = self.sensor_rate_hz / self.rate_hz
-        if self.sensor_rate_hz and not (k >= 1 - 1e-9 and abs(k - round(k)) < 1e-6):
-            raise ConfigError(f'sensor_rate_hz = {self.sensor_rate_hz:g} must be an integer '
-                              f'multiple of rate_hz = {self.rate_hz:g} (Hz; 0: rate_hz)')
-        if self.plant_dt > 1.0 / self.sensor_rate:
-            raise ConfigError(f'plant_dt = {self.plant_dt:g} must be <= the sensor period '
+                f'(got {len(self.problem.obstacle_x)}, {len(self.problem.obstacle_y)}, {n})')
+        if self.timing.preparation_budget >= 1.0 / self.timing.rate_hz:
+            raise ConfigError(f'preparation_budget = {self.timing.preparation_budget:g} must be '
+                              f'< the sample period 1/rate_hz = {1.0 / self.timing.rate_hz:g} '
+                              '(s; 0: auto)')
+        if self.optimiser.solve_budget > self.timing.deadline:
+            raise ConfigError(f'solve_budget = {self.optimiser.solve_budget:g} must be <= '
+                              'deadline = '
+                              f'{self.timing.deadline:g} (s)')
+        if self.schedule.hold_enter > 0 and self.schedule.hold_exit < self.schedule.hold_enter:
+            raise ConfigError(f'hold_exit = {self.schedule.hold_exit:g} must be >= hold_enter = '
+                              f'{self.schedule.hold_enter:g} (rad)')
+        if self.open_loop.terminal_nodes > self.open_loop.open_loop_steps:
+            raise ConfigError(f'terminal_nodes = {self.open_loop.terminal_nodes} must be <= '
+                              f'open_loop_steps = {self.open_loop.open_loop_steps}')
+        k = self.timing.sensor_rate_hz / self.timing.rate_hz
+        if self.timing.sensor_rate_hz and not (k >= 1 - 1e-9 and abs(k - round(k)) < 1e-6):
+            raise ConfigError(f'sensor_rate_hz = {self.timing.sensor_rate_hz:g} must be an '
+                              'integer '
+                              f'multiple of rate_hz = {self.timing.rate_hz:g} (Hz; 0: rate_hz)')
+        if self.plant.plant_dt > 1.0 / self.sensor_rate:
+            raise ConfigError(f'plant_dt = {self.plant.plant_dt:g} must be <= the sensor period '
                               f'{1.0 / self.sensor_rate:g} (s; 1 / sensor_rate_hz or rate_hz)')
         arm = self.plant_arm()
         for link in ('1', '2'):
@@ -627,7 +615,7 @@ class Settings:
                 raise ConfigError(f'plant.lc{link} = {arm[f"lc{link}"]:g} must be <= plant.l{link}'
                                   f' = {arm[f"l{link}"]:g} (m; unset plant values are the '
                                   "controller's)")
-        for prefix, values in (('', {n: getattr(self, n) for n in ARM_NAMES}), ('plant.', arm)):
+        for prefix, values in (('', {n: self._field(n) for n in ARM_NAMES}), ('plant.', arm)):
             for link in ('1', '2'):
                 inertia, m, lc = (values[f'{n}{link}'] for n in ('I', 'm', 'lc'))
                 if inertia is not None and inertia < m * lc ** 2 * (1 - 1e-9):
@@ -641,56 +629,64 @@ class Settings:
     @property
     def obstacles(self) -> np.ndarray:
         """Objects as an (n, 3) array of rows [x, y, r]."""
-        return np.array([self.obstacle_x, self.obstacle_y, self.obstacle_r], float).T.reshape(
-            -1, 3)
+        p = self.problem
+        return np.array([p.obstacle_x, p.obstacle_y, p.obstacle_r], float).T.reshape(-1, 3)
 
     @property
     def x0(self) -> np.ndarray:
         """Return the initial state as an array."""
-        return np.array(self.initial_state, float)
+        return np.array(self.problem.initial_state, float)
 
     @property
     def xf(self) -> np.ndarray:
         """Return the target state as an array."""
-        return np.array(self.target, float)
+        return np.array(self.problem.target, float)
+
+    @property
+    def measurement_std(self) -> list:
+        """Return the noise std the estimator assumes: ekf_measurement_std, else noise_std."""
+        e = self.estimation
+        return list(e.ekf_measurement_std if e.ekf_measurement_std is not None
+                    else self.plant.noise_std)
 
     @property
     def sensor_rate(self) -> float:
         """[Hz] how often the sensor measures: sensor_rate_hz, 0 resolved to rate_hz."""
-        return self.sensor_rate_hz or self.rate_hz
+        return self.timing.sensor_rate_hz or self.timing.rate_hz
 
     @property
     def measurements_per_sample(self) -> int:
         """Return how many measurements the sensor takes per controller period (>= 1)."""
-        return max(1, int(round(self.sensor_rate / self.rate_hz)))
+        return max(1, int(round(self.sensor_rate / self.timing.rate_hz)))
 
     @property
     def preparation_time(self) -> float:
         """[s] the advanced-step preparation budget, `0` (auto) resolved from rate_hz."""
-        return self.preparation_budget or PREPARATION_SHARE / self.rate_hz
+        return self.timing.preparation_budget or PREPARATION_SHARE / self.timing.rate_hz
 
     @property
     def warm_hessian(self) -> str:
         """IPOPT Hessian of the warm solves, `auto` resolved by the horizon."""
-        if self.hessian != 'auto':
-            return self.hessian
-        return 'gauss-newton' if self.horizon <= GAUSS_NEWTON_MAX_HORIZON else 'exact'
+        if self.optimiser.hessian != 'auto':
+            return self.optimiser.hessian
+        return 'gauss-newton' if self.problem.horizon <= GAUSS_NEWTON_MAX_HORIZON else 'exact'
 
     def plant_arm(self) -> dict[str, float]:
         """Return the simulated arm's values: `plant.<name>` where set, else the controller's."""
-        return {n: (v if (v := getattr(self, f'plant_{n}')) is not None else getattr(self, n))
+        return {n: (v if (v := self._field(f'plant_{n}')) is not None else self._field(n))
                 for n in ARM_NAMES}
 
     @property
     def plant_torque_limit(self) -> float:
         """[N m] the simulated arm's torque limit (`plant.tau_max`, else `tau_max`)."""
-        return self.tau_max if self.plant_tau_max is None else self.plant_tau_max
+        limit = self.plant.plant_tau_max
+        return self.problem.tau_max if limit is None else limit
 
     @property
     def mismatched(self) -> list[str]:
         """Return the plant-only parameters that make the plant differ from the model."""
         return [f'plant.{n}' for n in (*ARM_NAMES, 'tau_max')
-                if getattr(self, f'plant_{n}') is not None] + [
+                if self._field(f'plant_{n}') is not None] + [
             n for n in ('plant.torque_disturbance', 'plant.input_delay', 'plant.viscous_friction',
                         'plant.coulomb_friction', 'plant.payload')
             if any(np.atleast_1d(self.get(n)) != 0)]
@@ -716,6 +712,11 @@ def _field_names() -> dict[str, str]:
     return {f.metadata['param'] or f.name: f.name for f in _fields()}
 
 
+def _ros_name(field: str) -> str:
+    """Field name -> ROS name (`plant_m1` -> `plant.m1`)."""
+    return {f: n for n, f in _field_names().items()}[field]
+
+
 @functools.lru_cache(maxsize=1)
 def _owners() -> dict[str, str]:
     """Field name -> the Settings group attribute that holds it."""
@@ -730,6 +731,7 @@ def _defaults() -> dict[str, Any]:
 def check_value(name: str, value: Any, source: str = 'parameters') -> Any:
     """Return one parameter's value in its type, checked against its range; ConfigError."""
     specs = param_specs()
+    check_retired([name], source)
     if name not in specs:
         raise ConfigError(f'{source}: unknown parameter {name!r}')
     value = _coerce(name, specs[name], value, source)
@@ -740,14 +742,22 @@ def check_value(name: str, value: Any, source: str = 'parameters') -> Any:
     return value
 
 
+def check_retired(names: Any, source: str = 'parameters') -> None:
+    """Raise ConfigError naming the first retired parameter among `names` and why it went."""
+    for name in sorted(set(names) & set(RETIRED)):
+        raise ConfigError(f'{source}: parameter {name!r} was retired: {RETIRED[name]} (see '
+                          'doc/performance.md, "Tried, not kept")')
+
+
 def _coerce(name: str, spec: ParamSpec, value: Any, source: str) -> Any:
     """Turn a YAML/ROS value into the parameter's type, or raise naming the parameter."""
     def bad(why: str) -> ConfigError:
         return ConfigError(f'{source}: {name} = {value!r}: {why}; allowed: {spec.allowed()}'
                            f' [{spec.unit}]')
 
-    if spec.optional and value is None:
-        return None
+    if spec.optional and (value is None or (spec.kind == 'floats' and isinstance(
+            value, (list, tuple)) and len(value) == 0)):
+        return None   # unset (an empty list too)
     if spec.kind == 'bool':
         if isinstance(value, bool):
             return value

@@ -4,7 +4,7 @@
 The fault matrix of issue 5 on the real ROS 2 system, one line per case, then the soak.
 
 sim_node, mpc_node and the recorder run as processes on a private DDS domain (the
-`arm2dof_tools.fault_harness` machinery: mpc_node listens through an in-process relay that can
+`arm2dof_tools.faults` machinery: mpc_node listens through an in-process relay that can
 replace or drop measurements). Each line: the case, what was injected and how many, what the
 nodes did (their own counters from /diagnostics), bad commands mpc_node sent (must be 0),
 whether the true arm was upright (both angles within 0.6 rad of the target over the whole
@@ -47,12 +47,30 @@ def _params(out: Path, settings: Settings) -> Path:
     return write_run_parameters(out, settings)
 
 
+def _start(system: fh.FaultSystem, recorder: bool = False) -> None:
+    """Start (the recorder,) mpc_node and sim_node, each once the one before is ready."""
+    if recorder:
+        system.start_recorder()
+    system.start('mpc_node')
+    system.start('sim_node')
+
+
+def _new_part(out: Path, settings: Settings
+              ) -> tuple[fh.FaultSystem, list[fh.CaseResult], list[str]]:
+    """Return a new system for one part of the matrix, its (empty) results and crashes."""
+    return fh.FaultSystem(out, _params(out, settings)), [], []
+
+
+def _crashes(system: fh.FaultSystem) -> list[str]:
+    """Return a line per node that ended although nobody stopped it."""
+    return [f'{name} ended with status {inst.child.returncode}'
+            for name in ('sim_node', 'mpc_node') for inst in system.instances.get(name, [])
+            if inst.stopped is None and not inst.child.alive()]
+
+
 def _finish(system: fh.FaultSystem, results: list[fh.CaseResult], crashes: list[str]) -> None:
     """Stop the recorder (SIGTERM), count bag losses per case, stop the nodes, note crashes."""
-    for name in ('sim_node', 'mpc_node'):
-        for inst in system.instances.get(name, []):
-            if inst.stopped is None and not inst.child.alive():
-                crashes.append(f'{name} ended with status {inst.child.returncode}')
+    crashes += _crashes(system)
     if system.instances.get('record'):
         code = system.stop_recorder(signal.SIGTERM)
         readable, found, _ = fh.bag_state(system.bag)
@@ -74,12 +92,9 @@ def _finish(system: fh.FaultSystem, results: list[fh.CaseResult], crashes: list[
 
 def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], list[str]]:
     """Bad measurements, gaps, bad commands, reset and restarts under one recorder."""
-    system = fh.FaultSystem(out, _params(out, settings))
-    results: list[fh.CaseResult] = []
-    crashes: list[str] = []
+    system, results, crashes = _new_part(out, settings)
     try:
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system)
         system.witness.wait_matched()
         if system.wait_upright(60.0) is None:
             _say('faults: the arm did not swing up before the faults; results below are weak')
@@ -96,11 +111,11 @@ def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], lis
         for fault in fh.MEASUREMENT_FAULTS:
             run(fh.measurement_case, fault)
         run(fh.flood_case)
-        run(fh.gap_case, 0.3, settings.max_measurement_gap)
-        run(fh.gap_case, 1.5, settings.max_measurement_gap)
+        run(fh.gap_case, 0.3, settings.supervisor.max_measurement_gap)
+        run(fh.gap_case, 1.5, settings.supervisor.max_measurement_gap)
         run(fh.command_case)
         run(fh.reset_case)
-        run(fh.mpc_restart_case, settings.command_timeout)
+        run(fh.mpc_restart_case, settings.plant.command_timeout)
         run(fh.sim_restart_case)
         run(fh.quiet_case)
     finally:
@@ -126,9 +141,7 @@ def solver_systems(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
         system = fh.FaultSystem(sub, _params(sub, settings), mpc_args=args)
         case: list[fh.CaseResult] = []
         try:
-            system.start_recorder()
-            system.start('mpc_node')
-            system.start('sim_node')
+            _start(system, recorder=True)
             res = fh.solver_case(system, name, injected, seconds, recover)
             case.append(res)
         finally:
@@ -146,15 +159,14 @@ def load_case(out: Path, settings: Settings, deadline: float, crashes: list[str]
               ) -> fh.CaseResult:
     """rate_hz 50 with N = 100 (dt 0.02): slower than the sample rate; no queue may build."""
     s = settings.replace(rate_hz=50.0, horizon=100, dt=0.02, deadline=deadline,
-                         solve_budget=min(deadline, settings.solve_budget), plant_dt=0.001)
+                         solve_budget=min(deadline, settings.optimiser.solve_budget),
+                         plant_dt=0.001)
     system = fh.FaultSystem(out, _params(out, s))
     res = fh.CaseResult(f'load: 50 Hz, N = 100, deadline {deadline * 1e3:g} ms',
                         'measurements at 50 Hz', 0)
     case = [res]
     try:
-        system.start_recorder()
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system, recorder=True)
         t0 = time.monotonic()
         time.sleep(10.0)
         end = time.monotonic()
@@ -184,12 +196,9 @@ def load_case(out: Path, settings: Settings, deadline: float, crashes: list[str]
 
 def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], list[str]]:
     """SIGINT/SIGTERM to the recorder at many moments; bad output paths."""
-    system = fh.FaultSystem(out, _params(out, settings))
-    results: list[fh.CaseResult] = []
-    crashes: list[str] = []
+    system, results, crashes = _new_part(out, settings)
     try:
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system)
         moments = (0.0, 0.05, 0.1, 0.15, 0.25, 0.4, 0.8, 1.5, 3.0, 6.0)
         for i, delay in enumerate(moments):
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -200,10 +209,7 @@ def recorder_cases(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], 
             results.append(fh.recorder_path_case(system, label, path, prepare))
             _say('  ' + results[-1].line())
     finally:
-        for name in ('sim_node', 'mpc_node'):
-            for inst in system.instances.get(name, []):
-                if inst.stopped is None and not inst.child.alive():
-                    crashes.append(f'{name} ended with status {inst.child.returncode}')
+        crashes += _crashes(system)
         codes = system.close()
         crashes += [f'{n} ended with status {c}' for n, c in codes.items()
                     if c != 0 and n != 'record']
@@ -223,9 +229,7 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
     ok = False
     rss: dict[str, list[tuple[float, int]]] = {'sim_node': [], 'mpc_node': [], 'record': []}
     try:
-        system.start_recorder()
-        system.start('mpc_node')
-        system.start('sim_node')
+        _start(system, recorder=True)
         t0 = time.monotonic()
         reach = system.wait_upright(60.0, since=t0)
         end = t0 + minutes * 60.0
@@ -250,8 +254,8 @@ def soak(out: Path, settings: Settings, minutes: float) -> tuple[bool, list[str]
         falls = _entries(np.any(err > 1.0, axis=1))  # [rad] a fall, not a wobble
         # as the holding sweep counts them (the error leaves FALL_TOL = 0.5 rad), per minute
         sweep_falls = _entries(np.any(err > FALL_TOL, axis=1))
-        held_min = len(truth) / settings.rate_hz / 60.0
-        lines.append(f'soak: {minutes:g} min at {settings.rate_hz:g} Hz, reached after '
+        held_min = len(truth) / settings.timing.rate_hz / 60.0
+        lines.append(f'soak: {minutes:g} min at {settings.timing.rate_hz:g} Hz, reached after '
                      f'{(reach - t0) if reach else math.nan:.1f} s; after that '
                      f'{len(truth)} samples, {upright.mean() * 100 if truth else 0:.2f} % upright '
                      f'(max angle error {err.max(axis=0).round(3).tolist() if truth else "-"} '
@@ -300,10 +304,11 @@ def main(argv=None) -> int:
                          'the solver fail by itself and blurs what the faults do)')
     args = ap.parse_args(argv)
     settings = load_settings(args.config)
-    settings = settings.replace(solve_budget=args.solve_budget or settings.deadline)
+    settings = settings.replace(solve_budget=args.solve_budget or settings.timing.deadline)
     out = Path(args.out or tempfile.mkdtemp(prefix='bench_faults-'))
     parts = args.only or ['main', 'solver', 'recorder'] + (['soak'] if args.soak else [])
-    _say(f'bench_faults: {args.config} with solve_budget {settings.solve_budget:g} s, logs '
+    _say(f'bench_faults: {args.config} with solve_budget {settings.optimiser.solve_budget:g} s, '
+         'logs '
          f'and bags in {out}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} '
          f'cores; upright = both angles within {fh.UPRIGHT_TOL:g} rad of the target for the '
          'whole second')

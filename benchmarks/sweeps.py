@@ -1,13 +1,15 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Shared by the sweep benchmarks: run `arm2dof sweep`, read its cases back, print rates."""
+"""Shared by the sweep benchmarks: run `arm2dof sweep`, read its cases back (case_table rows)."""
 
 from __future__ import annotations
 
+import argparse
 import math
 from pathlib import Path
 import subprocess
 import sys
+import tempfile
 import time
 
 from arm2dof_mpc.config import load_parameter_file
@@ -34,17 +36,16 @@ def sweep(out: Path, config: str, seeds: str, start: str, sets: list[str] = (),
     return case_table(plan, read_results(out)), wall
 
 
-def pct(rate: tuple) -> str:
-    """Format a rate with its 95 % interval: 'p % [lo, hi]'."""
-    k, p, lo, hi = rate
-    if not math.isfinite(p):
-        return '-'
-    return f'{100 * p:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]'
+def sweep_parser(doc: str) -> argparse.ArgumentParser:
+    """Return a sweep benchmark's argument parser (its docstring's line 2, and --out)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[1])
+    ap.add_argument('--out', default=None, help='keep the sweep folders here (resumable)')
+    return ap
 
 
-def f(v: float, fmt: str = '.3f') -> str:
-    """Format a number, or '-' when there is none."""
-    return format(v, fmt) if math.isfinite(v) else '-'
+def out_folder(args: argparse.Namespace, name: str) -> Path:
+    """Return the --out folder, or a new temporary one for the benchmark `name`."""
+    return Path(args.out or tempfile.mkdtemp(prefix=f'arm2dof_bench_{name}_'))
 
 
 def falls_per_minute(out: Path) -> tuple[int, float, float]:

@@ -65,7 +65,7 @@ def test_demo_exits_cleanly(demo_run):
     progress = [float(re.match(r'demo: t = *([0-9.]+)', ln).group(1))
                 for ln in log.splitlines() if ln.startswith('demo: t = ')]
     assert progress and progress == sorted(set(progress)), log
-    assert progress[-1] >= DURATION - 0.5 / Settings().rate_hz, log
+    assert progress[-1] >= DURATION - 0.5 / Settings().timing.rate_hz, log
 
 
 @pytest.mark.ros
@@ -80,7 +80,7 @@ def test_swing_up_quality(demo_run):
     assert s['min_clearance_m'] >= 0.0, s
     # the run folder keeps the samples up to the requested duration: the last one kept is
     # within half a period of it at most, and the bag holds a later sample (the run lasted)
-    half = 0.5 / Settings().rate_hz
+    half = 0.5 / Settings().timing.rate_hz
     assert s['duration_s'] <= DURATION + half, s
     stamps = sorted(stamp_to_ns(m.header.stamp)
                     for _, m in read_messages(out / 'bag', [GROUND_TRUTH])[GROUND_TRUTH])
@@ -115,7 +115,7 @@ def test_rate_and_one_command_per_measurement(demo_run):
     stamps = np.array(sorted(stamp_to_ns(m.header.stamp) for _, m in msgs[JOINT_STATES]))
     # the sample period: a late timer tick on a loaded machine moves single spacings, the
     # median stays the period (the sim runs at rate_hz, not at a multiple or a fraction)
-    period = 1e9 / Settings().rate_hz
+    period = 1e9 / Settings().timing.rate_hz
     assert np.median(np.diff(stamps)) == pytest.approx(period, rel=0.1)
     s = json.loads((out / 'summary.json').read_text())
     window = (s['t0_stamp_ns'] - period / 2, s['t0_stamp_ns'] + s['duration_s'] * 1e9
@@ -195,7 +195,7 @@ def test_bag_holds_the_markers(demo_run):
     assert solves > 0 and 0 <= len(msgs[MPC_MARKERS]) - solves <= 1, (
         len(msgs[MPC_MARKERS]), solves)
     for _, arr in msgs[SIM_MARKERS]:
-        assert len(arr.markers) == 2 + len(s.obstacle_r)
+        assert len(arr.markers) == 2 + len(s.problem.obstacle_r)
         assert {m.header.frame_id for m in arr.markers} == {'world'}
     drawn = 0
     for _, arr in msgs[MPC_MARKERS]:
@@ -206,7 +206,7 @@ def test_bag_holds_the_markers(demo_run):
         if arr.markers[0].action == 2:   # Marker.DELETE
             assert len(arr.markers[0].points) == 0
         else:
-            assert len(arr.markers[0].points) == s.horizon + 1
+            assert len(arr.markers[0].points) == s.problem.horizon + 1
             drawn += 1
     assert drawn > 0
 

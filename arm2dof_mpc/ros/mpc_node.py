@@ -1,6 +1,13 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""mpc_node: estimator + MPC as a ROS 2 node; one solve per /joint_states message."""
+"""
+mpc_node: the control loop as a ROS 2 node, driven by /joint_states and a watchdog timer.
+
+Each measurement goes to the MeasurementSupervisor, which rejects bad ones and has the
+ControlLoop (estimator, MPC, feedback scheme, safe stop) solve on the good ones at rate_hz
+(a faster sensor's samples in between are fused without a solve); the watchdog coasts on the
+prediction while one is overdue and stops commanding past max_measurement_gap.
+"""
 
 from __future__ import annotations
 
@@ -10,19 +17,19 @@ import time
 from typing import Sequence
 
 from arm2dof_mpc.control.loop.control_loop import ControlLoop, LoopSample
+from arm2dof_mpc.control.loop.supervisor import (COAST_ON_REJECT_PERIODS, MeasurementSupervisor,
+                                                 Solved)
+from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcStep
-from arm2dof_mpc.control.loop.supervisor import COAST_ON_REJECT_PERIODS, MeasurementSupervisor, Solved
 from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import plan_markers
 from arm2dof_mpc.ros.messages import (arrays_to_joint_state, ns_to_stamp, read_joint_state,
                                       torque_to_command)
-from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos,
-                                         spin_node)
+from arm2dof_mpc.ros.node_common import declare_settings, LogThrottle, output_qos, spin_node
 from arm2dof_mpc.ros.publisher_watch import TopicWatch
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
-                                JOINT_STATES, MEASUREMENT_DIAG_NAME, MPC_NODE, MPC_READY,
-                                SIM_NODE)
+                                JOINT_STATES, MEASUREMENT_DIAG_NAME, MPC_NODE, MPC_READY, SIM_NODE)
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
@@ -40,7 +47,13 @@ STOPPED_STATUS_PERIOD = 1.0  # [s] how often the ERROR status repeats while not 
 
 
 class MpcNode(Node):
-    """Wraps StateEstimator and MpcController; all control math lives in those classes."""
+    """
+    Messages in and out of a ControlLoop and its MeasurementSupervisor; no control math here.
+
+    The node converts /joint_states, times each solve against the deadline, publishes the
+    torque, the estimate, the plan, markers and /diagnostics, and runs the advanced-step
+    preparation for the next sample after publishing.
+    """
 
     def __init__(self) -> None:
         super().__init__(MPC_NODE)
@@ -50,8 +63,8 @@ class MpcNode(Node):
         self.loop = ControlLoop(s)
         self.controller = self.loop.controller
         build_s = time.perf_counter() - t0
-        self.deadline_ms = s.deadline * 1e3
-        self.period_ns = int(round(1e9 / s.rate_hz))
+        self.deadline_ms = s.timing.deadline * 1e3
+        self.period_ns = int(round(1e9 / s.timing.rate_hz))
         self.solve_ms: deque[float] = deque(maxlen=STATS_WINDOW)
         self.deadline_misses = 0
         self.throttle = LogThrottle(period=5.0)
@@ -76,18 +89,19 @@ class MpcNode(Node):
         self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', out)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, out)
         self.marker_pub = self.create_publisher(MarkerArray, '~/markers', out)
-        self.arm = s.arm.params()
+        self.arm = arm_params(s.arm)
         self.state_sub = self.create_subscription(JointState, JOINT_STATES,
                                                   self.joint_state_callback, qos)
         # a second /joint_states publisher, from the graph on a timer of its own
         self.publisher_watch = TopicWatch(self, self.state_sub, preferred=SIM_NODE)
-        self.watchdog = self.create_timer(1.0 / s.rate_hz, self.watchdog_callback)
+        self.watchdog = self.create_timer(1.0 / s.timing.rate_hz, self.watchdog_callback)
         # objects, target and weights at run time: re-parameterised, never rebuilt
         self.add_on_set_parameters_callback(parameters_callback(
             self, 'mpc', lambda old, new: self.controller.update(new)))
         self.get_logger().info(
-            f'{MPC_READY} ({s.solver}, {s.scheme}, N = {s.horizon}, dt = {s.dt:g} s, estimator '
-            f'{s.estimator}, deadline {self.deadline_ms:g} ms, built in {build_s:.2f} s)')
+            f'{MPC_READY} ({s.optimiser.solver}, {s.timing.scheme}, N = {s.problem.horizon}, '
+            f'dt = {s.problem.dt:g} s, estimator {s.estimation.estimator}, deadline '
+            f'{self.deadline_ms:g} ms, built in {build_s:.2f} s)')
 
     # ------------------------------------------------------------------
     def joint_state_callback(self, msg: JointState) -> None:
@@ -144,7 +158,7 @@ class MpcNode(Node):
                 log.info(ev.text)
 
     def _publish(self, solved: Solved, t_start: float, now_ns: int) -> None:
-        """Publish the torque of a solve, then the estimate, plan, markers and diagnostics."""
+        """Publish the torque of a solve, then the rest; then prepare the next sample's plan."""
         sample, stamp_ns = solved.sample, solved.stamp_ns
         step = sample.step
         self.stop_reported = False
@@ -191,7 +205,7 @@ class MpcNode(Node):
         msg = JointTrajectory()
         msg.header.stamp = ns_to_stamp(stamp_ns)
         msg.joint_names = list(JOINT_NAMES)
-        dt = self.settings.dt
+        dt = self.settings.problem.dt
         for k, xk in enumerate(step.X):
             if not np.all(np.isfinite(xk)):
                 break
@@ -255,8 +269,6 @@ class MpcNode(Node):
             'tau_error1': float(tau_error[0]),
             'tau_error2': float(tau_error[1]),
             'nis': sample.nis if sample is not None else math.nan,
-            'file_model': (math.nan if sample is None or sample.file_model is None
-                           else float(sample.file_model)),
         }
 
     def _diag_level(self, step: MpcStep, solve_ms: float, missed: bool,

@@ -12,12 +12,13 @@ from typing import Any, Mapping
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.model import arm_params
 import numpy as np
 
 __all__ = ['STATE_COLUMNS', 'TRUE_COLUMNS', 'columns_of', 'reach_time', 'summarize',
            'holding_keys', 'time_figures', 'outcome', 'timing', 'FALL_TOL', 'BOX_TOL',
            'write_trajectory', 'read_trajectory', 'write_csv', 'write_summary', 'read_summary',
-           'REACH_TOL', 'share']
+           'REACH_TOL']
 
 STATE_COLUMNS = ('theta1', 'theta2', 'omega1', 'omega2')   # [rad, rad, rad/s, rad/s]
 # the first columns of every trajectory.csv: time, TRUE state, torque applied from that row on
@@ -56,17 +57,17 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
         rms = float(np.sqrt(np.mean(err ** 2)))
     else:
         rms = None
-    arm = settings.arm.params()
+    arm = arm_params(settings.arm)
     speeds = np.abs(X[:, 2:])
     out: dict[str, Any] = {
         'success': tr is not None,
         'reach_time_s': tr,
         'rms_error_after_reach_rad': rms,
         'min_clearance_m': _finite_or_none(
-            model.min_clearance(X, arm, settings.obstacles, settings.link_points)),
+            model.min_clearance(X, arm, settings.obstacles, settings.problem.link_points)),
         'max_abs_omega': float(np.max(speeds)) if len(X) else None,
         'max_abs_tau': float(np.nanmax(np.abs(tau))) if np.any(np.isfinite(tau)) else None,
-        'omega_excess_share': (float(np.mean(np.any(speeds > settings.omega_max, axis=1)))
+        'omega_excess_share': (float(np.mean(np.any(speeds > settings.problem.omega_max, axis=1)))
                                if len(X) else None),
     }
     out.update(holding_keys(t, X, tau, settings, tr))
@@ -79,7 +80,7 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
                         'solve_ms_max': float(np.max(s)),
                         'solves': int(s.size)})
             if deadline_misses is None:
-                deadline_misses = int(np.sum(s > settings.deadline * 1e3))
+                deadline_misses = int(np.sum(s > settings.timing.deadline * 1e3))
     if deadline_misses is not None:
         out['deadline_misses'] = int(deadline_misses)
     if solver_failures is not None:
@@ -92,20 +93,18 @@ def summarize(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
 def time_figures(feedback_ms: np.ndarray, preparation_ms: np.ndarray, settings: Settings
                  ) -> dict[str, Any]:
     """feedback_ms_* (measurement to torque) and preparation_ms_* of a run's samples."""
-    out: dict[str, Any] = {}
-    fb = np.asarray(feedback_ms, float)
-    fb = fb[np.isfinite(fb)]
-    if fb.size:
-        out.update({'feedback_ms_median': float(np.median(fb)),
-                    'feedback_ms_p99': float(np.percentile(fb, 99)),
-                    'feedback_ms_max': float(fb.max())})
-    prep = np.asarray(preparation_ms, float)
-    prep = prep[np.isfinite(prep)]
-    if prep.size:
-        out.update({'preparation_ms_median': float(np.median(prep)),
-                    'preparation_ms_p95': float(np.percentile(prep, 95)),
-                    'preparation_ms_max': float(prep.max())})
-    return out
+    return {**_spread(feedback_ms, 'feedback_ms', 99),
+            **_spread(preparation_ms, 'preparation_ms', 95)}
+
+
+def _spread(values: np.ndarray, name: str, q: int) -> dict[str, float]:
+    """Return name_median, name_p{q} and name_max of the finite values ({} if none)."""
+    a = np.asarray(values, float)
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return {}
+    return {f'{name}_median': float(np.median(a)), f'{name}_p{q}': float(np.percentile(a, q)),
+            f'{name}_max': float(a.max())}
 
 
 def holding_keys(t: np.ndarray, X: np.ndarray, tau: np.ndarray, settings: Settings,
@@ -162,13 +161,6 @@ def timing(summary: Mapping[str, Any]) -> str:
     else:
         line = f'solve median {ms("solve_ms_median")} ms, max {ms("solve_ms_max")} ms'
     return line + f'; {summary.get("deadline_misses", "?")} deadline misses'
-
-
-def share(flags: Any) -> float | None:
-    """Return the mean of the finite values of a 0/1 column (None when it has none)."""
-    a = np.asarray(flags, float)
-    a = a[np.isfinite(a)]
-    return float(a.mean()) if a.size else None
 
 
 def _finite_or_none(v: float) -> float | None:

@@ -1,6 +1,6 @@
 # Copyright 2026 The arm2dof_mpc authors
 # SPDX-License-Identifier: Apache-2.0
-"""Closed loop in one process: plant + noise + estimator + MPC, the classes the nodes use."""
+"""Closed loop in one process: the simulated plant (with sensor noise) and the ControlLoop."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from typing import Callable
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.loop.control_loop import ControlLoop
 from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
-from arm2dof_mpc.sim.plant import make_plant
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.run_folder import write_run_parameters
+from arm2dof_mpc.sim.plant import make_plant
 import numpy as np
 
 __all__ = ['SimulationResult', 'simulate', 'run_simulation']
@@ -30,7 +30,7 @@ class SimulationResult:
 
 SAMPLE_COLUMNS = ('solve_ms', 'optimizer_ms', 'iterations', 'solver_status', 'fallback',
                   'slack', 'feedback_ms', 'preparation_ms', 'prediction_error', 'path',
-                  'est_tau_error1', 'est_tau_error2', 'est_file_model', 'nis', 'omega_peak')
+                  'est_tau_error1', 'est_tau_error2', 'nis', 'omega_peak')
 
 
 def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0,
@@ -52,11 +52,11 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
     transport_delay.
     """
     s = settings
-    compute_delay = s.transport_delay if compute_delay is None else compute_delay
+    compute_delay = s.timing.transport_delay if compute_delay is None else compute_delay
     plant = make_plant(s, seed, track_peak=True)
     loop = ControlLoop(s, controller)
-    T = 1.0 / s.rate_hz
-    n = int(round(duration * s.rate_hz))
+    T = 1.0 / s.timing.rate_hz
+    n = int(round(duration * s.timing.rate_hz))
     cols: dict[str, list] = {c: [] for c in (
         *results.TRUE_COLUMNS, *results.columns_of('meas_'), *results.columns_of('est_'),
         *SAMPLE_COLUMNS)}
@@ -74,15 +74,14 @@ def simulate(settings: Settings, seed: int | None = None, duration: float = 10.0
         step = sample.step
         on_arrival = step.path in ('solve', 'brake')   # computed when the measurement came
         feedback = step.solve_s if on_arrival else step.feedback_s
-        d = compute_delay if s.deterministic or on_arrival else compute_delay + feedback
+        d = compute_delay if s.timing.deterministic or on_arrival else compute_delay + feedback
         d = min(max(d, 0.0), T)
         if d > 0:
             plant.advance(d)  # the previous torque acts while the solve or feedback runs
         u = plant.set_torque(step.u)
         loop.published(sample, t + d)
         loop.prepare(t + T)   # advanced-step: the plan for the next sample (no delay)
-        _record_sample(cols, sample.x_hat, step, u, feedback, sample.tau_error, sample.nis,
-                       sample.file_model)
+        _record_sample(cols, sample.x_hat, step, u, feedback, sample.tau_error, sample.nis)
         peak = _between_samples(plant, loop, t, d, T, s.measurements_per_sample)
         cols['omega_peak'].append(peak)
         if progress is not None and t + T >= next_report - 1e-9:
@@ -121,7 +120,7 @@ def _record_state(cols: dict, t: float, x_true: np.ndarray, z: np.ndarray) -> No
 
 def _record_sample(cols: dict, x_hat: np.ndarray, step: MpcStep | None, u: np.ndarray | None,
                    feedback: float = math.nan, tau_error=(math.nan, math.nan),
-                   nis: float = math.nan, file_model: bool | None = None) -> None:
+                   nis: float = math.nan) -> None:
     """Record the estimate and what the controller did (empty for the closing sample)."""
     for name, v in zip(results.columns_of('est_'), x_hat):
         cols[name].append(v)
@@ -133,7 +132,6 @@ def _record_sample(cols: dict, x_hat: np.ndarray, step: MpcStep | None, u: np.nd
     cols['est_tau_error1'].append(float(tau_error[0]))
     cols['est_tau_error2'].append(float(tau_error[1]))
     cols['nis'].append(float(nis))
-    cols['est_file_model'].append(math.nan if file_model is None else float(file_model))
     values = {'tau1': u[0], 'tau2': u[1], 'solve_ms': step.solve_s * 1e3,
               'optimizer_ms': step.optimizer_s * 1e3, 'iterations': step.iterations,
               'solver_status': step.status, 'fallback': int(step.fallback),
@@ -155,14 +153,14 @@ def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: flo
     fallback = arr['fallback'][:-1]
     extra = {'fallbacks': loop.controller.fallbacks, 'safe_stops': loop.safety.stops,
              'seed': seed, 'duration_s': duration,
-             'solver': s.solver, 'estimator': s.estimator, 'scheme': s.scheme,
+             'solver': s.optimiser.solver, 'estimator': s.estimation.estimator,
+             'scheme': s.timing.scheme,
              'max_slack': (float(np.nanmax(arr['slack']))
                            if np.any(np.isfinite(arr['slack'])) else None),
              'est_rms_error': _rms(arr, 'est_'), 'meas_rms_error': _rms(arr, 'meas_'),
              # the TRUE speed between the samples too (looked at every PEAK_DT)
              'max_abs_omega_between': float(np.max(arr['omega_peak'])),
-             'omega_excess_between_share': float(np.mean(arr['omega_peak'] > s.omega_max)),
-             'file_model_share': results.share(arr['est_file_model'][:-1])}
+             'omega_excess_between_share': float(np.mean(arr['omega_peak'] > s.problem.omega_max))}
     extra.update(results.time_figures(fb, arr['preparation_ms'][:-1], s))
     if loop.advanced is not None:
         adv = loop.advanced
@@ -172,7 +170,7 @@ def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: flo
                       'qp_share': adv.paths.get('qp', 0) / max(len(fb), 1)})
     summary = results.summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
                                 solver_failures=int(np.sum(fallback)),
-                                deadline_misses=int(np.sum(fb > s.deadline * 1e3)),
+                                deadline_misses=int(np.sum(fb > s.timing.deadline * 1e3)),
                                 extra=extra)
     return arr, summary
 
@@ -193,8 +191,8 @@ def run_simulation(settings: Settings, out: Path, seed: int, duration: float,
     figures = []
     if plots:
         from arm2dof_mpc.runs.plotting import plot_run
-        title = (f'closed loop, seed {res.summary["seed"]}, {settings.solver}, '
-                 f'estimator {settings.estimator}')
+        title = (f'closed loop, seed {res.summary["seed"]}, {settings.optimiser.solver}, '
+                 f'estimator {settings.estimation.estimator}')
         figures = plot_run(res.columns, settings, out, title,
                            failed=None if res.summary['success'] else 'target not reached')
     summary = dict(res.summary, config=config_path, figures=[p.name for p in figures])

@@ -24,13 +24,12 @@ import time
 from typing import Any
 
 from arm2dof_mpc.config import Settings
-from arm2dof_mpc.control.estimation.estimate import Estimate
-from arm2dof_mpc.control.estimation.estimator import Segments, StateEstimator
-from arm2dof_mpc.control.model import NU
-from arm2dof_mpc.control.estimation.model_select import SelectingEstimator
-from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
-from arm2dof_mpc.control.loop.safety import SafetyMonitor
+from arm2dof_mpc.control.estimation.estimate import Estimate, Estimator, Segments
+from arm2dof_mpc.control.estimation.estimator import StateEstimator
 from arm2dof_mpc.control.loop.advanced_step import AdvancedStep
+from arm2dof_mpc.control.loop.safety import SafetyMonitor
+from arm2dof_mpc.control.model import NU
+from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
 import numpy as np
 
 __all__ = ['ControlLoop', 'LoopSample', 'Lookahead']
@@ -52,8 +51,6 @@ class LoopSample:
     step: MpcStep
     tau_error: np.ndarray = field(default_factory=lambda: np.zeros(NU))  # estimated [N m]
     nis: float = math.nan   # normalised innovation squared of the measurement (EKF)
-    # the plan took the plain filter of the file's arm (ekf_model_select; None: no choice)
-    file_model: bool | None = None
 
 
 @dataclass
@@ -83,11 +80,10 @@ class Lookahead:
         return (abs(t - self.t) <= AHEAD_TOL * period
                 and np.array_equal(np.asarray(u, float).ravel(), self.u))
 
-    def at(self, t: float, est: StateEstimator) -> tuple[np.ndarray, np.ndarray]:
+    def at(self, t: float, est: Estimator) -> tuple[np.ndarray, np.ndarray]:
         """Return the prediction (x, P) moved to the actual sample time t."""
         eps = t - self.t
-        return self.x + self.rate * eps, self.P + est.process_noise(self.rate, max(eps, 0.0),
-                                                                    self.u, self.x)
+        return self.x + self.rate * eps, self.P + est.process_noise(max(eps, 0.0), self.x)
 
     def delayed(self, x_hat: np.ndarray, t: float) -> np.ndarray:
         """Return x at t + d from the corrected estimate x_hat at t, without a model call."""
@@ -100,15 +96,15 @@ class ControlLoop:
     """Estimator + MPC with exact bookkeeping of which torque acted when."""
 
     def __init__(self, settings: Settings, controller: MpcController | None = None,
-                 estimator: StateEstimator | None = None) -> None:
+                 estimator: Estimator | None = None) -> None:
         self.settings = settings
         self.controller = controller if controller is not None else MpcController(settings)
-        self.estimator = (estimator if estimator is not None
-                          else SelectingEstimator.from_settings(settings))
-        self.compensate = settings.delay_compensation
-        self.period = 1.0 / settings.rate_hz
+        self.estimator: Estimator = (estimator if estimator is not None
+                                     else StateEstimator.from_settings(settings))
+        self.compensate = settings.timing.delay_compensation
+        self.period = 1.0 / settings.timing.rate_hz
         self.advanced = (AdvancedStep(self.controller, settings)
-                         if settings.scheme == 'advanced-step' else None)
+                         if settings.timing.scheme == 'advanced-step' else None)
         self.safety = SafetyMonitor.from_settings(settings)
         self.reset()
 
@@ -197,8 +193,7 @@ class ControlLoop:
         est = self.estimator
         nis = est.last_nis if est.last_nis is not None else math.nan
         return LoopSample(est.state_part(z_hat).copy(), est.state_part(z_solve).copy(),
-                          self.expected_delay, step, est.estimate_of(z_hat).tau_error, nis,
-                          est.file_model)
+                          self.expected_delay, step, est.estimate_of(z_hat).tau_error, nis)
 
     def sample(self, z, t: float, u_applied=None) -> LoopSample:
         """
@@ -218,7 +213,7 @@ class ControlLoop:
                 self.u_applied = u_t
         t0 = time.perf_counter()
         x_hat = est.correct(z).copy()
-        if self.safety.check(z, est.last_nis):   # brake an arm the model does not explain
+        if self.safety.check(z):   # brake a runaway arm
             step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
             return self._sample(x_hat, x_hat, step)
         if self.safety.resumed:
