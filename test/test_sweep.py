@@ -63,8 +63,11 @@ def test_dask_cluster_gives_the_same_rows(one_worker, tmp_path):
         '--scheduler; pip install "dask[distributed]")')
     from arm2dof_mpc.commands.sweep import executor_for
 
+    # dashboard off; the scheduler's bare HTTP server (health checks) on a free loopback port
+    # (dashboard_address None would still bind the default 8787, clashing with another run)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                                  host='127.0.0.1', dashboard_address=None) as cluster:
+                                  host='127.0.0.1', dashboard_address='127.0.0.1:0',
+                                  scheduler_kwargs={'dashboard': False}) as cluster:
         with executor_for(None, cluster.scheduler_address) as executor:
             run_sweep(_plan(), tmp_path, executor)
     assert _rows(tmp_path) == _rows(one_worker)
