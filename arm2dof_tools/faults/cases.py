@@ -313,6 +313,9 @@ def sim_restart_case(system: FaultSystem) -> CaseResult:
 
     def inject(before: dict[str, str]) -> int:
         system.kill('sim_node', signal.SIGKILL)
+        # the outage itself, before the new sim: a sim_node that starts again within
+        # max_measurement_gap (a fast machine) would otherwise be no outage at all
+        system.wait_mpc(before, lambda d: d.get('outages', 0) >= 1)
         t_start = time.monotonic()
         system.start('sim_node')
         first.append(system.first_arrival(GROUND_TRUTH, t_start, 30.0))
