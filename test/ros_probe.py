@@ -39,6 +39,23 @@ def start_node(name: str, args: list[str], env: dict[str, str], tmp_path: Path
                         hold_signals=True)
 
 
+def refused_start(name: str, params: Path, tmp_path: Path, timeout: float
+                  ) -> tuple[int, list[str], str]:
+    """Start node `name` on a parameter file it must refuse: (exit code, ERROR lines, output)."""
+    import pytest
+
+    child = start_node(name, ['--ros-args', '--params-file', str(params)],
+                       isolated_env(private_domain()), tmp_path)
+    code = child.wait(timeout)
+    if code is None:
+        child.stop(signal.SIGKILL)
+        child.close()
+        pytest.fail(f'{name} kept running on a parameter file it must refuse')
+    child.close()
+    out = child.output()
+    return code, [ln for ln in out.splitlines() if 'ERROR' in ln], out
+
+
 def start_module(name: str, module: str, args: list[str], env: dict[str, str], tmp_path: Path
                  ) -> ChildProcess:
     """Start `python -m module args` (for tools without a console script)."""

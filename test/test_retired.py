@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-import signal
 import subprocess
 
 from arm2dof_mpc.config import param_specs, RETIRED, Settings
@@ -72,20 +71,13 @@ def test_simulate_refuses_a_file_with_a_retired_parameter(tmp_path):
 
 
 @pytest.mark.ros
-def test_mpc_node_refuses_a_params_file_with_a_retired_parameter(tmp_path):
-    """mpc_node --ros-args --params-file FILE: exit 2, one ERROR line naming the parameter."""
-    from ros_probe import isolated_env, private_domain, start_node
+@pytest.mark.parametrize('node', ['mpc_node', 'sim_node'])
+def test_nodes_refuse_a_params_file_with_a_retired_parameter(tmp_path, node):
+    """NODE --ros-args --params-file FILE: exit 2, one ERROR line naming the parameter."""
+    from ros_probe import refused_start
 
     params = _with(tmp_path, 'ekf_model_error: 0.4')
-    child = start_node('mpc_node', ['--ros-args', '--params-file', str(params)],
-                       isolated_env(private_domain()), tmp_path)
-    code = child.wait(STARTUP)
-    if code is None:
-        child.stop(signal.SIGKILL)
-        pytest.fail('mpc_node kept running with a retired parameter')
-    child.close()
-    out = child.output()
-    errors = [ln for ln in out.splitlines() if 'ERROR' in ln]
+    code, errors, out = refused_start(node, params, tmp_path, STARTUP)
     assert code == 2, out
     assert len(errors) == 1 and "parameter 'ekf_model_error' was retired" in errors[0], out
     assert 'Traceback' not in out

@@ -14,7 +14,7 @@ from arm2dof_mpc.topics import COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from ros_probe import CONFIG, isolated_env, private_domain, Probe, start_node
+from ros_probe import CONFIG, isolated_env, private_domain, Probe, refused_start, start_node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -212,15 +212,7 @@ def test_bad_parameter_exits_with_one_line(tmp_path, line, name):
     text = '\n'.join(lines)
     params = tmp_path / 'bad.yaml'
     params.write_text(text + '\n')
-    child = start_node('sim_node', ['--ros-args', '--params-file', str(params)],
-                       isolated_env(private_domain()), tmp_path)
-    code = child.wait(STARTUP)
-    if code is None:
-        child.stop(signal.SIGKILL)
-        pytest.fail('sim_node kept running with a bad parameter')
-    child.close()
-    out = child.output()
-    errors = [ln for ln in out.splitlines() if 'ERROR' in ln]
+    code, errors, out = refused_start('sim_node', params, tmp_path, STARTUP)
     assert code == 2, out
     assert len(errors) == 1 and name in errors[0], out
     assert 'allowed' in errors[0] or 'unknown' in errors[0], out
