@@ -82,8 +82,8 @@ def mpc_solvers(ocp: MultipleShooting, settings: Settings,
     cold = make_solver(ocp, solver, warm=False, **kw) if solver != 'rti' else warm
     if injector is not None and injector.active:
         same = cold is warm
-        warm = _FailingSolver(warm, injector)
-        cold = warm if same else _FailingSolver(cold, injector)
+        warm = _HookedSolver(warm, injector)
+        cold = warm if same else _HookedSolver(cold, injector)
     return MpcSolvers(warm, cold)
 
 
@@ -142,8 +142,8 @@ class FailureInjector:
         return fail
 
 
-class _FailingSolver:
-    """A solver whose results the FailureInjector may mark as failed."""
+class _HookedSolver:
+    """A solver under the test hooks: each solve delayed (inject_solve_delay), maybe failed."""
 
     def __init__(self, inner: Solver, injector: FailureInjector) -> None:
         self.inner = inner
