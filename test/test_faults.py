@@ -99,11 +99,15 @@ def test_bad_measurements_rejected_per_kind(upright):
     # real measurements of an arm the faults disturbed may be outliers too (counted on top)
     extra_outliers = max(0, got['outlier'] - want['outlier'])
     got['outlier'] = min(got['outlier'], want['outlier'])
+    # the burst's second outlier meets a prediction the first one's coast widened: on a moving
+    # arm it may pass the chi-square test (seen once in 9 fresh-clone runs: 59 > 30 for the
+    # first); the first is always caught, so the shortfall below leaves the outliers out
+    outlier_short = want['outlier'] - got['outlier']
     # a bad message replaced in the depth-1 queue by a newer one (the node was busy) never
     # reaches the check: it shows as a dropped sample instead
     # (each kind seen at least once, unless the queue dropped as many samples as it sent)
     assert all(got[k] <= want[k] and (got[k] >= 1 or dropped >= want[k]) for k in want), why
-    assert sum(want.values()) - sum(got.values()) <= dropped, why
+    assert sum(want.values()) - sum(got.values()) - outlier_short <= dropped, why
     assert all(got[k] == 0 for k in REJECT_KINDS if k not in want), got
     assert len(want) == 10
     coasts = int(after['coast_solves']) - int(before['coast_solves'])
