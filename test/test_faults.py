@@ -107,7 +107,12 @@ def test_bad_measurements_rejected_per_kind(upright):
     # reaches the check: it shows as a dropped sample instead
     # (each kind seen at least once, unless the queue dropped as many samples as it sent)
     assert all(got[k] <= want[k] and (got[k] >= 1 or dropped >= want[k]) for k in want), why
-    assert sum(want.values()) - sum(got.values()) - outlier_short <= dropped, why
+    # samples lost while mpc_node was stopped (a burst's gap beyond max_measurement_gap on a
+    # loaded machine) are not counted as dropped: the resume re-initialises without a stamp
+    # gap to count (1 of 9 fresh-clone runs: missing_joints 5 of 6, nothing dropped, 1 resume)
+    resumed = int(counts.get('resets_resume', 0))
+    lost_stopped = resumed * max(f.burst for f in fh.MEASUREMENT_FAULTS)
+    assert sum(want.values()) - sum(got.values()) - outlier_short <= dropped + lost_stopped, why
     assert all(got[k] == 0 for k in REJECT_KINDS if k not in want), got
     assert len(want) == 10
     coasts = int(after['coast_solves']) - int(before['coast_solves'])
