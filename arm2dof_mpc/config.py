@@ -26,7 +26,7 @@ __all__ = ['Settings', 'ParamSpec', 'load_settings', 'load_parameter_file', 'par
            'PLANT_ENGINES',
            'GAUSS_NEWTON_MAX_HORIZON']
 
-SOLVERS = ('ipopt', 'fatrop', 'rti')
+SOLVERS = ('ipopt', 'fatrop', 'rti', 'sqp')
 SCHEMES = ('advanced-step', 'on-arrival')
 # preparation_budget 0 (auto): this share of the sample period
 PREPARATION_SHARE = 0.6

@@ -13,7 +13,7 @@ from arm2dof_mpc.control.problem.parameters import ProblemParameters
 from arm2dof_mpc.control.problem.transcription import MultipleShooting, OcpDims
 from arm2dof_mpc.control.solvers import jit_cache
 from arm2dof_mpc.control.solvers.factory import make_solver
-from arm2dof_mpc.control.solvers.nlp import FatropOrder, NlpSolver
+from arm2dof_mpc.control.solvers.nlp import FatropOrder, NlpSolver, RescuedSolver
 from arm2dof_mpc.control.solvers.rti import RtiSolver
 from arm2dof_mpc.errors import ConfigError
 from arm2dof_mpc.runs.simulation import simulate
@@ -62,7 +62,7 @@ def far_ocp():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('solver', ['ipopt', 'fatrop', 'rti'])
+@pytest.mark.parametrize('solver', ['ipopt', 'fatrop', 'rti', 'sqp'])
 def test_backend_swings_up_without_noise(solver):
     """Each back-end takes the noise-free arm to the target, clear of the near objects."""
     # deterministic: iteration limits only, so a loaded machine cannot cut a solve short
@@ -89,7 +89,7 @@ def test_unknown_backend_is_a_config_error_naming_solver(default_config, near_oc
     """An unknown back-end stops at start-up with a message naming `solver`."""
     with pytest.raises(ConfigError, match='solver'):
         load_settings(default_config, solver='snopt')
-    with pytest.raises(ConfigError, match=r"solver = 'snopt'.*ipopt, fatrop, rti"):
+    with pytest.raises(ConfigError, match=r"solver = 'snopt'.*ipopt, fatrop, rti, sqp"):
         make_solver(near_ocp[1], 'snopt')
 
 
@@ -130,6 +130,63 @@ def test_rti_cold_sqp_matches_ipopt(far_ocp, near_ocp):
     assert np.max(np.abs(X - X_ref)) < 1e-4 and np.max(np.abs(U[0] - U_ref[0])) < 1e-4
     assert np.max(np.abs(U - U_ref)) < 2e-3
     assert res.max_infeasibility < 1e-6
+
+
+def _closed_loop_problems():
+    """The warm-started IPOPT problems of noisy closed loops: far, near, holding (200)."""
+    problems = []
+    original = RescuedSolver.solve
+
+    def record(self, w0, p, lam_x0=None, lam_g0=None):
+        if lam_g0 is not None:
+            problems.append((self.ocp, *(np.array(a, float) for a in (w0, p, lam_x0, lam_g0))))
+        return original(self, w0, p, lam_x0, lam_g0)
+
+    runs = [(FAR, {}, 3), (NEAR, {}, 3), (FAR, {'start': 'target'}, 3), (NEAR, {}, 4)]
+    try:
+        RescuedSolver.solve = record
+        for cfg, extra, seed in runs:
+            s = load_settings(cfg, deterministic=True, scheme='on-arrival', estimator='ekf',
+                              hessian='gauss-newton')
+            if extra:
+                s = load_settings(cfg, deterministic=True, scheme='on-arrival',
+                                  estimator='ekf', hessian='gauss-newton',
+                                  initial_state=list(s.xf))
+            simulate(s, seed, 5.0)
+    finally:
+        RescuedSolver.solve = original
+    return problems
+
+
+@pytest.mark.slow
+def test_sqp_finds_ipopts_solution_on_closed_loop_problems():
+    """
+    `solver: sqp` and IPOPT from the same warm starts of noisy closed loops: the same torque.
+
+    Both at a tight tolerance (1e-8): the applied torque u_0 within 1e-4 N m and the costs
+    within 1e-5 relative (+ the slacks' share, below) wherever both converge (both must on at least 98 % of them). The
+    rest of the plan may differ by some 0.01 N m late in the horizon where the cost is flat
+    (Gauss-Newton stops there at its acceptable level, about 1e-6 of the cost).
+    """
+    problems = _closed_loop_problems()
+    assert len(problems) >= 200
+    solvers, both, worst = {}, 0, 0.0
+    for ocp, w0, p, lam_x, lam_g in problems:
+        if id(ocp) not in solvers:
+            solvers[id(ocp)] = (NlpSolver(ocp, 'ipopt', warm=True, tol=1e-8, max_iter=500),
+                                RtiSolver(ocp, converge=True, tol=1e-8, max_iter=500))
+        ref, res = (sv.solve(w0, p, lam_x, lam_g) for sv in solvers[id(ocp)])
+        if not (ref.success and res.success):
+            continue
+        both += 1
+        du0 = np.max(np.abs(ocp.unpack(ref.w)[1][0] - ocp.unpack(res.w)[1][0]))
+        worst = max(worst, du0)
+        assert du0 < 1e-4, (ref.status, res.status, du0)
+        # HPIPM leaves the slacks some 1e-7 inside their bound 0 (its interior-point
+        # tolerance), 40 of them under the L1 weight 1e4: up to 0.004 of cost
+        assert abs(res.cost - ref.cost) <= 1e-5 * ref.cost + 5e-3
+    assert both >= 0.98 * len(problems), both
+    assert worst < 1e-4
 
 
 def test_rti_rate_weight_matches_ipopt(near_ocp):

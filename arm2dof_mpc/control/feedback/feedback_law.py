@@ -191,41 +191,20 @@ class FeedbackQp:
     """
     The stage-wise QP of the linearisation at a prepared solution, through HPIPM.
 
-    One solver with a FunctionBuffer: numpy in, numpy out, no DM objects. `prepare` fills a
-    Sensitivity with the QP data; `solve` gives du_0 for a new initial state.
+    HPIPM called directly on the StageQp's data vector (control/solvers/hpipm.py): numpy
+    in, numpy out. `prepare` fills a Sensitivity with the QP data; `solve` gives du_0 for a
+    new initial state.
     """
 
     def __init__(self, stage_qp: StageQp) -> None:
         self.stage_qp = stage_qp
-        f = stage_qp.conic
-        self.buf, self.trigger = f.buffer()
-        self.i = {n: f.index_in(n) for n in ('h', 'g', 'a', 'lba', 'uba', 'lbx', 'ubx')}
-        self.dz = np.zeros(stage_qp.nz)
-        self.lam_a = np.zeros(stage_qp.nc)
-        self.lam_x = np.zeros(stage_qp.nz)
-        self.cost = np.zeros(1)
-        # every input and output gets a buffer (a null input pointer crashed the conic), and
-        # all are bound again before each call: the conic's evaluation overwrites the
-        # buffer's pointer table (a second call with the same binding returned zeros)
-        self._fixed_args = [(f.index_in(n), np.zeros(f.sparsity_in(n).nnz()))
-                            for n in ('x0', 'lam_x0', 'lam_a0', 'q', 'p')]
-        self._res = [(f.index_out(n), arr) for n, arr in (
-            ('x', self.dz), ('cost', self.cost), ('lam_a', self.lam_a), ('lam_x', self.lam_x))]
-        lin = stage_qp.lin
-        self._lin = lin.buffer()
-        self._lin_out = [np.zeros(lin.sparsity_out(k).nnz()) for k in range(lin.n_out())]
+        self.hpipm = stage_qp.hpipm
 
     def linearise(self, z, p, lam_c):
         """QP data (H and J nonzeros, gradient, constraint values) at z: fresh arrays."""
-        buf, trigger = self._lin
-        z, p, lam_c = (np.ascontiguousarray(a, float) for a in (z, p, lam_c))
-        for k, a in enumerate((z, p, lam_c)):
-            buf.set_arg(k, memoryview(a))
-        for k, a in enumerate(self._lin_out):
-            buf.set_res(k, memoryview(a))
-        trigger()
-        H, grad, J, c, _ = self._lin_out
-        return H.copy(), grad.copy(), J.copy(), c.copy()
+        _, c = self.stage_qp.linearise(z, p, lam_c)
+        d = self.stage_qp.qp_data
+        return d['h'].copy(), d['g'].copy(), d['a'].copy(), c.copy()
 
     def prepare(self, sens: Sensitivity, w, lam_g, p) -> None:
         """Fill in the stage-wise QP of the linearisation at the solution (numpy arrays)."""
@@ -242,22 +221,18 @@ class FeedbackQp:
         sens.lbx = np.maximum(lbz - z, -QP_INF)
         sens.ubx = np.minimum(ubz - z, QP_INF)
 
-    def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray):
-        b, i = self.buf, self.i
-        b.set_arg(i['h'], memoryview(sens.h_nz))
-        b.set_arg(i['g'], memoryview(sens.g))
-        b.set_arg(i['a'], memoryview(sens.a_nz))
-        b.set_arg(i['lba'], memoryview(sens.lba))
-        b.set_arg(i['uba'], memoryview(sens.uba))
-        b.set_arg(i['lbx'], memoryview(lbx))
-        b.set_arg(i['ubx'], memoryview(ubx))
-        for k, arr in self._fixed_args:
-            b.set_arg(k, memoryview(arr))
-        for k, arr in self._res:
-            arr[:] = np.nan
-            b.set_res(k, memoryview(arr))
-        self.trigger()
-        return self.dz, self.lam_a, self.lam_x
+    def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray) -> int:
+        """Solve the prepared QP with these bounds; HPIPM's status (0: converged)."""
+        d = self.stage_qp.qp_data
+        d['h'][:] = sens.h_nz
+        d['g'][:] = sens.g
+        d['a'][:] = sens.a_nz
+        np.maximum(sens.lba, -QP_INF, out=d['lba'])
+        np.minimum(sens.uba, QP_INF, out=d['uba'])
+        d['lbx'][:] = lbx
+        d['ubx'][:] = ubx
+        status, _ = self.hpipm.solve()
+        return status
 
     def solve(self, sens: Sensitivity, dx: np.ndarray, u0_idx: np.ndarray):
         """du_0 of the QP with dz_0 = dx, or (None, why) when HPIPM did not converge."""
@@ -265,15 +240,10 @@ class FeedbackQp:
         lbx = sens.lbx.copy()
         ubx = sens.ubx.copy()
         lbx[qp.zx0] = ubx[qp.zx0] = dx
-        try:
-            dz, _, _ = self._call(sens, lbx, ubx)
-        except RuntimeError as exc:
-            return None, f'error {exc}'
+        status = self._call(sens, lbx, ubx)
+        dz = self.hpipm.dz
         if not np.all(np.isfinite(dz)):
             return None, 'non-finite'
-        # HPIPM's own status (0: converged to its residual tolerances), readable through the
-        # buffer in 6 us; the numpy KKT check (as rti.py does) costs 60-200 us
-        status = self.buf.stats().get('return_status', -1)
         if status != 0:
             return None, f'HPIPM status {status}'
         return dz[qp.z_of_w[u0_idx]].copy(), ''

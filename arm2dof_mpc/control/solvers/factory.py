@@ -36,8 +36,8 @@ def make_solver(ocp: MultipleShooting, backend: str, **kw: Any) -> Solver:
     """Build the back-end named by the `solver` parameter on a problem."""
     if backend not in SOLVERS:
         raise ConfigError(f'solver = {backend!r}: unknown back-end; allowed: {", ".join(SOLVERS)}')
-    if backend == 'rti':
-        return RtiSolver(ocp, **kw)
+    if backend in ('rti', 'sqp'):   # the stage-wise HPIPM QP: one step, or to convergence
+        return RtiSolver(ocp, converge=backend == 'sqp', **kw)
     return NlpSolver(ocp, backend, **kw)
 
 
@@ -79,7 +79,7 @@ def mpc_solvers(ocp: MultipleShooting, settings: Settings,
     else:
         warm = make_solver(ocp, s.optimiser.solver, warm=True, **kw)
     solver = s.optimiser.solver
-    cold = make_solver(ocp, solver, warm=False, **kw) if solver != 'rti' else warm
+    cold = warm if solver in ('rti', 'sqp') else make_solver(ocp, solver, warm=False, **kw)
     if injector is not None and injector.active:
         same = cold is warm
         warm = _HookedSolver(warm, injector)

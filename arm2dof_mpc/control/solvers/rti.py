@@ -32,6 +32,7 @@ Gauss-Newton and HPIPM are the measured choices (doc/design.md, Solvers: why the
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import math
 import time
 from typing import Any
@@ -41,12 +42,13 @@ from arm2dof_mpc.control.model import NU
 from arm2dof_mpc.control.problem.stage_layout import StageLayout
 from arm2dof_mpc.control.problem.transcription import MultipleShooting
 from arm2dof_mpc.control.solvers import jit_cache
+from arm2dof_mpc.control.solvers.hpipm import HpipmQp
 from arm2dof_mpc.control.solvers.result import failed_result, SolveResult
 from arm2dof_mpc.errors import ConfigError, last_line, SolverError
 import casadi as ca
 import numpy as np
 
-__all__ = ['RtiSolver', 'StageQp', 'QP_SOLVERS', 'HESSIANS', 'qp_residuals']
+__all__ = ['RtiSolver', 'StageQp', 'SqpTolerances', 'QP_SOLVERS', 'HESSIANS', 'qp_residuals']
 
 QP_SOLVERS = ('hpipm',)
 QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_INF (1e8 stalls)
@@ -62,6 +64,7 @@ ACCEPT_VIOL, ACCEPT_DECREASE, ACCEPT_ITER = 1e-4, 1e-6, 5   # cold SQP: acceptab
 # a QP solution is accepted when its primal, dual and complementarity residuals are below
 # these (absolute; converged HPIPM solutions have < 2e-6, unconverged ones > 1e-2)
 QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
+STAT_SCALE = 100.0   # SqpTolerances: IPOPT's objective scaling of this problem's cost
 
 
 def qp_residuals(H, g, J, lba, uba, lbx, ubx, dz, lam_a, lam_x, lib: Any = np) -> Any:
@@ -88,6 +91,28 @@ def qp_residuals(H, g, J, lba, uba, lbx, ubx, dz, lam_a, lam_x, lib: Any = np) -
     comp = mmax(cat(fmax(lam_a, 0) * fmin(uba - Jdz, far) + fmax(-lam_a, 0) * fmin(Jdz - lba, far),
                     fmax(lam_x, 0) * fmin(ubx - dz, far) + fmax(-lam_x, 0) * fmin(dz - lbx, far)))
     return cat(prim, dual, comp) if lib is ca else np.array([prim, dual, comp])
+
+
+@dataclass(frozen=True)
+class SqpTolerances:
+    """
+    When a converging SQP stops: the NLP's KKT residuals at the iterate, unscaled.
+
+    `tol` means what IPOPT's `tol` means after its gradient-based objective scaling: IPOPT
+    scales the cost so that its largest gradient entry is at most 100, and this problem's
+    cost gradient reaches 1e4 (Q = 1e3, the slack weight 1e4), so IPOPT's tol on the scaled
+    dual infeasibility is STAT_SCALE * tol on the unscaled Lagrangian gradient; constraint
+    violation and complementarity are not scaled.
+    """
+
+    stat: float   # max |grad f + J' lam_c + lam_z|
+    viol: float   # max violation of rows and bounds
+    comp: float   # max |multiplier| * distance to its bound
+
+    @classmethod
+    def of(cls, tol: float) -> SqpTolerances:
+        """Return the tolerances that `tol` stands for."""
+        return cls(stat=STAT_SCALE * tol, viol=tol, comp=tol)
 
 
 class StageQp(StageLayout):
@@ -142,48 +167,110 @@ class StageQp(StageLayout):
         self.J_sp = J.sparsity()
 
     def _solver(self, name: str, qp_options: dict) -> None:
-        """Build the QP solver on the stage-wise sparsity and one MX function for a whole step."""
-        # error_on_fail stays off: inside an MX function a failing solver prints every input
-        # to stderr; the step checks the QP's KKT conditions itself instead (see below)
-        opts: dict = {'error_on_fail': False, 'print_time': False}
+        """HPIPM on the stage-wise sparsity; FunctionBuffers that write the QP data in place."""
+        if name not in QP_SOLVERS:
+            raise ConfigError(f'rti qp_solver = {name!r}: allowed: {", ".join(QP_SOLVERS)}')
         hp = dict(HPIPM_OPTIONS)
         hp.update(qp_options)
-        opts.update({'N': self.N, 'nx': self.nx_stage, 'nu': self.nu_stage + [0],
-                     'ng': self.ng_stage, 'inf': QP_INF, 'hpipm': hp})
-        try:
-            self.conic = ca.conic('rti_qp', name, {'h': self.H_sp, 'a': self.J_sp}, opts)
-        except RuntimeError as exc:
-            raise SolverError(f'cannot build the {name} QP solver: {last_line(exc)}') from None
-        z = ca.MX.sym('z', self.nz)
-        p = ca.MX.sym('p', self.ocp.p.numel())
-        lam_c = ca.MX.sym('lam_c', self.nc)
-        lbz = ca.MX.sym('lbz', self.nz)
-        ubz = ca.MX.sym('ubz', self.nz)
-        H, grad_f, J, c, f = self.lin(z, p, lam_c)
-        lba, uba, lbx, ubx = self.lbc - c, self.ubc - c, lbz - z, ubz - z
-        sol = self.conic(h=H, g=grad_f, a=J, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
-        dz, lam_a, lam_x = sol['x'], sol['lam_a'], sol['lam_x']
-        # ---- KKT residuals of the QP solution (the solver's own flag is not reachable) ----
-        kkt = qp_residuals(H, grad_f, J, lba, uba, lbx, ubx, dz, lam_a, lam_x, ca)
-        f1, c1 = self.fc(z + dz, p)
-        self.step = ca.Function('rti_step', [z, p, lam_c, lbz, ubz],
-                                [dz, lam_a, lam_x, f, c, ca.dot(grad_f, dz), f1, c1, kkt])
+        bounded = np.isfinite(self.lbz) | np.isfinite(self.ubz)
+        bounded[self.zx0] = True
+        bounded[self.terminal_z] = True
+        self.hpipm = HpipmQp(self, self.H_sp, self.J_sp, hp, bounded)
+        d, sl = self.hpipm.data, self.hpipm.data_slices
+        self.qp_data = {name: d[sl[name]] for name in sl}     # views into HPIPM's data vector
+        self.c = np.zeros(self.nc)
+        self.f = np.zeros(1)
+        self._z = np.zeros(self.nz)
+        self._p = np.zeros(self.ocp.p.numel())
+        self._lam = np.zeros(self.nc)
+        self._lin = self.lin.buffer()
+        buf = self._lin[0]
+        for k, a in enumerate((self._z, self._p, self._lam)):
+            buf.set_arg(k, memoryview(a))
+        for k, a in enumerate((self.qp_data['h'], self.qp_data['g'], self.qp_data['a'],
+                               self.c, self.f)):
+            buf.set_res(k, memoryview(a))
+        self._fc = self.fc.buffer()
+        self._fc_out = (np.zeros(1), np.zeros(self.nc))
+        self._fc[0].set_arg(0, memoryview(self._z))
+        self._fc[0].set_arg(1, memoryview(self._p))
+        for k, a in enumerate(self._fc_out):
+            self._fc[0].set_res(k, memoryview(a))
+        rows, cols = self.J_sp.get_triplet()
+        self._J_rows, self._J_cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+
+    # ---- evaluations (numpy in, numpy out; the QP data written where HPIPM reads it) ----
+    def linearise(self, z: np.ndarray, p: np.ndarray, lam_c: np.ndarray) -> tuple[float, np.ndarray]:
+        """H, grad f, J into the QP data at z; return (f, c) (c: a view, valid until the next call)."""
+        self._z[:] = z
+        self._p[:] = p
+        self._lam[:] = lam_c
+        self._lin[1]()
+        return float(self.f[0]), self.c
+
+    def cost_and_rows(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
+        """(f, c) at z (a copy of c)."""
+        self._z[:] = z
+        self._p[:] = p
+        self._fc[1]()
+        return float(self._fc_out[0][0]), self._fc_out[1].copy()
+
+    def solve_qp(self, z: np.ndarray, c: np.ndarray, lbz: np.ndarray, ubz: np.ndarray
+                 ) -> str | None:
+        """Solve the QP linearised at z (bounds shifted to z); None, or why it failed."""
+        d = self.qp_data
+        np.maximum(self.lbc - c, -QP_INF, out=d['lba'])
+        np.minimum(self.ubc - c, QP_INF, out=d['uba'])
+        np.maximum(lbz - z, -QP_INF, out=d['lbx'])
+        np.minimum(ubz - z, QP_INF, out=d['ubx'])
+        status, _ = self.hpipm.solve()
+        if status == 0 and np.all(np.isfinite(self.hpipm.dz)):
+            return None
+        res = self.hpipm.residuals()
+        if np.all(np.isfinite(self.hpipm.dz)) and np.all(res <= QP_KKT_TOL):
+            return None    # stopped short of HPIPM's own tolerances, within the KKT check
+        return (f'QP failed: HPIPM status {status}, residuals (primal, dual, complementarity) '
+                f'{res[0]:.1e}, {res[1]:.1e}, {res[2]:.1e}')
+
+    def kkt_residuals(self, z, c, lam_c, lam_z, lbz, ubz) -> np.ndarray:
+        """(stationarity, constraint violation, complementarity) of the NLP at (z, lam)."""
+        d = self.qp_data
+        stat = d['g'] + np.bincount(self._J_cols, weights=d['a'] * lam_c[self._J_rows],
+                                    minlength=self.nz) + lam_z
+        viol = max(float(self.violation(c).max(initial=0.0)),
+                   float(np.max(np.maximum(lbz - z, 0) + np.maximum(z - ubz, 0), initial=0.0)))
+        far = QP_INF
+        comp = max(float(np.max(np.maximum(lam_c, 0) * np.minimum(self.ubc - c, far)
+                                + np.maximum(-lam_c, 0) * np.minimum(c - self.lbc, far),
+                                initial=0.0)),
+                   float(np.max(np.maximum(lam_z, 0) * np.minimum(ubz - z, far)
+                                + np.maximum(-lam_z, 0) * np.minimum(z - lbz, far),
+                                initial=0.0)))
+        return np.array([float(np.max(np.abs(stat), initial=0.0)), viol, comp])
 
 
 class RtiSolver:
-    """SQP on a MultipleShooting problem: one step per warm call, iterated when cold."""
+    """
+    SQP on a MultipleShooting problem: one step per warm call (RTI), or to convergence (SQP).
+
+    `converge=False` is real-time iteration: a warm call (multipliers given) takes `steps`
+    full steps from the shifted previous solution. `converge=True` (`solver: sqp`) iterates
+    every call until the NLP's KKT conditions hold (see `SqpTolerances`); a cold call (no
+    multipliers) iterates either way.
+    """
 
     def __init__(self, ocp: MultipleShooting, *, warm: bool = True, max_iter: int = 100,
                  max_wall_time: float | None = None, tol: float = 1e-6, jit: bool = False,
                  print_level: int = 0, qp_solver: str = 'hpipm',
                  hessian: str = 'gauss-newton', qp_options: dict | None = None,
-                 steps: int = 1) -> None:
+                 steps: int = 1, converge: bool = False) -> None:
         if qp_solver not in QP_SOLVERS:
             raise ConfigError(f'rti qp_solver = {qp_solver!r}: allowed: {", ".join(QP_SOLVERS)}')
         if hessian not in HESSIANS:
             raise ConfigError(f'rti hessian = {hessian!r}: allowed: {", ".join(HESSIANS)}')
         self.ocp = ocp
         self.warm = warm
+        self.converge = bool(converge)
         self.max_iter = int(max_iter)
         self.max_wall_time = max_wall_time
         self.tol = float(tol)
@@ -200,7 +287,7 @@ class RtiSolver:
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
               lam_g0: np.ndarray | None = None) -> SolveResult:
-        """One SQP step when warm (multipliers given), SQP iterations to tol when cold."""
+        """RTI: one step when warm (multipliers given); SQP or a cold call: iterate to tol."""
         t0 = time.perf_counter()
         p = np.asarray(p, float).ravel()
         w0 = np.asarray(w0, float).ravel()
@@ -209,63 +296,75 @@ class RtiSolver:
         qp = self._qp(bool(np.any(self.ocp.layout.get(p, 'r_rate') != 0)))
         z = qp.to_z(w0)
         lam_c = np.zeros(qp.nc)
-        if lam_g0 is not None:
+        lam_z = np.zeros(qp.nz)
+        warm = lam_g0 is not None
+        if warm:
             lam_c[qp.c_orig] = np.asarray(lam_g0, float).ravel()[qp.g_of_c]
-        return self._iterate(qp, p, z, lam_c, np.zeros(qp.nz), bounds=qp.bounds(p),
-                             one_step=self.warm and lam_g0 is not None, t0=t0)
+            if lam_x0 is not None:
+                lam_z[qp.z_orig] = np.asarray(lam_x0, float).ravel()[qp.w_of_z]
+            # the fixed states' bounds carry their init / terminal rows' multipliers
+            lam_z[qp.fixed_z] = np.asarray(lam_g0, float).ravel()[qp.fixed_rows]
+        lbz, ubz = qp.bounds(p)
+        if self.warm and warm and not self.converge:
+            return self._real_time(qp, p, z, lam_c, lbz, ubz, t0)
+        return self._iterate(qp, p, np.clip(z, lbz, ubz), lam_c, lam_z, lbz, ubz, t0)
 
-    def _iterate(self, qp: StageQp, p, z, lam_c, lam_z, *, bounds, one_step: bool,
-                 t0: float) -> SolveResult:
-        """SQP iterations from z (one full step each when warm) until a stopping test."""
-        lbz, ubz = bounds
+    def _real_time(self, qp: StageQp, p, z, lam_c, lbz, ubz, t0: float) -> SolveResult:
+        """`steps` full SQP steps from z (real-time iteration)."""
+        lam_z = np.zeros(qp.nz)
+        for it in range(1, self.steps + 1):
+            f, c = qp.linearise(z, p, lam_c)
+            why = qp.solve_qp(z, c, lbz, ubz)
+            if why is not None:
+                return self._result(qp, z, lam_z, lam_c, f, c.copy(), why, False, it, t0)
+            z = np.clip(z + qp.hpipm.dz, lbz, ubz)
+            lam_c, lam_z = qp.hpipm.lam_a.copy(), qp.hpipm.lam_x.copy()
+        f, c = qp.cost_and_rows(z, p)
+        return self._result(qp, z, lam_z, lam_c, f, c, 'rti_step', True, self.steps, t0)
+
+    def _iterate(self, qp: StageQp, p, z, lam_c, lam_z, lbz, ubz, t0: float) -> SolveResult:
+        """SQP iterations with a line search on the L1 merit until a stopping test holds."""
+        tol = SqpTolerances.of(self.tol)
         iters = 0
         acceptable_run = 0   # consecutive iterations that met the acceptable level
+        f, c = qp.linearise(z, p, lam_c)
+        step = math.inf
         while True:
-            try:
-                dz, lam_a, lam_x, f0, c0, df, f1, c1, kkt = qp.step(z, p, lam_c, lbz, ubz)
-            except RuntimeError as exc:
-                return self._failed(f'QP error: {last_line(exc)}', t0, iters + 1)
+            res = qp.kkt_residuals(z, c, lam_c, lam_z, lbz, ubz)
+            status = self._stop(res, tol, step, acceptable_run, iters, t0)
+            if status is not None:
+                ok = status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
+                return self._result(qp, z, lam_z, lam_c, f, c.copy(), status, ok, iters, t0)
+            why = qp.solve_qp(z, c, lbz, ubz)
             iters += 1
-            dz = dz.full().ravel()
-            kkt = kkt.full().ravel()
-            if not (np.all(np.isfinite(dz)) and np.all(kkt <= QP_KKT_TOL)):
-                # the iterate before the failed step (finite: a cold start may resume there)
-                why = ('QP failed: KKT residuals (primal, dual, complementarity) '
-                       f'{kkt[0]:.1e}, {kkt[1]:.1e}, {kkt[2]:.1e}')
-                return self._result(qp, z, lam_z, lam_c, float(f0), c0.full().ravel(), why,
-                                    False, iters, t0)
-            lam_a = lam_a.full().ravel()
-            lam_x = lam_x.full().ravel()
-            if one_step:
-                z = np.clip(z + dz, lbz, ubz)
-                lam_c, lam_z = lam_a, lam_x
-                if iters < self.steps:
-                    continue
-                f, c = float(f1), c1.full().ravel()
-                return self._result(qp, z, lam_z, lam_c, f, c, 'rti_step', True, iters, t0)
-            alpha, f, c = self._line_search(qp, z, dz, p, float(f0), c0.full().ravel(),
-                                            float(df), float(f1), c1.full().ravel(), lam_a)
-            z = np.clip(z + alpha * dz, lbz, ubz)
+            if why is not None:
+                return self._result(qp, z, lam_z, lam_c, f, c.copy(), why, False, iters, t0)
+            hp = qp.hpipm
+            dz, lam_a, lam_x = hp.dz.copy(), hp.lam_a.copy(), hp.lam_x.copy()
+            df = float(qp.qp_data['g'] @ dz)       # the model's decrease of the cost
+            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, c, df, lam_a, lam_c,
+                                                   lbz, ubz)
+            step = float(np.max(np.abs(z_new - z), initial=0.0))
+            z = z_new
             lam_c = lam_c + alpha * (lam_a - lam_c)
             lam_z = lam_z + alpha * (lam_x - lam_z)
-            viol = float(qp.violation(c).max()) if c.size else 0.0
+            if alpha < 1.0:       # the full step's linearisation was not kept
+                f, c = qp.linearise(z, p, lam_c)
             # acceptable (as IPOPT's acceptable level): the constraints met to ACCEPT_VIOL
             # and the QP model promising less than ACCEPT_DECREASE (relative) of the cost,
             # ACCEPT_ITER times in a row; Gauss-Newton converges only linearly on long
-            # horizons (the costates' curvature is left out), so this ends the cold solve
-            acceptable_run = acceptable_run + 1 if viol < ACCEPT_VIOL and -float(
-                df) < ACCEPT_DECREASE * max(1.0, abs(f)) else 0
-            status = self._stop(float(np.max(np.abs(dz))), viol, acceptable_run, iters, t0)
-            if status is not None:
-                return self._result(qp, z, lam_z, lam_c, f, c, status,
-                                    status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level'),
-                                    iters, t0)
+            # horizons (the costates' curvature is left out), so this ends a long solve
+            viol = float(qp.violation(c).max(initial=0.0))
+            acceptable_run = acceptable_run + 1 if viol < ACCEPT_VIOL and -df < (
+                ACCEPT_DECREASE * max(1.0, abs(f))) else 0
 
-    def _stop(self, step: float, viol: float, acceptable_run: int, iters: int,
-              t0: float) -> str | None:
-        """Return the status a cold SQP stops with after an iteration (None: go on)."""
-        if step < self.tol and viol < self.tol:
+    def _stop(self, res: np.ndarray, tol: SqpTolerances, step: float, acceptable_run: int,
+              iters: int, t0: float) -> str | None:
+        """Return the status the SQP stops with at an iterate (None: go on)."""
+        if res[0] <= tol.stat and res[1] <= tol.viol and res[2] <= tol.comp:
             return 'Solve_Succeeded'
+        if step < self.tol and res[1] < self.tol:
+            return 'Solve_Succeeded'       # no progress left to make
         if acceptable_run >= ACCEPT_ITER:
             return 'Solved_To_Acceptable_Level'
         if iters >= self.max_iter:
@@ -274,22 +373,27 @@ class RtiSolver:
             return 'Maximum_WallTime_Exceeded'
         return None
 
-    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, f1, c1, lam_a):
-        """Backtracking (Armijo) on the L1 merit f + sigma * sum(violation)."""
-        sigma = 1.0 + 1.1 * float(np.max(np.abs(lam_a)))
+    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, lam_a, lam_c, lbz, ubz):
+        """
+        Backtracking (Armijo) on the L1 merit f + sigma * sum(violation): (z, f, c, alpha).
+
+        The full step is tried by linearising there (kept for the next QP when it is
+        accepted, as it almost always is near the solution); shorter ones by (f, c) alone.
+        """
+        sigma = 1.0 + 1.1 * float(np.max(np.abs(lam_a), initial=0.0))
         v0 = float(qp.violation(c0).sum())
         phi0 = f0 + sigma * v0
         slope = min(df - sigma * v0, 0.0)     # directional derivative of the merit (model)
         alpha = 1.0
-        f, c = f1, c1
+        z_try = np.clip(z + dz, lbz, ubz)
+        f, c = qp.linearise(z_try, p, lam_a)
         while True:
-            if f + sigma * float(qp.violation(c).sum()) <= phi0 + 1e-4 * alpha * slope:
-                return alpha, f, c
-            if alpha < 1e-3:
-                return alpha, f, c
+            if f + sigma * float(qp.violation(c).sum()) <= phi0 + 1e-4 * alpha * slope or (
+                    alpha < 1e-3):
+                return z_try, f, c, alpha
             alpha *= 0.5
-            fa, ca_ = qp.fc(z + alpha * dz, p)
-            f, c = float(fa), ca_.full().ravel()
+            z_try = np.clip(z + alpha * dz, lbz, ubz)
+            f, c = qp.cost_and_rows(z_try, p)
 
     def _result(self, qp: StageQp, z, lam_z, lam_c, f, c, status, ok, iters, t0
                 ) -> SolveResult:
