@@ -158,35 +158,45 @@ def _closed_loop_problems():
     return problems
 
 
+def _same_solution(ocp, ref, res):
+    """u_0 within 1e-4 N m, the costs within 1e-5 relative (+ the slacks' share)."""
+    du0 = np.max(np.abs(ocp.unpack(ref.w)[1][0] - ocp.unpack(res.w)[1][0]))
+    # HPIPM leaves the slacks some 1e-7 inside their bound 0 (its interior-point
+    # tolerance), 40 of them under the L1 weight 1e4: up to 0.004 of cost
+    return du0 < 1e-4 and abs(res.cost - ref.cost) <= 1e-5 * ref.cost + 5e-3
+
+
 @pytest.mark.slow
 def test_sqp_finds_ipopts_solution_on_closed_loop_problems():
     """
     `solver: sqp` and IPOPT from the same warm starts of noisy closed loops: the same torque.
 
-    Both at a tight tolerance (1e-8): the applied torque u_0 within 1e-4 N m and the costs
-    within 1e-5 relative (+ the slacks' share, below) wherever both converge (both must on at least 98 % of them). The
-    rest of the plan may differ by some 0.01 N m late in the horizon where the cost is flat
-    (Gauss-Newton stops there at its acceptable level, about 1e-6 of the cost).
+    Both at a tight tolerance (1e-8), 200 problems (far, near, holding). Where both converge
+    (at least 98 % of them) the applied torque u_0 agrees within 1e-4 N m and the costs
+    within 1e-5 relative (+ the slacks' share, below). Near the objects the two may end in
+    different local minima from the same start (seen: 3 of 200, 3e-5 to 6e-3 apart in
+    cost): there the SQP's point must be a minimum IPOPT keeps when started on it with its
+    multipliers. The rest of the plan may differ by some 0.01 N m late in the horizon where
+    the cost is flat (Gauss-Newton converges linearly there).
     """
     problems = _closed_loop_problems()
     assert len(problems) >= 200
-    solvers, both, worst = {}, 0, 0.0
+    solvers, both, other_minimum = {}, 0, 0
     for ocp, w0, p, lam_x, lam_g in problems:
         if id(ocp) not in solvers:
             solvers[id(ocp)] = (NlpSolver(ocp, 'ipopt', warm=True, tol=1e-8, max_iter=500),
                                 RtiSolver(ocp, converge=True, tol=1e-8, max_iter=500))
-        ref, res = (sv.solve(w0, p, lam_x, lam_g) for sv in solvers[id(ocp)])
+        ipopt, sqp = solvers[id(ocp)]
+        ref, res = ipopt.solve(w0, p, lam_x, lam_g), sqp.solve(w0, p, lam_x, lam_g)
         if not (ref.success and res.success):
             continue
         both += 1
-        du0 = np.max(np.abs(ocp.unpack(ref.w)[1][0] - ocp.unpack(res.w)[1][0]))
-        worst = max(worst, du0)
-        assert du0 < 1e-4, (ref.status, res.status, du0)
-        # HPIPM leaves the slacks some 1e-7 inside their bound 0 (its interior-point
-        # tolerance), 40 of them under the L1 weight 1e4: up to 0.004 of cost
-        assert abs(res.cost - ref.cost) <= 1e-5 * ref.cost + 5e-3
+        if not _same_solution(ocp, ref, res):
+            other_minimum += 1
+            ref = ipopt.solve(res.w, p, res.lam_x, res.lam_g)   # a minimum: IPOPT stays
+            assert ref.success and _same_solution(ocp, ref, res)
     assert both >= 0.98 * len(problems), both
-    assert worst < 1e-4
+    assert other_minimum <= 0.02 * len(problems), other_minimum
 
 
 def test_rti_rate_weight_matches_ipopt(near_ocp):

@@ -60,7 +60,7 @@ QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_I
 HPIPM_OPTIONS = {'mode': 'robust', 'mu0': 1e3, 'iter_max': 100, 'res_g_max': 1e-6,
                  'res_b_max': 1e-6, 'res_d_max': 1e-6, 'res_m_max': 1e-6}
 REGULARISATION = 1e-6   # added to the Hessian diagonal (slack directions have no curvature)
-ACCEPT_VIOL, ACCEPT_DECREASE, ACCEPT_ITER = 1e-4, 1e-6, 5   # cold SQP: acceptable level
+ACCEPT_FACTOR, ACCEPT_ITER = 10.0, 5   # SQP: acceptable level (SqpTolerances x 10, 5 times)
 # a QP solution is accepted when its primal, dual and complementarity residuals are below
 # these (absolute; converged HPIPM solutions have < 2e-6, unconverged ones > 1e-2)
 QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
@@ -108,6 +108,11 @@ class SqpTolerances:
     stat: float   # max |grad f + J' lam_c + lam_z|
     viol: float   # max violation of rows and bounds
     comp: float   # max |multiplier| * distance to its bound
+
+    @property
+    def array(self) -> np.ndarray:
+        """(stat, viol, comp) as an array, in the order of `StageQp.kkt_residuals`."""
+        return np.array([self.stat, self.viol, self.comp])
 
     @classmethod
     def of(cls, tol: float) -> SqpTolerances:
@@ -331,6 +336,11 @@ class RtiSolver:
         step = math.inf
         while True:
             res = qp.kkt_residuals(z, c, lam_c, lam_z, lbz, ubz)
+            # acceptable (as IPOPT's acceptable level): every residual within ACCEPT_FACTOR
+            # times its tolerance, ACCEPT_ITER iterates in a row; Gauss-Newton converges only
+            # linearly on long horizons (the costates' curvature is left out)
+            acceptable_run = acceptable_run + 1 if np.all(
+                res <= ACCEPT_FACTOR * tol.array) else 0
             status = self._stop(res, tol, step, acceptable_run, iters, t0)
             if status is not None:
                 ok = status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
@@ -350,13 +360,6 @@ class RtiSolver:
             lam_z = lam_z + alpha * (lam_x - lam_z)
             if alpha < 1.0:       # the full step's linearisation was not kept
                 f, c = qp.linearise(z, p, lam_c)
-            # acceptable (as IPOPT's acceptable level): the constraints met to ACCEPT_VIOL
-            # and the QP model promising less than ACCEPT_DECREASE (relative) of the cost,
-            # ACCEPT_ITER times in a row; Gauss-Newton converges only linearly on long
-            # horizons (the costates' curvature is left out), so this ends a long solve
-            viol = float(qp.violation(c).max(initial=0.0))
-            acceptable_run = acceptable_run + 1 if viol < ACCEPT_VIOL and -df < (
-                ACCEPT_DECREASE * max(1.0, abs(f))) else 0
 
     def _stop(self, res: np.ndarray, tol: SqpTolerances, step: float, acceptable_run: int,
               iters: int, t0: float) -> str | None:
