@@ -65,6 +65,9 @@ ACCEPT_FACTOR, ACCEPT_ITER = 10.0, 5   # SQP: acceptable level (SqpTolerances x 
 # these (absolute; converged HPIPM solutions have < 2e-6, unconverged ones > 1e-2)
 QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
 STAT_SCALE = 100.0   # SqpTolerances: IPOPT's objective scaling of this problem's cost
+# line search (RtiSolver._line_search): IPOPT's filter constants against the current iterate
+ARMIJO, FILTER_GAMMA, ALPHA_MIN = 1e-4, 1e-5, 1e-3
+H_MAX_FACTOR = 1e4   # the largest violation a step may reach: 1e4 max(1, h at the start)
 
 
 def qp_residuals(H, g, J, lba, uba, lbx, ubx, dz, lam_a, lam_x, lib: Any = np) -> Any:
@@ -333,6 +336,7 @@ class RtiSolver:
         iters = 0
         acceptable_run = 0   # consecutive iterations that met the acceptable level
         f, c = qp.linearise(z, p, lam_c)
+        h_max = H_MAX_FACTOR * max(1.0, float(qp.violation(c).sum()))   # IPOPT's theta_max
         step = math.inf
         while True:
             res = qp.kkt_residuals(z, c, lam_c, lam_z, lbz, ubz)
@@ -352,8 +356,7 @@ class RtiSolver:
             hp = qp.hpipm
             dz, lam_a, lam_x = hp.dz.copy(), hp.lam_a.copy(), hp.lam_x.copy()
             df = float(qp.qp_data['g'] @ dz)       # the model's decrease of the cost
-            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, c, df, lam_a, lam_c,
-                                                   lbz, ubz)
+            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, c, df, h_max, lbz, ubz)
             step = float(np.max(np.abs(z_new - z), initial=0.0))
             z = z_new
             lam_c = lam_c + alpha * (lam_a - lam_c)
@@ -376,23 +379,32 @@ class RtiSolver:
             return 'Maximum_WallTime_Exceeded'
         return None
 
-    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, lam_a, lam_c, lbz, ubz):
+    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, h_max, lbz, ubz):
         """
-        Backtracking (Armijo) on the L1 merit f + sigma * sum(violation): (z, f, c, alpha).
+        Backtracking with a filter's acceptance tests (IPOPT's, against the current iterate).
 
-        The full step is tried by linearising there (kept for the next QP when it is
-        accepted, as it almost always is near the solution); shorter ones by (f, c) alone.
+        A step is accepted when the constraint violation h (sum over rows) stays below
+        h_max and either the cost decreases as the model promises (Armijo, when the model's
+        decrease dominates the violation: the switching condition) or h or f improves by a
+        fraction of h. An L1 merit function rejected the full steps of the N = 100 swing-up
+        (its weight must exceed the largest multiplier, 6e4 there, and the dynamics'
+        curvature adds some 1e-3 of violation to a full step): 100 steps of alpha = 0.008.
+        The full step is tried by linearising there (kept for the next QP when accepted, as
+        it almost always is); shorter ones by (f, c) alone. Returns (z, f, c, alpha).
         """
-        sigma = 1.0 + 1.1 * float(np.max(np.abs(lam_a), initial=0.0))
-        v0 = float(qp.violation(c0).sum())
-        phi0 = f0 + sigma * v0
-        slope = min(df - sigma * v0, 0.0)     # directional derivative of the merit (model)
+        h0 = float(qp.violation(c0).sum())
         alpha = 1.0
         z_try = np.clip(z + dz, lbz, ubz)
-        f, c = qp.linearise(z_try, p, lam_a)
+        f, c = qp.linearise(z_try, p, qp.hpipm.lam_a)
         while True:
-            if f + sigma * float(qp.violation(c).sum()) <= phi0 + 1e-4 * alpha * slope or (
-                    alpha < 1e-3):
+            h = float(qp.violation(c).sum())
+            if h <= h_max:
+                if df < 0 and -alpha * df > h0:      # switching condition: Armijo on f
+                    if f <= f0 + ARMIJO * alpha * df:
+                        return z_try, f, c, alpha
+                elif h <= (1 - FILTER_GAMMA) * h0 or f <= f0 - FILTER_GAMMA * h0:
+                    return z_try, f, c, alpha
+            if alpha < ALPHA_MIN:
                 return z_try, f, c, alpha
             alpha *= 0.5
             z_try = np.clip(z + alpha * dz, lbz, ubz)
