@@ -92,11 +92,12 @@ def setup_solver(ocp: MultipleShooting, settings: Settings) -> Solver:
     Build the unbudgeted solver whose solve from initial_state warm-starts the first sample.
 
     IPOPT whatever the back-end: RTI's and FATROP's own cold starts fail on long horizons
-    (measured at N >= 80).
+    (measured at N >= 80). Never compiled: it runs once per start, and compiling the
+    unrolled NLP takes minutes (about 30 at N = 100) for a solve of a second or less.
     """
     return make_solver(ocp, 'ipopt', warm=False, max_iter=max(settings.optimiser.max_iter,
                                                               SETUP_MAX_ITER),
-                       max_wall_time=None, jit=settings.optimiser.jit)
+                       max_wall_time=None, jit=False)
 
 
 # ---------------------------------------------------------------------------
