@@ -30,6 +30,11 @@ MPC_TOL = 1e-4  # optimality tolerance of each MPC solve (2 instead of 3 median 
 GAUSS_NEWTON_ITER = 15
 FAST_SHARE = 0.3  # part of solve_budget the Gauss-Newton attempt may use
 SETUP_MAX_ITER = 500  # the unbudgeted solve that prepares the first warm start
+# advanced-step: the share of the preparation budget its solve may take; the rest of the
+# preparation (the feedback law's sensitivity, the EKF prediction) took 1.4 ms median and
+# 3.2 ms at most of the 12 ms at 50 Hz, N = 100 (60 s, sqp): with the whole budget for the
+# solve, 14 of 3000 preparations overran it
+PREPARATION_SOLVE_SHARE = 0.75
 
 
 def make_solver(ocp: MultipleShooting, backend: str, **kw: Any) -> Solver:
@@ -65,8 +70,8 @@ def mpc_solvers(ocp: MultipleShooting, settings: Settings,
     s = settings
     # [s] wall time (advanced-step: also within the preparation's), or iterations only
     budget = None if s.timing.deterministic else (
-        min(s.optimiser.solve_budget, s.preparation_time) if s.timing.scheme == 'advanced-step'
-        else s.optimiser.solve_budget)
+        min(s.optimiser.solve_budget, PREPARATION_SOLVE_SHARE * s.preparation_time)
+        if s.timing.scheme == 'advanced-step' else s.optimiser.solve_budget)
     kw = {'max_iter': s.optimiser.max_iter, 'max_wall_time': budget, 'jit': s.optimiser.jit,
           'tol': MPC_TOL}
     if s.optimiser.solver == 'ipopt' and s.warm_hessian == 'gauss-newton':

@@ -67,6 +67,7 @@ QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
 STAT_SCALE = 100.0   # SqpTolerances: IPOPT's objective scaling of this problem's cost
 # line search (RtiSolver._line_search): IPOPT's filter constants against the current iterate
 ARMIJO, FILTER_GAMMA, ALPHA_MIN = 1e-4, 1e-5, 1e-3
+CUT = ('Maximum_WallTime_Exceeded', 'Maximum_Iterations_Exceeded')
 H_MAX_FACTOR = 1e4   # the largest violation a step may reach: 1e4 max(1, h at the start)
 
 
@@ -315,7 +316,8 @@ class RtiSolver:
         lbz, ubz = qp.bounds(p)
         if self.warm and warm and not self.converge:
             return self._real_time(qp, p, z, lam_c, lbz, ubz, t0)
-        return self._iterate(qp, p, np.clip(z, lbz, ubz), lam_c, lam_z, lbz, ubz, t0)
+        return self._iterate(qp, p, np.clip(z, lbz, ubz), lam_c, lam_z, lbz, ubz, t0,
+                             warm=warm)
 
     def _real_time(self, qp: StageQp, p, z, lam_c, lbz, ubz, t0: float) -> SolveResult:
         """`steps` full SQP steps from z (real-time iteration)."""
@@ -330,9 +332,20 @@ class RtiSolver:
         f, c = qp.cost_and_rows(z, p)
         return self._result(qp, z, lam_z, lam_c, f, c, 'rti_step', True, self.steps, t0)
 
-    def _iterate(self, qp: StageQp, p, z, lam_c, lam_z, lbz, ubz, t0: float) -> SolveResult:
-        """SQP iterations with a line search on the L1 merit until a stopping test holds."""
+    def _iterate(self, qp: StageQp, p, z, lam_c, lam_z, lbz, ubz, t0: float, *,
+                 warm: bool) -> SolveResult:
+        """
+        SQP iterations with a filter line search until a stopping test holds.
+
+        A warm solve cut by its wall time or iteration limit after at least one step
+        returns its last iterate as a usable plan ('sqp_truncated': real-time iteration's
+        plan, with more steps: at 50 Hz, N = 100 the first 12 samples of a noisy swing-up
+        were cut with their rows violated by more than 1e-3, and fell back to the shifted
+        initial plan sample after sample); a cut cold solve is a failure (the caller falls
+        back to the shifted plan).
+        """
         tol = SqpTolerances.of(self.tol)
+        self._longest = 0.0     # the longest iteration so far [s] (the wall-time forecast)
         iters = 0
         acceptable_run = 0   # consecutive iterations that met the acceptable level
         f, c = qp.linearise(z, p, lam_c)
@@ -348,7 +361,10 @@ class RtiSolver:
             status = self._stop(res, tol, step, acceptable_run, iters, t0)
             if status is not None:
                 ok = status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
+                if not ok and warm and iters >= 1 and status in CUT:
+                    status, ok = 'sqp_truncated', True
                 return self._result(qp, z, lam_z, lam_c, f, c.copy(), status, ok, iters, t0)
+            t_iter = time.perf_counter()
             why = qp.solve_qp(z, c, lbz, ubz)
             iters += 1
             if why is not None:
@@ -363,6 +379,7 @@ class RtiSolver:
             lam_z = lam_z + alpha * (lam_x - lam_z)
             if alpha < 1.0:       # the full step's linearisation was not kept
                 f, c = qp.linearise(z, p, lam_c)
+            self._longest = max(self._longest, time.perf_counter() - t_iter)
 
     def _stop(self, res: np.ndarray, tol: SqpTolerances, step: float, acceptable_run: int,
               iters: int, t0: float) -> str | None:
@@ -375,7 +392,9 @@ class RtiSolver:
             return 'Solved_To_Acceptable_Level'
         if iters >= self.max_iter:
             return 'Maximum_Iterations_Exceeded'
-        if self.max_wall_time is not None and time.perf_counter() - t0 > self.max_wall_time:
+        # stop before an iteration that would end past the budget (as long as the longest)
+        if self.max_wall_time is not None and (
+                time.perf_counter() - t0 + self._longest > self.max_wall_time):
             return 'Maximum_WallTime_Exceeded'
         return None
 
