@@ -67,7 +67,9 @@ QP_KKT_TOL = np.array([1e-6, 1e-4, 1e-4])
 STAT_SCALE = 100.0   # SqpTolerances: IPOPT's objective scaling of this problem's cost
 # line search (RtiSolver._line_search): IPOPT's filter constants against the current iterate
 ARMIJO, FILTER_GAMMA, ALPHA_MIN = 1e-4, 1e-5, 1e-3
-CUT = ('Maximum_WallTime_Exceeded', 'Maximum_Iterations_Exceeded')
+CUT = 'Maximum_WallTime_Exceeded'
+TRUNCATED_VIOL = 1e-3   # a cut warm SQP's iterate is kept when its rows hold to this (or as
+#                         well as at the start of the solve)
 H_MAX_FACTOR = 1e4   # the largest violation a step may reach: 1e4 max(1, h at the start)
 
 
@@ -337,8 +339,9 @@ class RtiSolver:
         """
         SQP iterations with a filter line search until a stopping test holds.
 
-        A warm solve cut by its wall time or iteration limit after at least one step
-        returns its last iterate as a usable plan ('sqp_truncated': real-time iteration's
+        A warm solve cut by its wall time after at least one step, its rows violated no
+        more than TRUNCATED_VIOL or than at the start, returns its last iterate as a usable
+        plan ('sqp_truncated': real-time iteration's
         plan, with more steps: at 50 Hz, N = 100 the first 12 samples of a noisy swing-up
         were cut with their rows violated by more than 1e-3, and fell back to the shifted
         initial plan sample after sample); a cut cold solve is a failure (the caller falls
@@ -349,6 +352,8 @@ class RtiSolver:
         iters = 0
         acceptable_run = 0   # consecutive iterations that met the acceptable level
         f, c = qp.linearise(z, p, lam_c)
+        h_start = float(qp.violation(c).max(initial=0.0))
+        filt: list[tuple[float, float]] = []      # the filter: (h, f) pairs to improve on
         h_max = H_MAX_FACTOR * max(1.0, float(qp.violation(c).sum()))   # IPOPT's theta_max
         step = math.inf
         while True:
@@ -361,7 +366,8 @@ class RtiSolver:
             status = self._stop(res, tol, step, acceptable_run, iters, t0)
             if status is not None:
                 ok = status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
-                if not ok and warm and iters >= 1 and status in CUT:
+                if not ok and warm and iters >= 1 and status == CUT and res[1] <= max(
+                        TRUNCATED_VIOL, h_start):
                     status, ok = 'sqp_truncated', True
                 return self._result(qp, z, lam_z, lam_c, f, c.copy(), status, ok, iters, t0)
             t_iter = time.perf_counter()
@@ -372,7 +378,8 @@ class RtiSolver:
             hp = qp.hpipm
             dz, lam_a, lam_x = hp.dz.copy(), hp.lam_a.copy(), hp.lam_x.copy()
             df = float(qp.qp_data['g'] @ dz)       # the model's decrease of the cost
-            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, c, df, h_max, lbz, ubz)
+            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, c, df, h_max, filt,
+                                                   lbz, ubz)
             step = float(np.max(np.abs(z_new - z), initial=0.0))
             z = z_new
             lam_c = lam_c + alpha * (lam_a - lam_c)
@@ -398,16 +405,18 @@ class RtiSolver:
             return 'Maximum_WallTime_Exceeded'
         return None
 
-    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, h_max, lbz, ubz):
+    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, h_max, filt, lbz, ubz):
         """
-        Backtracking with a filter's acceptance tests (IPOPT's, against the current iterate).
+        Backtracking line search with IPOPT's filter (Waechter and Biegler's conditions).
 
-        A step is accepted when the constraint violation h (sum over rows) stays below
-        h_max and either the cost decreases as the model promises (Armijo, when the model's
-        decrease dominates the violation: the switching condition) or h or f improves by a
-        fraction of h. An L1 merit function rejected the full steps of the N = 100 swing-up
-        (its weight must exceed the largest multiplier, 6e4 there, and the dynamics'
-        curvature adds some 1e-3 of violation to a full step): 100 steps of alpha = 0.008.
+        With h the constraint violation (sum over rows), a trial point is accepted when
+        h <= h_max, no point of the filter `filt` dominates it, and either the cost
+        decreases as the model promises (Armijo, when the model's decrease dominates the
+        violation: the switching condition) or h or f improves on the current iterate by a
+        fraction of h; after such a step the current iterate joins the filter (no cycling).
+        An L1 merit function rejected the full steps of the N = 100 swing-up (its weight
+        must exceed the largest multiplier, 6e4 there, and the dynamics' curvature adds
+        some 1e-3 of violation to a full step): 100 steps of alpha = 0.008 per sample.
         The full step is tried by linearising there (kept for the next QP when accepted, as
         it almost always is); shorter ones by (f, c) alone. Returns (z, f, c, alpha).
         """
@@ -417,11 +426,13 @@ class RtiSolver:
         f, c = qp.linearise(z_try, p, qp.hpipm.lam_a)
         while True:
             h = float(qp.violation(c).sum())
-            if h <= h_max:
+            if h <= h_max and all(h <= (1 - FILTER_GAMMA) * hi or f <= fi - FILTER_GAMMA * hi
+                                  for hi, fi in filt):
                 if df < 0 and -alpha * df > h0:      # switching condition: Armijo on f
                     if f <= f0 + ARMIJO * alpha * df:
                         return z_try, f, c, alpha
                 elif h <= (1 - FILTER_GAMMA) * h0 or f <= f0 - FILTER_GAMMA * h0:
+                    filt.append(((1 - FILTER_GAMMA) * h0, f0 - FILTER_GAMMA * h0))
                     return z_try, f, c, alpha
             if alpha < ALPHA_MIN:
                 return z_try, f, c, alpha
