@@ -261,14 +261,25 @@ def test_fatrop_order_round_trip(near_ocp):
     assert sorted(order.perm.tolist()) == list(range(ocp.ng))
 
 
-def test_jit_without_compiler_is_a_clear_error(monkeypatch, tmp_path, near_ocp):
-    """Stop with a message naming jit and the compiler when no C compiler is found."""
+def test_jit_without_compiler_runs_interpreted_with_one_warning(monkeypatch, tmp_path, capfd,
+                                                                near_ocp):
+    """No C compiler on PATH: jit runs interpreted, one warning line, the same solution."""
     monkeypatch.setenv('ARM2DOF_MPC_CACHE', str(tmp_path))   # nothing compiled yet
     monkeypatch.setattr(jit_cache.shutil, 'which', lambda name: None)
-    with pytest.raises(ConfigError, match='jit = true needs a C compiler'):
-        NlpSolver(near_ocp[1], 'ipopt', jit=True)
-    with pytest.raises(ConfigError, match='C compiler'):
-        RtiSolver(near_ocp[1], jit=True)
+    monkeypatch.setattr(jit_cache, '_WARNED', False)
+    s, ocp = near_ocp
+    p = _parameters(s, ocp, s.x0)
+    w0 = ocp.pack(np.tile(s.x0, (ocp.dims.N + 1, 1)), np.zeros((ocp.dims.N, 2)),
+                  np.zeros(ocp.dims.N + 1))
+    results = [NlpSolver(ocp, 'ipopt', warm=False, jit=True).solve(w0, p),
+               RtiSolver(ocp, warm=False, jit=True, max_iter=200).solve(w0, p)]
+    reference = NlpSolver(ocp, 'ipopt', warm=False).solve(w0, p)
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if 'no C compiler' in ln]
+    assert len(lines) == 1 and 'warning' in lines[0] and 'interpreted' in lines[0], err
+    assert all(r.success for r in results)
+    assert results[0].cost == pytest.approx(reference.cost, rel=1e-9)
+    assert not list(tmp_path.glob('*.casadi'))      # nothing compiled, nothing cached
 
 
 def test_jit_cache_compiles_once(tmp_path, monkeypatch):

@@ -9,6 +9,9 @@ solver serialised once loads in about 0.1 s instead of compiling again (about 20
 N = 20 IPOPT problem with -O1). The cache file name is a hash of everything that defines the
 function: the symbolic problem, the options, the CasADi version and the compiler flags.
 
+Without a C compiler on PATH the functions already in the cache still load compiled; the
+others run interpreted, with one warning line on stderr per process.
+
 Cache folder: $ARM2DOF_MPC_CACHE, else $XDG_CACHE_HOME/arm2dof_mpc/jit, else
 ~/.cache/arm2dof_mpc/jit.
 """
@@ -19,6 +22,7 @@ import hashlib
 import os
 from pathlib import Path
 import shutil
+import sys
 import tempfile
 from typing import Callable
 
@@ -27,6 +31,7 @@ import casadi as ca
 
 __all__ = ['cache_dir', 'compiler', 'jit_options', 'cached', 'nlpsol', 'function']
 
+_WARNED = False     # the no-compiler warning went out (once per process)
 FLAGS = ['-O1']     # -O2 compiled twice as long (45 s against 23 s) for no faster solves
 
 
@@ -49,6 +54,17 @@ def compiler() -> str:
                       'Install one (e.g. apt-get install gcc) or set jit: false')
 
 
+def _interpreted_warning() -> None:
+    """Say once per process that jit runs interpreted for want of a C compiler."""
+    global _WARNED
+    if not _WARNED:
+        _WARNED = True
+        sys.stderr.write('arm2dof_mpc: warning: jit = true but no C compiler (gcc, cc or clang) '
+                         'on PATH: the functions not compiled before run interpreted (slower; '
+                         'install gcc, or set jit: false to silence this)\n')
+        sys.stderr.flush()
+
+
 def jit_options(directory: str | None = None) -> dict:
     """Return the options that compile a function and embed the binary in its serialisation."""
     cc = compiler()
@@ -68,6 +84,11 @@ def cached(name: str, key: str, build: Callable[[dict], ca.Function]) -> ca.Func
             return ca.Function.load(str(path))
         except RuntimeError:
             path.unlink(missing_ok=True)     # truncated or from another build: compile again
+    try:
+        compiler()
+    except ConfigError:       # no compiler: interpreted, one warning line
+        _interpreted_warning()
+        return build({})
     # CasADi writes its C file and library here and removes them with the function
     work = folder / 'build'
     work.mkdir(parents=True, exist_ok=True)
