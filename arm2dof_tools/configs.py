@@ -29,9 +29,13 @@ PAPER = {'q_diag': [1e3, 1e2, 1e-1, 1e-1], 'r_diag': [1e-2, 1e-2], 'hold_enter':
 
 # the 2 s horizon at higher sample rates (issue 20): N = 2 s / dt, dt = the period, the
 # deadline one period, a solve (on arrival) within 60 % of it; 50 Hz compiles its functions
-RATE_20 = {'horizon': 40, 'dt': 0.05, 'rate_hz': 20.0, 'deadline': 0.05, 'solve_budget': 0.03}
+# (issue 32): both with the converged SQP on the stage-wise HPIPM QP, IPOPT's solution at a
+# fraction of its time (20 Hz, 20 s: preparation median 3.5 ms against IPOPT's 6.3 ms, 0
+# fallbacks against 9)
+RATE_20 = {'horizon': 40, 'dt': 0.05, 'rate_hz': 20.0, 'deadline': 0.05, 'solve_budget': 0.03,
+           'solver': 'sqp'}
 RATE_50 = {'horizon': 100, 'dt': 0.02, 'rate_hz': 50.0, 'deadline': 0.02,
-           'solve_budget': 0.012, 'jit': True}
+           'solve_budget': 0.012, 'jit': True, 'solver': 'sqp'}
 
 # file -> (first comment line, the values that differ from the defaults)
 CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -41,11 +45,11 @@ CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
                    PAPER),
     'paper_near_obstacles.yaml': ("near objects with the paper's exact MPC weights", {
         **PAPER, **NEAR}),
-    'rate_20hz.yaml': ('far objects at 20 Hz: the 2 s horizon as N = 40 steps of 0.05 s',
-                       RATE_20),
+    'rate_20hz.yaml': ('far objects at 20 Hz: the 2 s horizon as N = 40 steps of 0.05 s, '
+                       'the converged SQP (solver: sqp)', RATE_20),
     'rate_50hz.yaml': ('far objects at 50 Hz: the 2 s horizon as N = 100 steps of 0.02 s, '
-                       'compiled (jit: the first start compiles for minutes, then cached)',
-                       RATE_50),
+                       'the converged SQP, compiled (jit: the first start compiles for about '
+                       '30 s, then cached)', RATE_50),
 }
 
 

@@ -199,6 +199,31 @@ def test_sqp_finds_ipopts_solution_on_closed_loop_problems():
     assert other_minimum <= 0.02 * len(problems), other_minimum
 
 
+@pytest.mark.parametrize('hessian', ['gauss-newton', 'exact'])
+@pytest.mark.parametrize('rate', [False, True])
+def test_per_node_functions_give_the_flat_qp_data(far_ocp, near_ocp, rate, hessian):
+    """The compiled path's per-node QP data equal the flat transcription's at random points."""
+    import casadi as ca
+    from arm2dof_mpc.control.problem.structured import stage_functions
+    from arm2dof_mpc.control.solvers.rti import StageQp
+    rng = np.random.default_rng(4)
+    for _, ocp in (far_ocp, near_ocp):
+        flat = StageQp(ocp, rate, hessian, 'hpipm', {}, False)
+        lin, fc, H_sp, J_sp = stage_functions(flat, hessian)
+        for _ in range(3):
+            args = (rng.normal(size=flat.nz), rng.normal(size=ocp.n_p),
+                    rng.normal(size=flat.nc))
+            H, g, J, c, f = flat.lin(*args)
+            h2, g2, j2, c2, f2 = lin(*args)
+            assert np.allclose(ca.DM(H_sp, h2).full(), H.full(), rtol=1e-12, atol=1e-9)
+            assert np.allclose(ca.DM(J_sp, j2).full(), J.full(), rtol=1e-12, atol=1e-9)
+            for a, b in ((g2, g), (c2, c), (f2, f)):
+                assert np.allclose(a.full(), b.full(), rtol=1e-12, atol=1e-9)
+            f3, c3 = fc(*args[:2])
+            assert np.allclose(f3.full(), f.full(), rtol=1e-12) and np.allclose(
+                c3.full(), c.full(), atol=1e-9)
+
+
 def test_rti_rate_weight_matches_ipopt(near_ocp):
     """With a torque-rate weight (the stage-coupling term) RTI still finds IPOPT's optimum."""
     s, ocp = near_ocp

@@ -111,8 +111,8 @@ def nlpsol(name: str, plugin: str, nlp: dict, opts: dict) -> ca.Function:
 
 
 def function(fn: ca.Function) -> ca.Function:
-    """Return a compiled copy of an SX function, through the cache."""
+    """Return a compiled copy of an SX or MX function, through the cache."""
     def build(jit: dict) -> ca.Function:
-        return ca.Function(fn.name(), fn.sx_in(), fn.call(fn.sx_in()), fn.name_in(),
-                           fn.name_out(), jit)
+        args = fn.mx_in() if fn.is_a('MXFunction') else fn.sx_in()
+        return ca.Function(fn.name(), args, fn.call(args), fn.name_in(), fn.name_out(), jit)
     return cached(fn.name(), fn.serialize(), build)

@@ -40,6 +40,7 @@ from typing import Any
 from arm2dof_mpc.config import HESSIANS
 from arm2dof_mpc.control.model import NU
 from arm2dof_mpc.control.problem.stage_layout import StageLayout
+from arm2dof_mpc.control.problem.structured import REGULARISATION, stage_functions
 from arm2dof_mpc.control.problem.transcription import MultipleShooting
 from arm2dof_mpc.control.solvers import jit_cache
 from arm2dof_mpc.control.solvers.hpipm import HpipmQp
@@ -59,7 +60,6 @@ QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_I
 # on 2 of the N = 100 QPs that 'robust' solved in 10-11, at the same time per iteration
 HPIPM_OPTIONS = {'mode': 'robust', 'mu0': 1e3, 'iter_max': 100, 'res_g_max': 1e-6,
                  'res_b_max': 1e-6, 'res_d_max': 1e-6, 'res_m_max': 1e-6}
-REGULARISATION = 1e-6   # added to the Hessian diagonal (slack directions have no curvature)
 ACCEPT_FACTOR, ACCEPT_ITER = 10.0, 5   # SQP: acceptable level (SqpTolerances x 10, 5 times)
 # a QP solution is accepted when its primal, dual and complementarity residuals are below
 # these (absolute; converged HPIPM solutions have < 2e-6, unconverged ones > 1e-2)
@@ -97,6 +97,16 @@ def qp_residuals(H, g, J, lba, uba, lbx, ubx, dz, lam_a, lam_x, lib: Any = np) -
     comp = mmax(cat(fmax(lam_a, 0) * fmin(uba - Jdz, far) + fmax(-lam_a, 0) * fmin(Jdz - lba, far),
                     fmax(lam_x, 0) * fmin(ubx - dz, far) + fmax(-lam_x, 0) * fmin(dz - lbx, far)))
     return cat(prim, dual, comp) if lib is ca else np.array([prim, dual, comp])
+
+
+def _call(bound: tuple) -> None:
+    """Evaluate a FunctionBuffer (buffer, trigger, arguments, results), binding it first."""
+    buf, trigger, args, res = bound
+    for k, a in enumerate(args):
+        buf.set_arg(k, a)
+    for k, a in enumerate(res):
+        buf.set_res(k, a)
+    trigger()
 
 
 @dataclass(frozen=True)
@@ -137,7 +147,18 @@ class StageQp(StageLayout):
 
     # ---- CasADi functions ----
     def _functions(self, hessian: str, jit: bool) -> None:
-        """QP data, the step through the QP solver, and cost and constraints for the merit."""
+        """
+        QP data at z (H, grad f, J, c, f) and the cost and rows alone (for the line search).
+
+        Interpreted, from the transcription's flat SX NLP; compiled (`jit`), from per-node
+        functions mapped over the horizon (control/problem/structured.py): the same values
+        from code the size of one node (at N = 100 compiled in seconds, not 35 s each).
+        """
+        if jit:
+            self.lin, self.fc, self.H_sp, self.J_sp = stage_functions(self, hessian)
+            self.lin = jit_cache.function(self.lin)    # compiled once, cached on disk
+            self.fc = jit_cache.function(self.fc)
+            return
         ocp = self.ocp
         N = self.N
         z = ca.SX.sym('z', self.nz)
@@ -171,9 +192,6 @@ class StageQp(StageLayout):
         H = H + REGULARISATION * ca.DM.eye(self.nz)
         self.lin = ca.Function('rti_lin', [z, p, lam_c], [H, grad_f, J, c, f])
         self.fc = ca.Function('rti_fc', [z, p], [f, c])
-        if jit:  # compiled once per problem and cached on disk
-            self.lin = jit_cache.function(self.lin)
-            self.fc = jit_cache.function(self.fc)
         self.H_sp = H.sparsity()
         self.J_sp = J.sparsity()
 
@@ -194,19 +212,14 @@ class StageQp(StageLayout):
         self._z = np.zeros(self.nz)
         self._p = np.zeros(self.ocp.p.numel())
         self._lam = np.zeros(self.nc)
-        self._lin = self.lin.buffer()
-        buf = self._lin[0]
-        for k, a in enumerate((self._z, self._p, self._lam)):
-            buf.set_arg(k, memoryview(a))
-        for k, a in enumerate((self.qp_data['h'], self.qp_data['g'], self.qp_data['a'],
-                               self.c, self.f)):
-            buf.set_res(k, memoryview(a))
-        self._fc = self.fc.buffer()
         self._fc_out = (np.zeros(1), np.zeros(self.nc))
-        self._fc[0].set_arg(0, memoryview(self._z))
-        self._fc[0].set_arg(1, memoryview(self._p))
-        for k, a in enumerate(self._fc_out):
-            self._fc[0].set_res(k, memoryview(a))
+        # FunctionBuffers, bound again before every call (2 us): FeedbackQp found that an
+        # evaluation of CasADi's conic overwrote the buffer's pointer table
+        self._lin = (*self.lin.buffer(), [memoryview(a) for a in (self._z, self._p, self._lam)],
+                     [memoryview(a) for a in (self.qp_data['h'], self.qp_data['g'],
+                                              self.qp_data['a'], self.c, self.f)])
+        self._fc = (*self.fc.buffer(), [memoryview(a) for a in (self._z, self._p)],
+                    [memoryview(a) for a in self._fc_out])
         rows, cols = self.J_sp.get_triplet()
         self._J_rows, self._J_cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
@@ -216,14 +229,14 @@ class StageQp(StageLayout):
         self._z[:] = z
         self._p[:] = p
         self._lam[:] = lam_c
-        self._lin[1]()
+        _call(self._lin)
         return float(self.f[0]), self.c
 
     def cost_and_rows(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
         """(f, c) at z (a copy of c)."""
         self._z[:] = z
         self._p[:] = p
-        self._fc[1]()
+        _call(self._fc)
         return float(self._fc_out[0][0]), self._fc_out[1].copy()
 
     def solve_qp(self, z: np.ndarray, c: np.ndarray, lbz: np.ndarray, ubz: np.ndarray
