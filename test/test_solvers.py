@@ -133,7 +133,7 @@ def test_rti_cold_sqp_matches_ipopt(far_ocp, near_ocp):
 
 
 def _closed_loop_problems():
-    """The warm-started IPOPT problems of noisy closed loops: far, near, holding (200)."""
+    """Return the warm-started IPOPT problems of noisy closed loops: far, near, holding."""
     problems = []
     original = RescuedSolver.solve
 

@@ -29,7 +29,7 @@ REGULARISATION = 1e-6   # added to the Hessian's diagonal (slack directions have
 
 
 def node_parameters(ocp) -> np.ndarray:
-    """Indices of p a node reads: all but the per-node back-offs (passed per node)."""
+    """Return the indices of p a node reads: all but the per-node back-offs (passed per node)."""
     return np.flatnonzero(~ocp.layout.mask('backoff'))
 
 
@@ -164,12 +164,12 @@ class _StageAssembly:
                 'final': fn['final'](X[:, N], S[:, N], on[0, N], MU[:, N], B[:, N], p)}
 
     def _rows(self, z, nodes) -> ca.MX:
-        """The QP rows c: gap values, path values and copy rows in the layout's order."""
+        """Return the QP rows c: gap values, path values and copy rows in the layout's order."""
         layout, N, n_path = self.layout, self.N, self.ocp.n_path
         copies = layout.copy_residuals(z)
         n_copy, n_p = copies.numel(), len(self.paths)
-        parts = [ca.vec(nodes['gap'][0]), ca.vec(nodes['path'][0])] + ([copies] if n_copy
-                                                                        else [])
+        parts = [ca.vec(nodes['gap'][0]), ca.vec(nodes['path'][0])]
+        parts += [copies] if n_copy else []
         src = np.empty(layout.nc, int)
         src[np.concatenate(self.gap_rows)] = np.arange(NX * N)
         if n_p:
@@ -257,4 +257,3 @@ def _copy_entries(layout: StageLayout, A: _Assembly, off: int) -> None:
                 pairs.append((int(layout.copy_dst[layout.copy_src == b][0]), b))
     for row, (orig, copy) in zip(copy_rows, pairs):
         A.add([row, row], [orig, copy], [off, off + 1])
-

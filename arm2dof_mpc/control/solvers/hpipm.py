@@ -52,7 +52,7 @@ _SIGNATURES = {   # argument kinds ('i' int, 'p' pointer) of the functions used
 
 
 def library() -> ctypes.CDLL:
-    """Return CasADi's HPIPM library (loaded once)."""
+    """Load the HPIPM library CasADi ships (once) and return it."""
     global _LIB
     if _LIB is None:
         path = os.path.join(os.path.dirname(ca.__file__), 'libhpipm.so')
@@ -335,9 +335,8 @@ class HpipmQp:
         np.subtract(o[self.lam_x_pos], o[self.lam_x_neg], out=self.lam_x)
         return self._status.value, self._iter.value
 
-
     def residuals(self) -> np.ndarray:
-        """HPIPM's residuals of its last solve: (primal: eq and ineq, dual, complementarity)."""
+        """Return the residuals of HPIPM's last solve: (primal, dual, complementarity)."""
         vals = {}
         for n in ('stat', 'eq', 'ineq', 'comp'):
             v = ctypes.c_double(np.nan)

@@ -45,7 +45,7 @@ from arm2dof_mpc.control.problem.transcription import MultipleShooting
 from arm2dof_mpc.control.solvers import jit_cache
 from arm2dof_mpc.control.solvers.hpipm import HpipmQp
 from arm2dof_mpc.control.solvers.result import failed_result, SolveResult
-from arm2dof_mpc.errors import ConfigError, last_line, SolverError
+from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
 
@@ -224,8 +224,9 @@ class StageQp(StageLayout):
         self._J_rows, self._J_cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
     # ---- evaluations (numpy in, numpy out; the QP data written where HPIPM reads it) ----
-    def linearise(self, z: np.ndarray, p: np.ndarray, lam_c: np.ndarray) -> tuple[float, np.ndarray]:
-        """H, grad f, J into the QP data at z; return (f, c) (c: a view, valid until the next call)."""
+    def linearise(self, z: np.ndarray, p: np.ndarray, lam_c: np.ndarray
+                  ) -> tuple[float, np.ndarray]:
+        """Write H, grad f, J at z into the QP data; return (f, c) (c: valid until the next)."""
         self._z[:] = z
         self._p[:] = p
         self._lam[:] = lam_c
@@ -335,7 +336,7 @@ class RtiSolver:
                              warm=warm)
 
     def _real_time(self, qp: StageQp, p, z, lam_c, lbz, ubz, t0: float) -> SolveResult:
-        """`steps` full SQP steps from z (real-time iteration)."""
+        """Take `steps` full SQP steps from z (real-time iteration)."""
         lam_z = np.zeros(qp.nz)
         for it in range(1, self.steps + 1):
             f, c = qp.linearise(z, p, lam_c)
