@@ -47,7 +47,8 @@ CONFIGS = {'far': ROOT / 'config' / 'default.yaml',
 NOISES = {'paper': {}, 'none': {'noise_std': [0.0] * 4}}
 FAST = {'rate_hz': 50.0, 'dt': 0.02, 'horizon': 100, 'deadline': 0.02, 'solve_budget': 0.015}
 TARGETS = {'ipopt': 'median <= 5 ms, p95 <= 12 ms, max < 40 ms',
-           'rti': 'median <= 0.5 ms, max <= 3 ms, reach within 0.3 s of ipopt, clearance >= 0'}
+           'rti': 'median <= 0.5 ms, max <= 3 ms, reach within 0.3 s of ipopt, clearance >= 0',
+           'sqp': 'reach within 0.1 s of ipopt (the same solution), median below ipopt\'s'}
 
 
 def log(msg: str) -> None:
@@ -303,8 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--out', default=None, help='output folder (default runs/bench-<time>)')
     ap.add_argument('--quick', action='store_true',
                     help='3 seeds, N up to 80, 2 fast-loop seeds, no JIT variants')
-    ap.add_argument('--backends', default='ipopt,fatrop,rti')
-    ap.add_argument('--no-jit', action='store_true', help='skip the ipopt+jit, rti+jit rows')
+    ap.add_argument('--backends', default='ipopt,fatrop,rti,sqp')
+    ap.add_argument('--no-jit', action='store_true', help='skip the ipopt+jit, rti+jit, sqp+jit rows')
     ap.add_argument('--duration', type=float, default=10.0, help='closed-loop seconds')
     ap.add_argument('--sections', default='closed,fast,open,scaling',
                     help='comma list of closed, fast, open, scaling')
@@ -319,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         backends.insert(0, 'ipopt')       # the reference for the reach-time difference
     jit = not (args.quick or args.no_jit)
     if jit:
-        backends += [b + '+jit' for b in ('ipopt', 'rti')
+        backends += [b + '+jit' for b in ('ipopt', 'rti', 'sqp')
                      if b in backends and b + '+jit' not in backends]
     seeds = list(range(3 if args.quick else 10))
     horizons = [10, 20, 40, 80] if args.quick else [10, 20, 40, 80, 160]
