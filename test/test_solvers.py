@@ -224,6 +224,31 @@ def test_per_node_functions_give_the_flat_qp_data(far_ocp, near_ocp, rate, hessi
                 c3.full(), c.full(), atol=1e-9)
 
 
+def test_sqp_cut_by_its_budget_keeps_a_warm_iterate_and_fails_a_cold_one(near_ocp,
+                                                                         monkeypatch):
+    """A wall-time cut: the warm SQP's iterate is a usable plan, a cold one's is not."""
+    import itertools
+    from arm2dof_mpc.control.solvers import rti
+    s, ocp = near_ocp
+    x1 = np.asarray(s.x0, float) + np.array([0.05, -0.05, 0.1, 0.0])
+    w0 = ocp.pack(np.tile(s.x0, (ocp.dims.N + 1, 1)), np.zeros((ocp.dims.N, 2)),
+                  np.zeros(ocp.dims.N + 1))
+    ref = RtiSolver(ocp, warm=False, max_iter=200).solve(w0, _parameters(s, ocp, s.x0))
+    assert ref.success
+    w, lam_x, lam_g = ocp.shift(ref.w, ref.lam_x, ref.lam_g)
+    p = _parameters(s, ocp, x1)
+    clock = itertools.count()          # every reading of the clock is 1 ms later
+    monkeypatch.setattr(rti.time, 'perf_counter', lambda: next(clock) * 1e-3)
+    solver = RtiSolver(ocp, converge=True, max_wall_time=0.0105, tol=1e-14, max_iter=1000)
+    warm = solver.solve(w, p, lam_x, lam_g)
+    assert warm.status == 'sqp_truncated' and warm.success and warm.iterations >= 1
+    # rows violated less than the start's (x_0 moved by up to 0.1 from the shifted plan's)
+    assert warm.max_infeasibility < 0.1
+    assert np.all(np.abs(ocp.unpack(warm.w)[1]) <= ocp.tau_max * (1 + 1e-9))
+    cold = solver.solve(w0, p)
+    assert cold.status == 'Maximum_WallTime_Exceeded' and not cold.success
+
+
 def test_rti_rate_weight_matches_ipopt(near_ocp):
     """With a torque-rate weight (the stage-coupling term) RTI still finds IPOPT's optimum."""
     s, ocp = near_ocp
