@@ -213,7 +213,7 @@ def test_per_node_functions_give_the_flat_qp_data(far_ocp, near_ocp, rate, hessi
         for _ in range(3):
             args = (rng.normal(size=flat.nz), rng.normal(size=ocp.n_p),
                     rng.normal(size=flat.nc))
-            H, g, J, c, f = flat.lin(*args)
+            H, g, J, c, f = flat.qp_fn(*args)
             h2, g2, j2, c2, f2 = lin(*args)
             assert np.allclose(ca.DM(H_sp, h2).full(), H.full(), rtol=1e-12, atol=1e-9)
             assert np.allclose(ca.DM(J_sp, j2).full(), J.full(), rtol=1e-12, atol=1e-9)

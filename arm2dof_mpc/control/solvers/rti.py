@@ -35,7 +35,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 import time
-from typing import Any
 
 from arm2dof_mpc.config import HESSIANS
 from arm2dof_mpc.control.model import NU
@@ -49,7 +48,7 @@ from arm2dof_mpc.errors import ConfigError
 import casadi as ca
 import numpy as np
 
-__all__ = ['RtiSolver', 'StageQp', 'SqpTolerances', 'QP_SOLVERS', 'HESSIANS', 'qp_residuals']
+__all__ = ['RtiSolver', 'StageQp', 'SqpTolerances', 'QP_SOLVERS', 'HESSIANS']
 
 QP_SOLVERS = ('hpipm',)
 QP_INF = 1e3        # HPIPM bounds every variable; infinite bounds become +-QP_INF (1e8 stalls)
@@ -71,32 +70,6 @@ CUT = 'Maximum_WallTime_Exceeded'
 TRUNCATED_VIOL = 1e-3   # a cut warm SQP's iterate is kept when its rows hold to this (or as
 #                         well as at the start of the solve)
 H_MAX_FACTOR = 1e4   # the largest violation a step may reach: 1e4 max(1, h at the start)
-
-
-def qp_residuals(H, g, J, lba, uba, lbx, ubx, dz, lam_a, lam_x, lib: Any = np) -> Any:
-    """
-    (primal, dual, complementarity) residuals of a QP solution, numpy or CasADi (`lib`).
-
-    The QP is min 1/2 dz' H dz + g' dz s.t. lba <= J dz <= uba, lbx <= dz <= ubx with the
-    multipliers lam_a, lam_x (CasADi's signs); an active multiplier on an infinite bound
-    counts as QP_INF away.
-    """
-    far = QP_INF
-    if lib is ca:
-        mul, fmax, fmin = ca.mtimes, ca.fmax, ca.fmin
-        cat, mmax = ca.vertcat, ca.mmax
-        norm_inf = ca.norm_inf
-    else:
-        mul, fmax, fmin = np.matmul, np.maximum, np.minimum
-        cat, mmax = (lambda *a: np.concatenate(a)), (lambda a: np.max(a, initial=0.0))
-        norm_inf = (lambda a: np.max(np.abs(a), initial=0.0))
-    Jdz = mul(J, dz)
-    prim = mmax(cat(fmax(lba - Jdz, 0), fmax(Jdz - uba, 0), fmax(lbx - dz, 0),
-                    fmax(dz - ubx, 0)))
-    dual = norm_inf(mul(H, dz) + g + mul(J.T, lam_a) + lam_x)
-    comp = mmax(cat(fmax(lam_a, 0) * fmin(uba - Jdz, far) + fmax(-lam_a, 0) * fmin(Jdz - lba, far),
-                    fmax(lam_x, 0) * fmin(ubx - dz, far) + fmax(-lam_x, 0) * fmin(dz - lbx, far)))
-    return cat(prim, dual, comp) if lib is ca else np.array([prim, dual, comp])
 
 
 def _call(bound: tuple) -> None:
@@ -155,10 +128,49 @@ class StageQp(StageLayout):
         from code the size of one node (at N = 100 compiled in seconds, not 35 s each).
         """
         if jit:
-            self.lin, self.fc, self.H_sp, self.J_sp = stage_functions(self, hessian)
+            lin0, fc0, self.H_sp, self.J_sp = stage_functions(self, hessian)
+            self.lin, self.fc = self._with_residuals(lin0, fc0)
             self.lin = jit_cache.function(self.lin)    # compiled once, cached on disk
             self.fc = jit_cache.function(self.fc)
             return
+        lin0, fc0 = self._flat_functions(hessian)
+        lin, fc = self._with_residuals(lin0, fc0)
+        self.lin, self.fc = lin.expand(), fc.expand()   # one SX function each
+
+    def _with_residuals(self, lin0: ca.Function, fc0: ca.Function):
+        """
+        Add the NLP's KKT residuals and the rows' violation to the QP data functions.
+
+        lin (z, p, lam_c, lam_z, lbz, ubz) -> (H, grad f, J, c, f, residuals, h) and fc
+        (z, p) -> (f, c, h), h the rows' violation summed and the residuals those of
+        `kkt_residuals` (stationarity, violation, complementarity): computed where the rest
+        is, not by some 40 numpy operations per iterate.
+        """
+        nz, nc = self.nz, self.nc
+        z, p, lam_c, lam_z = (ca.MX.sym(n, k) for n, k in (
+            ('z', nz), ('p', self.ocp.n_p), ('lam_c', nc), ('lam_z', nz)))
+        lbz, ubz = ca.MX.sym('lbz', nz), ca.MX.sym('ubz', nz)
+        H, g, J, c, f = lin0(z, p, lam_c)
+        Jm = J if J.shape == (nc, nz) else ca.MX(self.J_sp, J)
+        lbc, ubc = ca.DM(self.lbc), ca.DM(self.ubc)
+        stat = g + ca.mtimes(Jm.T, lam_c) + lam_z
+
+        def dist(lam, v, lo, hi):       # how far a multiplier's bound is (QP_INF at most)
+            return ca.fabs(lam) * ca.fmin(ca.if_else(lam > 0, hi - v, v - lo), QP_INF)
+
+        rows = ca.fmax(lbc - c, 0) + ca.fmax(c - ubc, 0)
+        bounds = ca.fmax(lbz - z, 0) + ca.fmax(z - ubz, 0)
+        res = ca.vertcat(ca.mmax(ca.fabs(stat)), ca.fmax(ca.mmax(rows), ca.mmax(bounds)),
+                         ca.fmax(ca.mmax(dist(lam_c, c, lbc, ubc)),
+                                 ca.mmax(dist(lam_z, z, lbz, ubz))))
+        lin = ca.Function('rti_lin', [z, p, lam_c, lam_z, lbz, ubz],
+                          [H, g, J, c, f, res, ca.sum1(rows)])
+        f1, c1 = fc0(z, p)
+        h1 = ca.sum1(ca.fmax(lbc - c1, 0) + ca.fmax(c1 - ubc, 0))
+        return lin, ca.Function('rti_fc', [z, p], [f1, c1, h1])
+
+    def _flat_functions(self, hessian: str):
+        """Build the QP data functions from the transcription's flat SX NLP (_functions)."""
         ocp = self.ocp
         N = self.N
         z = ca.SX.sym('z', self.nz)
@@ -190,10 +202,10 @@ class StageQp(StageLayout):
         else:
             H = ca.hessian(f + ca.dot(lam_c, c), z)[0]
         H = H + REGULARISATION * ca.DM.eye(self.nz)
-        self.lin = ca.Function('rti_lin', [z, p, lam_c], [H, grad_f, J, c, f])
-        self.fc = ca.Function('rti_fc', [z, p], [f, c])
         self.H_sp = H.sparsity()
         self.J_sp = J.sparsity()
+        self.qp_fn = ca.Function('rti_qp', [z, p, lam_c], [H, grad_f, J, c, f])
+        return self.qp_fn, ca.Function('rti_rows', [z, p], [f, c])
 
     def _solver(self, name: str, qp_options: dict) -> None:
         """HPIPM on the stage-wise sparsity; FunctionBuffers that write the QP data in place."""
@@ -212,33 +224,48 @@ class StageQp(StageLayout):
         self._z = np.zeros(self.nz)
         self._p = np.zeros(self.ocp.p.numel())
         self._lam = np.zeros(self.nc)
-        self._fc_out = (np.zeros(1), np.zeros(self.nc))
+        self._lam_z = np.zeros(self.nz)
+        self._lbz = np.zeros(self.nz)
+        self._ubz = np.zeros(self.nz)
+        self.res = np.zeros(3)     # the last linearisation's KKT residuals
+        self.h = np.zeros(1)       # ... and its rows' violation, summed
+        self._fc_out = (np.zeros(1), np.zeros(self.nc), np.zeros(1))
         # FunctionBuffers, bound again before every call (2 us): FeedbackQp found that an
         # evaluation of CasADi's conic overwrote the buffer's pointer table
-        self._lin = (*self.lin.buffer(), [memoryview(a) for a in (self._z, self._p, self._lam)],
+        self._lin = (*self.lin.buffer(), [memoryview(a) for a in (
+            self._z, self._p, self._lam, self._lam_z, self._lbz, self._ubz)],
                      [memoryview(a) for a in (self.qp_data['h'], self.qp_data['g'],
-                                              self.qp_data['a'], self.c, self.f)])
+                                              self.qp_data['a'], self.c, self.f, self.res,
+                                              self.h)])
         self._fc = (*self.fc.buffer(), [memoryview(a) for a in (self._z, self._p)],
                     [memoryview(a) for a in self._fc_out])
-        rows, cols = self.J_sp.get_triplet()
-        self._J_rows, self._J_cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
 
     # ---- evaluations (numpy in, numpy out; the QP data written where HPIPM reads it) ----
-    def linearise(self, z: np.ndarray, p: np.ndarray, lam_c: np.ndarray
+    def linearise(self, z: np.ndarray, p: np.ndarray, lam_c: np.ndarray,
+                  lam_z: np.ndarray | None = None, bounds: tuple | None = None
                   ) -> tuple[float, np.ndarray]:
-        """Write H, grad f, J at z into the QP data; return (f, c) (c: valid until the next)."""
+        """
+        Write H, grad f, J at z into the QP data; return (f, c) (c: valid until the next).
+
+        With the bound multipliers lam_z and the bounds (lbz, ubz), `res` holds the NLP's
+        KKT residuals at (z, lam_c, lam_z) and `h` the rows' violation summed.
+        """
         self._z[:] = z
         self._p[:] = p
         self._lam[:] = lam_c
+        if lam_z is not None:
+            self._lam_z[:] = lam_z
+        if bounds is not None:
+            self._lbz[:], self._ubz[:] = bounds
         _call(self._lin)
         return float(self.f[0]), self.c
 
-    def cost_and_rows(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
-        """(f, c) at z (a copy of c)."""
+    def cost_and_rows(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """(f, c, h) at z (a copy of c; h: the rows' violation summed)."""
         self._z[:] = z
         self._p[:] = p
         _call(self._fc)
-        return float(self._fc_out[0][0]), self._fc_out[1].copy()
+        return float(self._fc_out[0][0]), self._fc_out[1].copy(), float(self._fc_out[2][0])
 
     def solve_qp(self, z: np.ndarray, c: np.ndarray, lbz: np.ndarray, ubz: np.ndarray
                  ) -> str | None:
@@ -256,22 +283,6 @@ class StageQp(StageLayout):
             return None    # stopped short of HPIPM's own tolerances, within the KKT check
         return (f'QP failed: HPIPM status {status}, residuals (primal, dual, complementarity) '
                 f'{res[0]:.1e}, {res[1]:.1e}, {res[2]:.1e}')
-
-    def kkt_residuals(self, z, c, lam_c, lam_z, lbz, ubz) -> np.ndarray:
-        """(stationarity, constraint violation, complementarity) of the NLP at (z, lam)."""
-        d = self.qp_data
-        stat = d['g'] + np.bincount(self._J_cols, weights=d['a'] * lam_c[self._J_rows],
-                                    minlength=self.nz) + lam_z
-        viol = max(float(self.violation(c).max(initial=0.0)),
-                   float(np.max(np.maximum(lbz - z, 0) + np.maximum(z - ubz, 0), initial=0.0)))
-        far = QP_INF
-        comp = max(float(np.max(np.maximum(lam_c, 0) * np.minimum(self.ubc - c, far)
-                                + np.maximum(-lam_c, 0) * np.minimum(c - self.lbc, far),
-                                initial=0.0)),
-                   float(np.max(np.maximum(lam_z, 0) * np.minimum(ubz - z, far)
-                                + np.maximum(-lam_z, 0) * np.minimum(z - lbz, far),
-                                initial=0.0)))
-        return np.array([float(np.max(np.abs(stat), initial=0.0)), viol, comp])
 
 
 class RtiSolver:
@@ -345,7 +356,7 @@ class RtiSolver:
                 return self._result(qp, z, lam_z, lam_c, f, c.copy(), why, False, it, t0)
             z = np.clip(z + qp.hpipm.dz, lbz, ubz)
             lam_c, lam_z = qp.hpipm.lam_a.copy(), qp.hpipm.lam_x.copy()
-        f, c = qp.cost_and_rows(z, p)
+        f, c, _ = qp.cost_and_rows(z, p)
         return self._result(qp, z, lam_z, lam_c, f, c, 'rti_step', True, self.steps, t0)
 
     def _iterate(self, qp: StageQp, p, z, lam_c, lam_z, lbz, ubz, t0: float, *,
@@ -355,23 +366,23 @@ class RtiSolver:
 
         A warm solve cut by its wall time after at least one step, its rows violated no
         more than TRUNCATED_VIOL or than at the start, returns its last iterate as a usable
-        plan ('sqp_truncated': real-time iteration's
-        plan, with more steps: at 50 Hz, N = 100 the first 12 samples of a noisy swing-up
-        were cut with their rows violated by more than 1e-3, and fell back to the shifted
-        initial plan sample after sample); a cut cold solve is a failure (the caller falls
-        back to the shifted plan).
+        plan ('sqp_truncated': real-time iteration's plan, with more steps; at 50 Hz,
+        N = 100 the first 12 samples of a noisy swing-up were cut with their rows violated
+        by more than 1e-3, and fell back to the shifted initial plan sample after sample);
+        a cut cold solve is a failure (the caller falls back to the shifted plan).
         """
         tol = SqpTolerances.of(self.tol)
         self._longest = 0.0     # the longest iteration so far [s] (the wall-time forecast)
         iters = 0
         acceptable_run = 0   # consecutive iterations that met the acceptable level
-        f, c = qp.linearise(z, p, lam_c)
-        h_start = float(qp.violation(c).max(initial=0.0))
+        bounds = (lbz, ubz)
+        f, c = qp.linearise(z, p, lam_c, lam_z, bounds)
+        h_start = float(qp.res[1])
         filt: list[tuple[float, float]] = []      # the filter: (h, f) pairs to improve on
-        h_max = H_MAX_FACTOR * max(1.0, float(qp.violation(c).sum()))   # IPOPT's theta_max
+        h_max = H_MAX_FACTOR * max(1.0, float(qp.h[0]))   # IPOPT's theta_max
         step = math.inf
         while True:
-            res = qp.kkt_residuals(z, c, lam_c, lam_z, lbz, ubz)
+            res = qp.res.copy()          # the KKT residuals at (z, lam_c, lam_z)
             # acceptable (as IPOPT's acceptable level): every residual within ACCEPT_FACTOR
             # times its tolerance, ACCEPT_ITER iterates in a row; Gauss-Newton converges only
             # linearly on long horizons (the costates' curvature is left out)
@@ -392,14 +403,13 @@ class RtiSolver:
             hp = qp.hpipm
             dz, lam_a, lam_x = hp.dz.copy(), hp.lam_a.copy(), hp.lam_x.copy()
             df = float(qp.qp_data['g'] @ dz)       # the model's decrease of the cost
-            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, c, df, h_max, filt,
-                                                   lbz, ubz)
+            z_new, f, c, alpha = self._line_search(qp, z, dz, p, f, df, h_max, filt, bounds)
             step = float(np.max(np.abs(z_new - z), initial=0.0))
             z = z_new
             lam_c = lam_c + alpha * (lam_a - lam_c)
             lam_z = lam_z + alpha * (lam_x - lam_z)
             if alpha < 1.0:       # the full step's linearisation was not kept
-                f, c = qp.linearise(z, p, lam_c)
+                f, c = qp.linearise(z, p, lam_c, lam_z, bounds)
             self._longest = max(self._longest, time.perf_counter() - t_iter)
 
     def _stop(self, res: np.ndarray, tol: SqpTolerances, step: float, acceptable_run: int,
@@ -419,7 +429,7 @@ class RtiSolver:
             return 'Maximum_WallTime_Exceeded'
         return None
 
-    def _line_search(self, qp: StageQp, z, dz, p, f0, c0, df, h_max, filt, lbz, ubz):
+    def _line_search(self, qp: StageQp, z, dz, p, f0, df, h_max, filt, bounds):
         """
         Backtracking line search with IPOPT's filter (Waechter and Biegler's conditions).
 
@@ -431,15 +441,18 @@ class RtiSolver:
         An L1 merit function rejected the full steps of the N = 100 swing-up (its weight
         must exceed the largest multiplier, 6e4 there, and the dynamics' curvature adds
         some 1e-3 of violation to a full step): 100 steps of alpha = 0.008 per sample.
-        The full step is tried by linearising there (kept for the next QP when accepted, as
-        it almost always is); shorter ones by (f, c) alone. Returns (z, f, c, alpha).
+        The full step is tried by linearising there with the QP's multipliers (kept for
+        the next QP when accepted, as it almost always is); shorter ones by (f, c, h) alone.
+        Returns (z, f, c, alpha).
         """
-        h0 = float(qp.violation(c0).sum())
+        lbz, ubz = bounds
+        h0 = float(qp.h[0])                 # at z: the current linearisation's
+        hp = qp.hpipm
         alpha = 1.0
         z_try = np.clip(z + dz, lbz, ubz)
-        f, c = qp.linearise(z_try, p, qp.hpipm.lam_a)
+        f, c = qp.linearise(z_try, p, hp.lam_a, hp.lam_x, bounds)
+        h = float(qp.h[0])
         while True:
-            h = float(qp.violation(c).sum())
             if h <= h_max and all(h <= (1 - FILTER_GAMMA) * hi or f <= fi - FILTER_GAMMA * hi
                                   for hi, fi in filt):
                 if df < 0 and -alpha * df > h0:      # switching condition: Armijo on f
@@ -452,7 +465,7 @@ class RtiSolver:
                 return z_try, f, c, alpha
             alpha *= 0.5
             z_try = np.clip(z + alpha * dz, lbz, ubz)
-            f, c = qp.cost_and_rows(z_try, p)
+            f, c, h = qp.cost_and_rows(z_try, p)
 
     def _result(self, qp: StageQp, z, lam_z, lam_c, f, c, status, ok, iters, t0
                 ) -> SolveResult:
