@@ -73,7 +73,7 @@ H_MAX_FACTOR = 1e4   # the largest violation a step may reach: 1e4 max(1, h at t
 
 
 def _bound(fn: ca.Function, args: list, res: list) -> tuple:
-    """A FunctionBuffer of fn bound to numpy arrays once: (buffer, trigger)."""
+    """Return a FunctionBuffer of fn bound to numpy arrays once: (buffer, trigger)."""
     buf, trigger = fn.buffer()
     for k, a in enumerate(args):
         buf.set_arg(k, memoryview(a))
