@@ -155,7 +155,8 @@ def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
     res, prep = far.prepared(HOLD)
     x_hat = HOLD + np.array([0.03, 0.03, 0.1, 0.2])
     prep.box = None                       # no QP in u_0 alone: HPIPM decides
-    assert prep.stage_qp is None          # the QP data come with the first HPIPM call
+    # the QP data come with the preparation: a feedback costs at most one HPIPM call
+    assert prep.stage_qp is not None and prep.t_qp_data_s > 0.0
     u_qp, info = far.law.feedback(prep, x_hat)
     assert info['path'] == 'qp' and info['qp_method'] == 'hpipm', info
     assert np.abs(u_qp - exact_qp(far.law, prep, x_hat)).max() < 0.1   # Gauss-Newton: close

@@ -9,6 +9,7 @@ exactly what is wrong (the supervisor counts rejects per kind).
 
 from __future__ import annotations
 
+from array import array
 import math
 from typing import Any, Sequence
 
@@ -51,6 +52,10 @@ def joint_state_to_arrays(msg: JointState, names: Sequence[str] = JOINT_NAMES
     with kind 'names' (missing/duplicate names), 'length' (arrays do not match the names),
     'nonfinite' (NaN/Inf in position, velocity or effort).
     """
+    n = len(names)
+    if (list(msg.name) == list(names) and len(msg.position) == n and len(msg.velocity) == n
+            and len(msg.effort) in (0, n)):
+        return _in_order(msg, n)    # the usual message: the joints in order, nothing else
     msg_names = list(msg.name)
     if len(set(msg_names)) != len(msg_names):
         raise MessageError('names', f'duplicate joint names {msg_names}')
@@ -69,6 +74,17 @@ def joint_state_to_arrays(msg: JointState, names: Sequence[str] = JOINT_NAMES
     x = np.concatenate([pos, vel])
     effort = np.asarray(msg.effort, float)[idx] if len(msg.effort) else None
     if not np.all(np.isfinite(x)) or (effort is not None and not np.all(np.isfinite(effort))):
+        raise MessageError('nonfinite', 'NaN or Inf in the joint state')
+    return x, effort, stamp_to_ns(msg.header.stamp)
+
+
+def _in_order(msg: JointState, n: int) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """Return the arrays of a JointState whose names are exactly the joints, in order."""
+    x = np.empty(2 * n)
+    x[:n] = msg.position
+    x[n:] = msg.velocity
+    effort = np.array(msg.effort, float) if len(msg.effort) else None
+    if not np.isfinite(x).all() or (effort is not None and not np.isfinite(effort).all()):
         raise MessageError('nonfinite', 'NaN or Inf in the joint state')
     return x, effort, stamp_to_ns(msg.header.stamp)
 
@@ -104,9 +120,13 @@ def command_to_torque(msg: Float64MultiArray, n: int = len(JOINT_NAMES)) -> np.n
     return np.asarray(data, float)
 
 
-def torque_to_command(u: Any) -> Float64MultiArray:
-    """Float64MultiArray carrying [tau1, tau2]."""
-    return Float64MultiArray(data=[float(v) for v in np.asarray(u, float).reshape(-1)])
+def torque_to_command(u: Any, out: Float64MultiArray | None = None) -> Float64MultiArray:
+    """Float64MultiArray carrying [tau1, tau2] (written into `out` when given: no new message)."""
+    data = array('d', np.asarray(u, float).reshape(-1).tobytes())
+    if out is None:
+        return Float64MultiArray(data=data)
+    out.data = data
+    return out
 
 
 def read_joint_state(msg: Any, names: Sequence[str] = JOINT_NAMES

@@ -166,7 +166,7 @@ def _result(cols: dict, s: Settings, loop: ControlLoop, seed: int, duration: flo
         adv = loop.advanced
         extra.update({'preparation_overruns': adv.preparation_overruns,
                       'preparation_failures': adv.preparation_failures,
-                      'arrival_solves': adv.arrival_solves,
+                      'arrival_solves': adv.arrival_solves, 'whip_qps': adv.whip_qps,
                       'qp_share': adv.paths.get('qp', 0) / max(len(fb), 1)})
     summary = results.summarize(arr['t'], X, tau, s, solve_ms=arr['solve_ms'][:-1],
                                 solver_failures=int(np.sum(fallback)),

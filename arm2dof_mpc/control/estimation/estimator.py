@@ -78,6 +78,10 @@ class MeasurementModel:
         # a zero measurement std would make the filter singular; floor it
         self.R = np.diag(np.maximum(r, 1e-6) ** 2)
         self.identity = self.H.shape == (NX, NX) and np.array_equal(self.H, np.eye(NX))
+        # H = [I 0]: the first m states measured (the filter's extra states unseen); the
+        # products with H are then slices (the same numbers, without the matrix products)
+        self.leading = (m <= self.H.shape[1] and np.array_equal(self.H[:, :m], np.eye(m))
+                        and not np.any(self.H[:, m:]))
         self.threshold = chi2_quantile(PRIOR_QUANTILE, m)
 
     @classmethod
@@ -92,11 +96,22 @@ class MeasurementModel:
 
     def residual(self, z: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Return z - H x."""
-        return z - x if self.identity else z - self.H @ x
+        if self.leading:
+            return z - x[:z.shape[0]]
+        return z - self.H @ x
 
     def innovation_cov(self, P: np.ndarray) -> np.ndarray:
         """Return S = H P H' + R."""
-        return P + self.R if self.identity else self.H @ P @ self.H.T + self.R
+        if self.leading:
+            m = self.R.shape[0]
+            return P[:m, :m] + self.R
+        return self.H @ P @ self.H.T + self.R
+
+    def gain(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the Kalman gain P H' S^-1 and S for the filter covariance P."""
+        S = self.innovation_cov(P)
+        HP = P[:self.R.shape[0]] if self.leading else self.H @ P
+        return np.linalg.solve(S, HP).T, S
 
     def state_of(self, z: np.ndarray, fill: np.ndarray) -> np.ndarray:
         """Return a state from a measurement alone: z where measured, `fill` elsewhere."""
@@ -203,6 +218,7 @@ class StateEstimator:
         if np.any(q < 0):
             raise ConfigError('estimator noise std must be >= 0')
         self.R = self.measurement.R
+        self._eye = np.eye(self.n)
         self.Qw = np.diag(q ** 2)                   # state part of the process noise
         self._predict, self._rate = _model_functions(arm, rk4_steps, self.n - NX)
         self.default_prior: tuple = (None, None)
@@ -418,13 +434,12 @@ class StateEstimator:
             self.last_innovation = np.zeros(meas.size)
             return self.z
         innov = meas.residual(z, self.z)
-        S = meas.innovation_cov(self.Pz)
-        if meas.identity:
-            K = np.linalg.solve(S, self.Pz).T  # P S^-1 (P, S symmetric)
-            IK = np.eye(NX) - K
+        K, S = meas.gain(self.Pz)          # P H' S^-1 (P, S symmetric)
+        IK = self._eye.copy()
+        if meas.leading:                   # I - K H with H = [I 0]
+            IK[:, :meas.size] -= K
         else:
-            K = np.linalg.solve(S, meas.H @ self.Pz).T   # P H' S^-1
-            IK = np.eye(self.n) - K @ meas.H
+            IK -= K @ meas.H
         self.z = self.z + K @ innov
         self.Pz = IK @ self.Pz @ IK.T + K @ self.R @ K.T  # Joseph form
         self.last_innovation = innov
@@ -447,11 +462,20 @@ class StateEstimator:
         """
         x, P = prediction
         meas = self.measurement
-        r = meas.residual(np.asarray(z, float).reshape(-1), x)
+        z = np.asarray(z, float).reshape(-1)
+        if meas.leading and components is not None and len(components) == 2:
+            i, j = components        # two measured states (the angles): in closed form
+            ri, rj = float(z[i] - x[i]), float(z[j] - x[j])
+            R = meas.R
+            a, b = P[i, i] + R[i, i], P[i, j] + R[i, j]
+            c, d = P[j, i] + R[j, i], P[j, j] + R[j, j]
+            return float((d * ri * ri - (b + c) * ri * rj + a * rj * rj) / (a * d - b * c))
+        r = meas.residual(z, x)
         S = meas.innovation_cov(P)
-        idx = list(range(meas.size)) if components is None else list(components)
-        d = r[idx]
-        return float(d @ np.linalg.solve(S[np.ix_(idx, idx)], d))
+        if components is not None:
+            idx = np.asarray(components, int)
+            r, S = r[idx], S[idx][:, idx]
+        return float(r @ np.linalg.solve(S, r))
 
     @property
     def std(self) -> np.ndarray:

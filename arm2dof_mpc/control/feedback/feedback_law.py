@@ -64,10 +64,10 @@ At dx = 0 its solution is dz = 0 with the NLP's multipliers, for either Hessian.
 exact Lagrangian Hessian its du0 equals K dx while the active set stays, but it may be
 nonconvex after an active-set change (HPIPM then runs to its iteration limit). The law uses
 the Gauss-Newton (cost) Hessian: PSD, bounded iterations, no failures measured, accuracy on
-the QP path within about 10 % of the exact one. HPIPM is called through a prebuilt
-FunctionBuffer on numpy arrays (no DM conversions) and judged by its own return status
-(readable through the buffer). Its data are built on the first HPIPM call for a prepared
-solution (most preparations never need them).
+the QP path within about 10 % of the exact one. HPIPM is called directly on numpy arrays
+(control/solvers/hpipm.py) and judged by its own return status. Its data (the linearisation,
+0.1-0.4 ms at N = 20) are built in prepare(), off the path from measurement to torque, so
+that a feedback costs at most one HPIPM call.
 
 Parts: `ActiveSet` (the active set at a solution), `StageSensitivity`
 (control/feedback/sensitivity.py: the KKT data and its solve, and the rows of the check),
@@ -78,8 +78,8 @@ Use (loop/advanced_step.py runs it in the loop): one FeedbackLaw per MultipleSho
 (per problem variant of the MPC, control/mpc/variants.py); after a torque is applied, predict
 the estimate to the next sample, solve the NLP there, prepare(); at the measurement,
 feedback(prep, x_hat) with x_hat in the solve's (centred) angles. prepare() and feedback()
-use separate CasADi buffers (the KKT functions; the linearisation and the QP), so one thread
-may prepare while another feeds back; two prepares or two feedbacks must not run at once.
+share the QP's buffers (prepare linearises into them, feedback loads the prepared data and
+solves): call them from one thread.
 
 Pure numpy + casadi; no ROS.
 """
@@ -143,6 +143,8 @@ class Sensitivity:
     uba: np.ndarray | None = field(default=None, repr=False)
     lbx: np.ndarray | None = field(default=None, repr=False)
     ubx: np.ndarray | None = field(default=None, repr=False)
+    z: np.ndarray | None = field(default=None, repr=False)        # the solution, stage-wise
+    lam_c: np.ndarray | None = field(default=None, repr=False)    # its row multipliers
 
 
 @dataclass
@@ -213,6 +215,7 @@ class FeedbackQp:
         lam_c = np.zeros(qp.nc)
         lam_c[qp.c_orig] = lam_g[qp.g_of_c]
         sens.stage_qp = qp
+        sens.z, sens.lam_c = z, lam_c
         sens.h_nz, sens.g, sens.a_nz, c = self.linearise(z, p, lam_c)
         sens.lba = np.ascontiguousarray(qp.lbc - c)
         sens.uba = np.ascontiguousarray(qp.ubc - c)
@@ -233,6 +236,32 @@ class FeedbackQp:
         d['ubx'][:] = ubx
         status, _ = self.hpipm.solve()
         return status
+
+    def real_time_step(self, sens: Sensitivity, x: np.ndarray, u0_idx: np.ndarray):
+        """
+        du_0 of one real-time iteration: the QP linearised at the prepared solution with x_0 = x.
+
+        The first stage's dynamics and rows are linearised at the state itself (the gap
+        they leave is closed by the QP); one linearisation and one HPIPM call, bounded time.
+        (None, why) when HPIPM did not converge. The prepared data stay as they were.
+        """
+        qp = self.stage_qp
+        z = sens.z.copy()
+        z[qp.zx0] = x
+        _, c = qp.linearise(z, sens.p, sens.lam_c)   # H, g, J written where HPIPM reads
+        d = qp.qp_data
+        np.maximum(qp.lbc - c, -QP_INF, out=d['lba'])
+        np.minimum(qp.ubc - c, QP_INF, out=d['uba'])
+        d['lbx'][:] = sens.lbx       # lbz - z: z moved on x_0 only, fixed there (dz_0 = 0)
+        d['ubx'][:] = sens.ubx
+        d['lbx'][qp.zx0] = d['ubx'][qp.zx0] = 0.0
+        status, _ = self.hpipm.solve()
+        dz = self.hpipm.dz
+        if not np.all(np.isfinite(dz)):
+            return None, 'non-finite'
+        if status != 0:
+            return None, f'HPIPM status {status}'
+        return dz[qp.z_of_w[u0_idx]] + (z - sens.z)[qp.z_of_w[u0_idx]], ''
 
     def solve(self, sens: Sensitivity, dx: np.ndarray, u0_idx: np.ndarray):
         """du_0 of the QP with dz_0 = dx, or (None, why) when HPIPM did not converge."""
@@ -290,7 +319,9 @@ class FeedbackLaw:
         p = np.ascontiguousarray(p, float).ravel()
         sens = self._prepare_stage(w, lam_x, lam_g, p)
         sens.w, sens.lam_g, sens.p = w, lam_g, p     # the QP data come from these
-        sens.t_sens_s = sens.t_s = time.perf_counter() - t0
+        sens.t_sens_s = time.perf_counter() - t0
+        self._qp_data(sens)   # here, not in the feedback: its time stays bounded
+        sens.t_s = time.perf_counter() - t0
         return sens
 
     def base(self, w, p, act: ActiveSet, ok: bool, K: np.ndarray) -> Sensitivity:
@@ -374,14 +405,25 @@ class FeedbackLaw:
             return None
         return np.clip(sens.u0 + du0, -tmax, tmax)
 
-    def _solve_qp(self, sens: Sensitivity, dx: np.ndarray):
-        """du_0 of the HPIPM QP with dz_0 = dx, or (None, why) when it did not converge."""
-        if sens.stage_qp is None:        # the QP data, on the first call for this solution
+    def _qp_data(self, sens: Sensitivity) -> None:
+        """Linearise the HPIPM QP at the prepared solution (once per Sensitivity)."""
+        if sens.stage_qp is None:
             t0 = time.perf_counter()
             rate = bool(np.any(self.ocp.layout.get(sens.p, 'r_rate') != 0))
             self.qp(rate).prepare(sens, sens.w, sens.lam_g, sens.p)
             sens.t_qp_data_s = time.perf_counter() - t0
+
+    def _solve_qp(self, sens: Sensitivity, dx: np.ndarray):
+        """du_0 of the HPIPM QP with dz_0 = dx, or (None, why) when it did not converge."""
+        self._qp_data(sens)   # (prepared already by prepare(); a Sensitivity made elsewhere)
         return self._qps[sens.stage_qp.rate].solve(sens, dx, self.u0_idx)
+
+    def real_time_step(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
+        """Return u_0 of one real-time iteration from the prepared solution at x_hat (None: failed)."""
+        self._qp_data(sens)
+        x = np.asarray(x_hat, float).reshape(NX)
+        du0, _ = self._qps[sens.stage_qp.rate].real_time_step(sens, x, self.u0_idx)
+        return None if du0 is None else np.clip(sens.u0 + du0, -self.tau_max, self.tau_max)
 
     def solve_qp(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
         """Return u_0* + du_0 of the QP at x_hat (whatever the path rule says), None on failure."""

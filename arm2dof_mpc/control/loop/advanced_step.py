@@ -20,7 +20,9 @@ the on-arrival scheme does; both are counted.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
+import math
 import time
 
 from arm2dof_mpc.config import Settings
@@ -74,7 +76,9 @@ class AdvancedStep:
         self.preparation_failures = 0   # the solve failed: the shifted previous plan
         self.preparation_overruns = 0   # took longer than the budget
         self.arrival_solves = 0         # no matching preparation, or too far from it
+        self.whip_qps = 0               # a whipping correction answered by the QP
         self.paths: dict[str, int] = {}
+        self._fed: tuple | None = None  # (plan, x in its angles, estimate) of the last feedback
         # the plan solved from initial_state when the controller was built serves the first
         # measurement (at whatever time it comes) when the arm is where the prior says
         start = self.controller.start_plan()
@@ -92,7 +96,7 @@ class AdvancedStep:
 
     def forget(self) -> None:
         """Drop the prepared plans (the controller restarted); the counts stay."""
-        self._prepared = self._last_good = None
+        self._prepared = self._last_good = self._fed = None
 
     # ------------------------------------------------------------------
     def prepare(self, estimate: Estimate | np.ndarray, t: float) -> float:
@@ -135,6 +139,7 @@ class AdvancedStep:
         """Return the torque for the estimate at time t [s]: the prepared plan, corrected."""
         t0 = time.perf_counter()
         prep, self._prepared = self._prepared, None
+        self._fed = None
         est = as_estimate(estimate)
         x = est.x
         if (prep is None or (prep.t is not None and abs(prep.t - t) > self.tolerance)
@@ -146,12 +151,25 @@ class AdvancedStep:
             return self.on_arrival(est)
         dx = x_c - prep.x_pred
         mpc = self.controller
+        method = ''
         if prep.sensitivity is not None:
             u, info = prep.variant.law().feedback(prep.sensitivity, x_c)
-            path = info['path']
+            path, method = info['path'], info.get('qp_method', '')
         else:
             u = np.clip(prep.u0 + prep.K @ dx, -mpc.tau_max, mpc.tau_max)
             path = 'fallback'
+        self._fed = (prep, x_c, est, method)
+        u = self._to_input(prep, est, u)
+        self.paths[path] = self.paths.get(path, 0) + 1
+        step = copy.copy(prep.step)     # (dataclasses.replace: several times slower)
+        step.u, step.path, step.preparation_s = u, path, prep.seconds
+        step.prediction_error = math.sqrt(float(dx @ dx))
+        step.feedback_s = time.perf_counter() - t0
+        return step
+
+    def _to_input(self, prep: PreparedPlan, est: Estimate, u: np.ndarray) -> np.ndarray:
+        """Return the torque to send for the plan's u (noted as applied)."""
+        mpc = self.controller
         # torque errors estimated since the preparation are cancelled at the input: the arm
         # then gets the torque the plan was made for
         if prep.estimate is not None and mpc.settings.problem.plan_with_torque_error:
@@ -159,10 +177,39 @@ class AdvancedStep:
                         mpc.tau_max)
         u = np.where(np.isfinite(u), u, prep.u0)
         mpc.applied(u)   # the torque-rate term of the next solve sees what acts
-        self.paths[path] = self.paths.get(path, 0) + 1
-        return replace(prep.step, u=u, feedback_s=time.perf_counter() - t0, path=path,
-                       preparation_s=prep.seconds,
-                       prediction_error=float(np.linalg.norm(dx)))
+        return u
+
+    def bounded_step(self, step: MpcStep) -> MpcStep | None:
+        """
+        Answer a feedback correction that would whip a link in bounded time (counted).
+
+        One real-time iteration at the state of the last feedback: the QP of the prepared
+        solution linearised with x_0 there (HPIPM, the speed rows in it), instead of a
+        solve on arrival; None when there is none (no prepared sensitivity, HPIPM failed).
+        """
+        if self._fed is None:
+            return None
+        t0 = time.perf_counter()
+        prep, x_c, est, _ = self._fed
+        if prep.sensitivity is None:
+            return None
+        u = prep.variant.law().real_time_step(prep.sensitivity, x_c)
+        if u is None:
+            return None
+        return self.with_torque(step, self._to_input(prep, est, u), t0)
+
+    def with_torque(self, step: MpcStep, u: np.ndarray, t0: float) -> MpcStep:
+        """Return the feedback step with the command u in place of its own ('whip-qp')."""
+        self.controller.applied(u)
+        if step.path != 'whip-qp':
+            if self.paths.get(step.path):
+                self.paths[step.path] -= 1      # the correction it replaces
+            self.paths['whip-qp'] = self.paths.get('whip-qp', 0) + 1
+            self.whip_qps += 1
+        out = copy.copy(step)
+        out.u, out.path = u, 'whip-qp'
+        out.feedback_s = step.feedback_s + time.perf_counter() - t0
+        return out
 
     def on_arrival(self, est: Estimate) -> MpcStep:
         """Solve for the estimate now, as without a prepared plan (counted)."""

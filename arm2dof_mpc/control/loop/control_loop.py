@@ -74,16 +74,23 @@ class Lookahead:
     x_delayed: np.ndarray | None = None    # x predicted on to t + d
     A_delayed: np.ndarray | None = None    # d x_delayed / d x
     rate_delayed: np.ndarray | None = None  # dx/dt at x_delayed
+    _at: tuple | None = None               # (t, x, P) of the last call of `at`
 
     def near(self, t: float, u: Any, period: float) -> bool:
         """Tell whether a sample at t under torque u can reuse this prediction."""
-        return (abs(t - self.t) <= AHEAD_TOL * period
-                and np.array_equal(np.asarray(u, float).ravel(), self.u))
+        if abs(t - self.t) > AHEAD_TOL * period:
+            return False
+        u = u if isinstance(u, np.ndarray) else np.asarray(u, float)
+        return u.size == self.u.size and bool(np.all(u.ravel() == self.u))
 
     def at(self, t: float, est: Estimator) -> tuple[np.ndarray, np.ndarray]:
         """Return the prediction (x, P) moved to the actual sample time t."""
+        if self._at is not None and self._at[0] == t:   # the check's, then the update's
+            return self._at[1], self._at[2]
         eps = t - self.t
-        return self.x + self.rate * eps, self.P + est.process_noise(max(eps, 0.0), self.x)
+        out = self.x + self.rate * eps, self.P + est.process_noise(max(eps, 0.0), self.x)
+        self._at = (t, *out)
+        return out
 
     def delayed(self, x_hat: np.ndarray, t: float) -> np.ndarray:
         """Return x at t + d from the corrected estimate x_hat at t, without a model call."""
@@ -230,16 +237,43 @@ class ControlLoop:
 
         The model's one-step speeds from x_hat under the torque the arm gets (with the
         estimated torque error and gain): a feedback correction beyond the safe-stop speed is
-        solved again; a torque still beyond 1.5 x it is a safe stop (brake) now.
+        answered in bounded time (`_bounded`); a torque still beyond 1.5 x it is a safe stop
+        (brake) now.
         """
         x4 = self.estimator.state_part(x_hat)
         whip = self.safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
         if whip is not None and self.advanced is not None and step.path != 'solve':
-            step = self.advanced.on_arrival(estimate)
-            whip = self.safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
+            step, whip = self._bounded(step, estimate, x4)
         if self.safety.check_whip(whip):
             step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
         return step
+
+    def _bounded(self, step: MpcStep, estimate: Estimate, x4: np.ndarray
+                 ) -> tuple[MpcStep, float | None]:
+        """
+        Answer a whipping correction without a solve: (step, its whip speed or None).
+
+        One real-time iteration at the state (the prepared QP re-linearised there); if that
+        whips too, the command nearest it whose one-step speeds stay within omega_max (or,
+        where no torque holds that, the safe-stop speed). Only when no torque within the
+        limits keeps the arm below the safe-stop speed is it solved on arrival (counted).
+        """
+        t0 = time.perf_counter()
+        adv, safety = self.advanced, self.safety
+        step = adv.bounded_step(step) or step
+        whip = safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
+        if whip is None:
+            return step, None
+        offset = estimate.torque_to_arm(np.zeros(NU))
+        gain = estimate.torque_to_arm(np.ones(NU)) - offset
+        trip = safety.limits.trip_speed
+        for limit in (min(self.settings.problem.omega_max, trip), trip * (1.0 - 1e-6)):
+            u = safety.speed_limited(x4, step.u, gain, offset, self.period, limit)
+            if u is not None:
+                step = adv.with_torque(step, u, t0)
+                return step, safety.whip_speed(x4, estimate.torque_to_arm(u), self.period)
+        step = adv.on_arrival(estimate)
+        return step, safety.whip_speed(x4, estimate.torque_to_arm(step.u), self.period)
 
     def _restart(self) -> None:
         """After a safe stop: the MPC starts cold from the state it finds."""

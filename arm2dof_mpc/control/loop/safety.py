@@ -19,6 +19,7 @@ samples the MPC takes over again from a cold start.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control import model
@@ -108,17 +109,53 @@ class SafetyMonitor:
         """
         Return the largest joint speed one sample on when beyond trip_speed, else None.
 
-        One explicit step of the model's accelerations at x under tau (numpy: tens of
+        One explicit step of the model's accelerations at x under tau (plain floats: a few
         microseconds, no solver call in the feedback path).
         """
         if self.limits.trip_speed <= 0:
             return None
-        x = np.asarray(x, float)[:NX]
-        acc = np.array(model.accelerations(x, np.asarray(tau, float), self.arm, np), float)
-        w = np.abs(x[2:NX] + period * acc)
-        if np.all(np.isfinite(w)) and float(np.max(w)) > self.limits.trip_speed:
-            return float(np.max(w))
-        return None
+        xs = np.asarray(x, float)[:NX].tolist()
+        us = np.asarray(tau, float).reshape(NU).tolist()
+        if not all(map(math.isfinite, xs + us)):
+            return None
+        try:
+            a1, a2 = model.accelerations(xs, us, self.arm, math)
+        except (OverflowError, ValueError, ZeroDivisionError):
+            return None
+        w = max(abs(xs[2] + period * a1), abs(xs[3] + period * a2))
+        return w if math.isfinite(w) and w > self.limits.trip_speed else None
+
+    def speed_limited(self, x: np.ndarray, u: np.ndarray, gain: np.ndarray, offset: np.ndarray,
+                      period: float, limit: float) -> np.ndarray | None:
+        """
+        Return the command nearest u whose one-step speeds stay within limit (None: none does).
+
+        The arm gets gain * u + offset; the one-step speeds of `whip_speed` are affine in it,
+        omega + period M^-1 (gain * u + offset - b - f), so with |u| <= tau_max this is a
+        2-variable QP with 8 rows, solved by trying its vertices, edges and interior (plain
+        floats, microseconds): the bounded-time answer to a torque that would whip a link.
+        """
+        xs = np.asarray(x, float)[:NX].tolist()
+        m11, m12, m22 = model.mass_matrix(xs[1], self.arm, math)
+        b1, b2 = model.bias_forces(xs, self.arm, math)
+        f1, f2 = model.friction_torques(xs, self.arm, math)
+        det = m11 * m22 - m12 * m12
+        inv = ((m22 / det, -m12 / det), (-m12 / det, m11 / det))
+        g, d = np.asarray(gain, float).tolist(), np.asarray(offset, float).tolist()
+        r = (d[0] - b1 - f1, d[1] - b2 - f2)
+        rows, rhs = [], []          # G u <= h
+        for i in (0, 1):
+            a = [period * inv[i][j] * g[j] for j in (0, 1)]
+            c = xs[2 + i] + period * (inv[i][0] * r[0] + inv[i][1] * r[1])
+            rows += [a, [-a[0], -a[1]]]
+            rhs += [limit - c, limit + c]
+        for j in (0, 1):
+            e = [float(j == 0), float(j == 1)]
+            rows += [e, [-e[0], -e[1]]]
+            rhs += [self.tau_max, self.tau_max]
+        out = _nearest_in_polygon(np.asarray(u, float).reshape(NU), np.array(rows),
+                                  np.array(rhs))
+        return None if out is None else np.clip(out, -self.tau_max, self.tau_max)
 
     def _trip(self, reason: str) -> bool:
         self.tripped, self.reason = True, reason
@@ -142,3 +179,31 @@ class SafetyMonitor:
         u = gravity - damping * x[2:]
         u = np.where(np.isfinite(u), u, 0.0)
         return np.clip(u, -self.tau_max, self.tau_max).reshape(NU)
+
+
+def _nearest_in_polygon(r: np.ndarray, G: np.ndarray, h: np.ndarray,
+                        tol: float = 1e-9) -> np.ndarray | None:
+    """Return argmin |u - r| s.t. G u <= h in two dimensions (None: empty)."""
+    scale = tol * max(1.0, float(np.max(np.abs(h))))
+    if np.all(G @ r <= h + scale):
+        return r.copy()
+    best, best_d = None, math.inf
+    norms = np.einsum('ij,ij->i', G, G)
+    for i in range(len(h)):            # on one row: the projection onto its line
+        if norms[i] <= 0.0:
+            continue
+        u = r - (G[i] @ r - h[i]) / norms[i] * G[i]
+        d = float(np.sum((u - r) ** 2))
+        if d < best_d and np.all(G @ u <= h + scale):
+            best, best_d = u, d
+    for i in range(len(h)):            # on two rows: their intersection
+        for j in range(i + 1, len(h)):
+            A = G[[i, j]]
+            det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+            if abs(det) <= 1e-12 * max(1.0, norms[i], norms[j]):
+                continue
+            u = np.linalg.solve(A, h[[i, j]])
+            d = float(np.sum((u - r) ** 2))
+            if d < best_d and np.all(G @ u <= h + scale):
+                best, best_d = u, d
+    return best

@@ -106,6 +106,7 @@ class MeasurementSupervisor:
         self._fast_run = 0      # measurements in a row closer than half the sensor's period
         self.fast_warned = False
         self._spacings: deque[int] = deque(maxlen=SPACING_WINDOW)   # between stamps [ns]
+        self._spacing_ns = self.sensor_ns   # the spacing _solve_due allows for (cached)
         self.max_gap_ns = int(round(max_gap * 1e9))
         self.jump_samples = int(jump_samples)
         self.nis_threshold = float(nis_threshold)
@@ -154,11 +155,7 @@ class MeasurementSupervisor:
         x = np.asarray(x, float).reshape(-1)
         if effort is not None:
             effort = np.asarray(effort, float).reshape(-1)
-        if not np.all(np.isfinite(x)) or (effort is not None and not np.all(np.isfinite(effort))):
-            raise self.reject('nonfinite', 'NaN or Inf in the joint state', arrival_ns)
-        if (np.any(np.abs(x[:2]) > ABSURD_ANGLE) or np.any(np.abs(x[2:]) > ABSURD_SPEED)
-                or (effort is not None and np.any(np.abs(effort) > ABSURD_EFFORT))):
-            raise self.reject('absurd', f'implausible joint state {_short(x)}', arrival_ns)
+        self._check_values(x, effort, arrival_ns)
         ahead = stamp_ns - arrival_ns
         if ahead > FUTURE_PERIODS * self.period_ns:
             raise self.reject('future', f"stamp {ahead * 1e-9:.3f} s ahead of this node's "
@@ -193,9 +190,23 @@ class MeasurementSupervisor:
         self.next_solve_ns = stamp_ns + self.period_ns
         return Solved(self.loop.sample(x, stamp_ns * 1e-9, effort), stamp_ns, False)
 
+    def _check_values(self, x: np.ndarray, effort: np.ndarray | None, arrival_ns: int) -> None:
+        """Reject NaN or Inf ('nonfinite') and values no real arm gets to ('absurd')."""
+        ax = np.abs(x)
+        ae = None if effort is None else np.abs(effort)
+        # one comparison each (NaN fails every one of them): the usual case decided at once
+        if (ax[:2].max(initial=0.0) <= ABSURD_ANGLE and ax[2:].max(initial=0.0) <= ABSURD_SPEED
+                and (ae is None or ae.max(initial=0.0) <= ABSURD_EFFORT)):
+            return
+        if not np.all(np.isfinite(x)) or (effort is not None and not np.all(np.isfinite(effort))):
+            raise self.reject('nonfinite', 'NaN or Inf in the joint state', arrival_ns)
+        raise self.reject('absurd', f'implausible joint state {_short(x)}', arrival_ns)
+
     def _note_spacing(self, spacing_ns: int) -> None:
         """Say once when the measurements come much faster than the parameters say."""
         self._spacings.append(spacing_ns)
+        if len(self._spacings) == self._spacings.maxlen:
+            self._spacing_ns = min(self.sensor_ns, int(np.median(self._spacings)))
         self._fast_run = self._fast_run + 1 if spacing_ns < self.sensor_ns // 2 else 0
         if self._fast_run >= FAST_SAMPLES and not self.fast_warned:
             self.fast_warned = True
@@ -211,11 +222,8 @@ class MeasurementSupervisor:
         if self.next_solve_ns is None:
             return True
         # half the sensor's period early is still the sample (jitter); the period the stamps
-        # show when a sensor is faster than the parameters say
-        spacing = self.sensor_ns
-        if len(self._spacings) == self._spacings.maxlen:
-            spacing = min(spacing, int(np.median(self._spacings)))
-        return stamp_ns >= self.next_solve_ns - spacing // 2
+        # show when a sensor is faster than the parameters say (kept by _note_spacing)
+        return stamp_ns >= self.next_solve_ns - self._spacing_ns // 2
 
     def _check_continuity(self, x: np.ndarray, effort: np.ndarray | None, stamp_ns: int,
                           arrival_ns: int) -> str | None:
