@@ -105,6 +105,12 @@ NEAR_BOUND = 1e-3
 CHECK_TOL = 1e-9
 # the QP reasons the QP in u_0 alone may answer (u_0's torque bounds switching)
 FIRST_STAGE_REASONS = ('bound at x_pred', 'linear law reaches a bound')
+# HPIPM for the feedback QP: its mode 'speed_abs' (no scaled residuals, fewer safeguards)
+# took 7 IPM iterations (median, max 12) on 155 closed-loop feedback QPs (far and near
+# objects, 10 Hz) against 8 (max 15) in 'robust', 0.23 against 0.33 ms, du_0 within 1.4e-4
+# N m of robust's (p95; max 0.03 N m, well inside the Gauss-Newton QP's own error); the
+# iteration limit bounds the time, a QP stopped there counts as failed (the clipped law)
+FEEDBACK_QP_OPTIONS = {**HPIPM_OPTIONS, 'mode': 'speed_abs', 'iter_max': 30}
 
 
 @dataclass
@@ -304,8 +310,8 @@ class FeedbackLaw:
     def qp(self, rate: bool) -> FeedbackQp:
         """Return the QP of the problem with (rate) or without the torque-rate weight."""
         if rate not in self._qps:
-            stage_qp = StageQp(self.ocp, rate, 'gauss-newton', 'hpipm', dict(HPIPM_OPTIONS),
-                               self.jit)
+            stage_qp = StageQp(self.ocp, rate, 'gauss-newton', 'hpipm',
+                               dict(FEEDBACK_QP_OPTIONS), self.jit)
             self._qps[rate] = FeedbackQp(stage_qp)
         return self._qps[rate]
 

@@ -20,8 +20,7 @@ the on-arrival scheme does; both are counted.
 
 from __future__ import annotations
 
-import copy
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 import math
 import time
 
@@ -161,7 +160,7 @@ class AdvancedStep:
         self._fed = (prep, x_c, est, method)
         u = self._to_input(prep, est, u)
         self.paths[path] = self.paths.get(path, 0) + 1
-        step = copy.copy(prep.step)     # (dataclasses.replace: several times slower)
+        step = _copied(prep.step)
         step.u, step.path, step.preparation_s = u, path, prep.seconds
         step.prediction_error = math.sqrt(float(dx @ dx))
         step.feedback_s = time.perf_counter() - t0
@@ -206,7 +205,7 @@ class AdvancedStep:
                 self.paths[step.path] -= 1      # the correction it replaces
             self.paths['whip-qp'] = self.paths.get('whip-qp', 0) + 1
             self.whip_qps += 1
-        out = copy.copy(step)
+        out = _copied(step)
         out.u, out.path = u, 'whip-qp'
         out.feedback_s = step.feedback_s + time.perf_counter() - t0
         return out
@@ -216,3 +215,10 @@ class AdvancedStep:
         self.arrival_solves += 1
         self.paths['solve'] = self.paths.get('solve', 0) + 1
         return self.controller.solve(est)
+
+
+def _copied(step: MpcStep) -> MpcStep:
+    """Return a shallow copy of a step (dataclasses.replace and copy.copy: several times slower)."""
+    out = object.__new__(MpcStep)
+    out.__dict__.update(step.__dict__)
+    return out

@@ -183,27 +183,31 @@ class SafetyMonitor:
 
 def _nearest_in_polygon(r: np.ndarray, G: np.ndarray, h: np.ndarray,
                         tol: float = 1e-9) -> np.ndarray | None:
-    """Return argmin |u - r| s.t. G u <= h in two dimensions (None: empty)."""
-    scale = tol * max(1.0, float(np.max(np.abs(h))))
-    if np.all(G @ r <= h + scale):
+    """Return argmin |u - r| s.t. G u <= h in two dimensions (None: empty); plain floats."""
+    rows = G.tolist()
+    hs = h.tolist()
+    r0, r1 = r.tolist()
+    scale = tol * max(1.0, max(abs(v) for v in hs))
+
+    def feasible(u0: float, u1: float) -> bool:
+        return all(a * u0 + b * u1 <= c + scale for (a, b), c in zip(rows, hs))
+
+    if feasible(r0, r1):
         return r.copy()
+    candidates = []
+    for (a, b), c in zip(rows, hs):             # on one row: the projection onto its line
+        n2 = a * a + b * b
+        if n2 > 0.0:
+            t = (a * r0 + b * r1 - c) / n2
+            candidates.append((r0 - t * a, r1 - t * b))
+    for i, ((a, b), c) in enumerate(zip(rows, hs)):   # on two rows: their corner
+        for (e, f), g in zip(rows[i + 1:], hs[i + 1:]):
+            det = a * f - b * e
+            if abs(det) > 1e-12 * max(1.0, a * a + b * b, e * e + f * f):
+                candidates.append(((c * f - b * g) / det, (a * g - c * e) / det))
     best, best_d = None, math.inf
-    norms = np.einsum('ij,ij->i', G, G)
-    for i in range(len(h)):            # on one row: the projection onto its line
-        if norms[i] <= 0.0:
-            continue
-        u = r - (G[i] @ r - h[i]) / norms[i] * G[i]
-        d = float(np.sum((u - r) ** 2))
-        if d < best_d and np.all(G @ u <= h + scale):
-            best, best_d = u, d
-    for i in range(len(h)):            # on two rows: their intersection
-        for j in range(i + 1, len(h)):
-            A = G[[i, j]]
-            det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
-            if abs(det) <= 1e-12 * max(1.0, norms[i], norms[j]):
-                continue
-            u = np.linalg.solve(A, h[[i, j]])
-            d = float(np.sum((u - r) ** 2))
-            if d < best_d and np.all(G @ u <= h + scale):
-                best, best_d = u, d
-    return best
+    for u0, u1 in candidates:
+        d = (u0 - r0) ** 2 + (u1 - r1) ** 2
+        if d < best_d and feasible(u0, u1):
+            best, best_d = (u0, u1), d
+    return None if best is None else np.array(best)
