@@ -49,3 +49,24 @@ def test_the_filter_assumes_ekf_measurement_std_or_else_noise_std():
     assert 0 < _first_gain(told) < 0.5 * _first_gain(sensor)
     # an empty list is unset too
     assert Settings.from_dict({'ekf_measurement_std': []}) == plain
+
+
+def test_innovation_nis_of_the_angles_equals_the_matrix_form():
+    """The closed-form chi-square of two components equals (r' S^-1 r) over them."""
+    est = StateEstimator.from_settings(Settings())   # z = [x, d, g]: H = [I 0]
+    est.correct(np.array([0.1, -0.2, 0.3, 0.4]))
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        A = rng.normal(size=(est.n, est.n))
+        P = A @ A.T * 1e-2 + np.eye(est.n) * 1e-3
+        x = rng.normal(size=est.n)
+        z = rng.normal(size=4)
+        for comp in ((0, 1), (2, 3), (1, 3)):
+            idx = np.array(comp)
+            r = (z - x[:4])[idx]
+            S = (P[:4, :4] + est.R)[np.ix_(idx, idx)]
+            ref = float(r @ np.linalg.solve(S, r))
+            assert abs(est.innovation_nis(z, (x, P), comp) - ref) <= 1e-10 * max(1.0, ref)
+        full = z - x[:4]
+        ref = float(full @ np.linalg.solve(P[:4, :4] + est.R, full))
+        assert abs(est.innovation_nis(z, (x, P)) - ref) <= 1e-10 * max(1.0, ref)

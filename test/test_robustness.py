@@ -408,20 +408,75 @@ def test_loop_brakes_before_the_torque_whips_link_2():
     np.testing.assert_allclose(out.step.u, loop.safety.brake(x))
 
 
-def test_a_feedback_correction_that_would_whip_a_link_is_solved_again():
-    """Advanced-step: a corrected torque the model says spins link 2 is replaced by a solve."""
+def _whipping_loop():
+    """A loop past its first sample at a falling arm, prepared for t = 0.1 s."""
     from arm2dof_mpc.control.loop.control_loop import ControlLoop
 
     s = load_settings(CONFIG / 'default.yaml', deterministic=True, **EXACT)
     loop = ControlLoop(s)
     x = np.array([3.53, 0.50, 0.12, 2.09])
-    first = loop.sample(x, 0.0).step
-    whip = dataclasses.replace(first, u=np.array([-10.0, 10.0]), path='qp')
-    loop.advanced.feedback = lambda estimate, t: whip
+    first = loop.sample(x, 0.0)
+    loop.published(first, 0.0)
+    loop.prepare(0.1)
+    feedback = loop.advanced.feedback
+
+    def whipping(estimate, t):             # the prepared feedback, with a torque that whips
+        return dataclasses.replace(feedback(estimate, t), u=np.array([-10.0, 10.0]))
+
+    loop.advanced.feedback = whipping
+    return loop, x
+
+
+def _arm_torque(loop, u):
+    est = loop.estimator
+    return (1.0 + est.tau_gain) * u + est.tau_error   # what the arm gets
+
+
+def test_a_feedback_correction_that_would_whip_a_link_is_answered_in_bounded_time():
+    """Advanced-step: a corrected torque the model says spins link 2 gets a QP step, no solve."""
+    loop, x = _whipping_loop()
+    solves, arrivals = loop.controller.solves, loop.advanced.arrival_solves
+    out = loop.sample(x, 0.1)
+    assert out.step.path == 'whip-qp' and loop.advanced.whip_qps == 1
+    assert loop.advanced.arrival_solves == arrivals and loop.controller.solves == solves
+    assert loop.advanced.paths['whip-qp'] == 1 and loop.safety.stops == 0
+    assert np.all(np.abs(out.step.u) <= 10.0) and not np.allclose(out.step.u, [-10.0, 10.0])
+    assert loop.safety.whip_speed(loop.estimator.x, _arm_torque(loop, out.step.u), 0.1) is None
+    np.testing.assert_array_equal(loop.controller.u_prev, out.step.u)   # noted as applied
+
+
+def test_a_whip_no_bounded_step_holds_is_solved_on_arrival():
+    """When neither the QP step nor any torque within the limits holds it: a solve, counted."""
+    loop, x = _whipping_loop()
+    loop.advanced.bounded_step = lambda step: None          # no QP step
+    loop.safety.speed_limited = lambda *args: None          # no torque within the limits
     before = loop.advanced.arrival_solves
     out = loop.sample(x, 0.1)
     assert out.step.path == 'solve' and loop.advanced.arrival_solves == before + 1
-    assert loop.safety.stops == 0 and not np.allclose(out.step.u, whip.u)
-    est = loop.estimator
-    tau = (1.0 + est.tau_gain) * out.step.u + est.tau_error   # what the arm gets
-    assert loop.safety.whip_speed(est.x, tau, 0.1) is None
+    assert loop.safety.stops == 0 and not np.allclose(out.step.u, [-10.0, 10.0])
+    assert loop.safety.whip_speed(loop.estimator.x, _arm_torque(loop, out.step.u), 0.1) is None
+
+
+def test_speed_limited_is_the_nearest_torque_within_the_limit():
+    """SafetyMonitor.speed_limited against a brute-force grid; None where no torque holds."""
+    from arm2dof_mpc.control.loop.safety import SafetyMonitor
+
+    s = load_settings(CONFIG / 'default.yaml')
+    mon = SafetyMonitor.from_settings(s)
+    x = np.array([2.67, -0.2, 0.39, -1.77])
+    gain, offset = np.array([1.1, 0.9]), np.array([0.3, -0.2])
+    u_ref = np.array([9.97, -2.0])
+    u = mon.speed_limited(x, u_ref, gain, offset, 0.1, 2.5)
+    grid = np.stack(np.meshgrid(np.linspace(-10, 10, 201), np.linspace(-10, 10, 201)),
+                    -1).reshape(-1, 2)
+
+    def speeds(v):
+        return mon.whip_speed(x, gain * v + offset, 0.1) or 0.0
+
+    mon.limits = dataclasses.replace(mon.limits, trip_speed=2.5 + 1e-6)   # whip_speed's test
+    assert speeds(u_ref) > 2.5 and speeds(u) == 0.0
+    ok = np.array([speeds(v) == 0.0 for v in grid])
+    nearest = np.min(np.sum((grid[ok] - u_ref) ** 2, 1))
+    assert np.sum((u - u_ref) ** 2) <= nearest + 1e-4
+    fast = np.array([2.0, 1.0, 0.0, 40.0])   # link 2 far beyond what 10 N m stops in 0.1 s
+    assert mon.speed_limited(fast, u_ref, gain, offset, 0.1, 2.5) is None

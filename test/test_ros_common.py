@@ -69,6 +69,25 @@ def test_bad_joint_states(msg, kind):
     assert info.value.kind == kind
 
 
+def test_in_order_fast_path_matches_the_general_one():
+    """The joints in order (the usual message) give what the reordering path gives."""
+    msg = _js(['joint1', 'joint2'], [1.0, 2.0], [3.0, 4.0], [5.0, 6.0])
+    other = _js(['joint2', 'joint1'], [2.0, 1.0], [4.0, 3.0], [6.0, 5.0])
+    a, b = joint_state_to_arrays(msg), joint_state_to_arrays(other)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+    x = a[0]
+    x[0] = 99.0                       # a fresh array each time, not the message's storage
+    assert list(msg.position) == [1.0, 2.0]
+
+
+def test_command_written_into_a_given_message():
+    """torque_to_command with `out` fills that message (no new one) with the torque."""
+    out = Float64MultiArray()
+    assert torque_to_command(np.array([1.5, -2.0]), out) is out
+    assert list(out.data) == [1.5, -2.0]
+    assert list(torque_to_command([0.25, 0.5], out).data) == [0.25, 0.5]
+
+
 def test_arrays_to_joint_state_checks_sizes():
     """Wrong state or effort sizes are refused."""
     with pytest.raises(ValueError, match='state has 3'):

@@ -85,6 +85,7 @@ class MpcNode(Node):
                          reliability=ReliabilityPolicy.RELIABLE)
         out = output_qos()   # 100 kept for a reader that lags (a stalled recorder)
         self.command_pub = self.create_publisher(Float64MultiArray, COMMANDS, out)
+        self._command = Float64MultiArray(data=[0.0, 0.0])   # refilled for every command
         self.estimate_pub = self.create_publisher(JointState, '~/estimated_state', out)
         self.plan_pub = self.create_publisher(JointTrajectory, '~/predicted_trajectory', out)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, out)
@@ -159,11 +160,11 @@ class MpcNode(Node):
 
     def _publish(self, solved: Solved, t_start: float, now_ns: int) -> None:
         """Publish the torque of a solve, then the rest; then prepare the next sample's plan."""
+        self.command_pub.publish(torque_to_command(solved.sample.step.u, self._command))
+        solve_ms = (time.perf_counter() - t_start) * 1e3
         sample, stamp_ns = solved.sample, solved.stamp_ns
         step = sample.step
         self.stop_reported = False
-        self.command_pub.publish(torque_to_command(step.u))
-        solve_ms = (time.perf_counter() - t_start) * 1e3
         self.supervisor.published(solved, self.get_clock().now().nanoseconds)
         xhat = sample.x_hat
         self.solve_ms.append(solve_ms)
