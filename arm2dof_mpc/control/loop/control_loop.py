@@ -88,7 +88,9 @@ class Lookahead:
         if self._at is not None and self._at[0] == t:   # the check's, then the update's
             return self._at[1], self._at[2]
         eps = t - self.t
-        out = self.x + self.rate * eps, self.P + est.process_noise(max(eps, 0.0), self.x)
+        # (no process noise over a step back in time: the covariance as it was)
+        P = self.P + est.process_noise(eps, self.x) if eps > 0.0 else self.P.copy()
+        out = self.x + self.rate * eps, P
         self._at = (t, *out)
         return out
 
