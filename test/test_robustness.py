@@ -409,7 +409,7 @@ def test_loop_brakes_before_the_torque_whips_link_2():
 
 
 def _whipping_loop():
-    """A loop past its first sample at a falling arm, prepared for t = 0.1 s."""
+    """Return a loop past its first sample at a falling arm, prepared for t = 0.1 s."""
     from arm2dof_mpc.control.loop.control_loop import ControlLoop
 
     s = load_settings(CONFIG / 'default.yaml', deterministic=True, **EXACT)

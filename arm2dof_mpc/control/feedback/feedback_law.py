@@ -425,7 +425,7 @@ class FeedbackLaw:
         return self._qps[sens.stage_qp.rate].solve(sens, dx, self.u0_idx)
 
     def real_time_step(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
-        """Return u_0 of one real-time iteration from the prepared solution at x_hat (None: failed)."""
+        """Return u_0 of one real-time iteration from the prepared solution at x_hat (or None)."""
         self._qp_data(sens)
         x = np.asarray(x_hat, float).reshape(NX)
         du0, _ = self._qps[sens.stage_qp.rate].real_time_step(sens, x, self.u0_idx)

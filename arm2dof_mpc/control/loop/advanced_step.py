@@ -218,7 +218,7 @@ class AdvancedStep:
 
 
 def _copied(step: MpcStep) -> MpcStep:
-    """Return a shallow copy of a step (dataclasses.replace and copy.copy: several times slower)."""
+    """Return a shallow copy of a step (dataclasses.replace, copy.copy: several times slower)."""
     out = object.__new__(MpcStep)
     out.__dict__.update(step.__dict__)
     return out
