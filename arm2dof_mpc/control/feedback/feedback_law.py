@@ -87,6 +87,7 @@ Pure numpy + casadi; no ROS.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import math
 import time
 
 from arm2dof_mpc.control.feedback.sensitivity import box_qp, StageSensitivity
@@ -361,7 +362,7 @@ class FeedbackLaw:
         t0 = time.perf_counter()
         dx = np.asarray(x_hat, float).reshape(NX) - sens.x_pred
         tmax = self.tau_max
-        if not np.all(np.isfinite(dx)):
+        if not np.isfinite(dx).all():
             u = sens.u0.copy()
             return u, {'path': 'clip', 'reason': 'non-finite x_hat', 't_s': _since(t0),
                        't_qp_s': 0.0}
@@ -390,11 +391,12 @@ class FeedbackLaw:
         """Why the linear law may not hold for dx ('' when it does)."""
         if not sens.ok:
             return 'no sensitivity'
-        if np.any(sens.u0_at_bound):
+        if sens.u0_at_bound.any():
             return 'bound at x_pred'
-        if np.any(np.abs(u_lin) >= self.tau_max - self.near_bound):
+        if np.abs(u_lin).max() >= self.tau_max - self.near_bound:
             return 'linear law reaches a bound'
-        if sens.chk_A is not None and np.any(sens.chk_A @ dx > sens.chk_b + CHECK_TOL):
+        if sens.chk_A is not None and (sens.chk_A @ dx - sens.chk_b).max(
+                initial=-math.inf) > CHECK_TOL:
             return 'active-set change predicted'
         return ''
 

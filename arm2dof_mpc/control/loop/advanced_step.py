@@ -29,7 +29,7 @@ from arm2dof_mpc.control.estimation.estimate import as_estimate, Estimate
 from arm2dof_mpc.control.feedback.feedback_law import Sensitivity
 from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
 from arm2dof_mpc.control.mpc.variants import Variant
-from arm2dof_mpc.control.mpc.warm_start import is_jump
+from arm2dof_mpc.control.mpc.warm_start import JUMP_ANGLE, JUMP_SPEED
 import numpy as np
 
 __all__ = ['AdvancedStep', 'PreparedPlan']
@@ -146,9 +146,9 @@ class AdvancedStep:
             return self.on_arrival(est)
         x_c = x.copy()
         x_c[:2] -= prep.turns
-        if is_jump(x_c, prep.x_pred):
-            return self.on_arrival(est)
         dx = x_c - prep.x_pred
+        if _jumped(dx):
+            return self.on_arrival(est)
         mpc = self.controller
         method = ''
         if prep.sensitivity is not None:
@@ -222,3 +222,11 @@ def _copied(step: MpcStep) -> MpcStep:
     out = object.__new__(MpcStep)
     out.__dict__.update(step.__dict__)
     return out
+
+
+def _jumped(dx: np.ndarray) -> bool:
+    """warm_start.is_jump of x = x_ref + dx, in plain floats (on the feedback path)."""
+    a1, a2, w1, w2 = dx.tolist()
+    turn = 2.0 * math.pi
+    return (max(abs((a1 + math.pi) % turn - math.pi), abs((a2 + math.pi) % turn - math.pi))
+            > JUMP_ANGLE or max(abs(w1), abs(w2)) > JUMP_SPEED)
