@@ -161,6 +161,7 @@ def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
     assert info['path'] == 'qp' and info['qp_method'] == 'hpipm', info
     assert np.abs(u_qp - exact_qp(far.law, prep, x_hat)).max() < 0.1   # Gauss-Newton: close
     prep.h_nz = np.full_like(prep.h_nz, np.nan)
+    far.law.qp(prep.stage_qp.rate).loaded = None   # HPIPM's data loaded again from prep
     u, info = far.law.feedback(prep, x_hat)
     assert info['path'] == 'clip' and 'QP failed' in info['reason'], info
     np.testing.assert_allclose(u, np.clip(info['u_lin'], -10, 10))

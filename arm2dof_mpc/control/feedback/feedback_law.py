@@ -208,6 +208,9 @@ class FeedbackQp:
     def __init__(self, stage_qp: StageQp) -> None:
         self.stage_qp = stage_qp
         self.hpipm = stage_qp.hpipm
+        # the Sensitivity whose H, g, J and row bounds are in HPIPM's data now (the latest
+        # prepared one, until a real-time step or another Sensitivity's QP overwrites them)
+        self.loaded: Sensitivity | None = None
 
     def linearise(self, z, p, lam_c):
         """QP data (H and J nonzeros, gradient, constraint values) at z: fresh arrays."""
@@ -230,15 +233,21 @@ class FeedbackQp:
         lbz[qp.zx0] = ubz[qp.zx0] = z[qp.zx0]
         sens.lbx = np.maximum(lbz - z, -QP_INF)
         sens.ubx = np.minimum(ubz - z, QP_INF)
+        d = qp.qp_data             # (H, g and J are there from the linearisation)
+        np.maximum(sens.lba, -QP_INF, out=d['lba'])
+        np.minimum(sens.uba, QP_INF, out=d['uba'])
+        self.loaded = sens
 
     def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray) -> int:
         """Solve the prepared QP with these bounds; HPIPM's status (0: converged)."""
         d = self.stage_qp.qp_data
-        d['h'][:] = sens.h_nz
-        d['g'][:] = sens.g
-        d['a'][:] = sens.a_nz
-        np.maximum(sens.lba, -QP_INF, out=d['lba'])
-        np.minimum(sens.uba, QP_INF, out=d['uba'])
+        if self.loaded is not sens:
+            d['h'][:] = sens.h_nz
+            d['g'][:] = sens.g
+            d['a'][:] = sens.a_nz
+            np.maximum(sens.lba, -QP_INF, out=d['lba'])
+            np.minimum(sens.uba, QP_INF, out=d['uba'])
+            self.loaded = sens
         d['lbx'][:] = lbx
         d['ubx'][:] = ubx
         status, _ = self.hpipm.solve()
@@ -255,6 +264,7 @@ class FeedbackQp:
         qp = self.stage_qp
         z = sens.z.copy()
         z[qp.zx0] = x
+        self.loaded = None
         _, c = qp.linearise(z, sens.p, sens.lam_c)   # H, g, J written where HPIPM reads
         d = qp.qp_data
         np.maximum(qp.lbc - c, -QP_INF, out=d['lba'])
