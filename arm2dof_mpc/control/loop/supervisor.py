@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 import math
+import statistics
 from typing import Any
 
 from arm2dof_mpc.config import Settings
@@ -205,8 +206,8 @@ class MeasurementSupervisor:
     def _note_spacing(self, spacing_ns: int) -> None:
         """Say once when the measurements come much faster than the parameters say."""
         self._spacings.append(spacing_ns)
-        if len(self._spacings) == self._spacings.maxlen:
-            self._spacing_ns = min(self.sensor_ns, int(np.median(self._spacings)))
+        if len(self._spacings) == self._spacings.maxlen:   # (statistics: no numpy call)
+            self._spacing_ns = min(self.sensor_ns, int(statistics.median(self._spacings)))
         self._fast_run = self._fast_run + 1 if spacing_ns < self.sensor_ns // 2 else 0
         if self._fast_run >= FAST_SAMPLES and not self.fast_warned:
             self.fast_warned = True
