@@ -167,23 +167,6 @@ def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
     np.testing.assert_allclose(u, np.clip(info['u_lin'], -10, 10))
 
 
-def test_real_time_step_is_the_qp_to_first_order(far):
-    """One real-time iteration at x_hat: u_0 at x_pred, and the prepared QP's answer nearby."""
-    res, prep = far.prepared(HOLD)
-    u_at = far.law.real_time_step(prep, prep.x_pred)
-    np.testing.assert_allclose(u_at, prep.u0, atol=1e-5)
-    data = prep.h_nz.copy(), prep.lba.copy(), prep.lbx.copy()
-    for scale in (1e-3, 1e-2):
-        x_hat = prep.x_pred + scale * np.array([1.0, -1.0, 2.0, 3.0])
-        u_rti = far.law.real_time_step(prep, x_hat)
-        u_qp = far.law.solve_qp(prep, x_hat)
-        # both first-order in dx: they differ by O(dx^2)
-        assert np.abs(u_rti - u_qp).max() < 50.0 * scale ** 2 + 1e-6, (scale, u_rti, u_qp)
-    # the prepared data stay what they were (the feedback QP still starts from them)
-    for a, b in zip(data, (prep.h_nz, prep.lba, prep.lbx)):
-        np.testing.assert_array_equal(a, b)
-
-
 def test_weak_and_active_set_bookkeeping(near):
     """Near objects mid swing: clearance / speed rows active, sizes consistent."""
     res, prep = near.prepared(SWING_NEAR)

@@ -150,8 +150,6 @@ class Sensitivity:
     uba: np.ndarray | None = field(default=None, repr=False)
     lbx: np.ndarray | None = field(default=None, repr=False)
     ubx: np.ndarray | None = field(default=None, repr=False)
-    z: np.ndarray | None = field(default=None, repr=False)        # the solution, stage-wise
-    lam_c: np.ndarray | None = field(default=None, repr=False)    # its row multipliers
 
 
 @dataclass
@@ -209,7 +207,7 @@ class FeedbackQp:
         self.stage_qp = stage_qp
         self.hpipm = stage_qp.hpipm
         # the Sensitivity whose H, g, J and row bounds are in HPIPM's data now (the latest
-        # prepared one, until a real-time step or another Sensitivity's QP overwrites them)
+        # prepared one, until another Sensitivity's QP is solved)
         self.loaded: Sensitivity | None = None
 
     def linearise(self, z, p, lam_c):
@@ -225,7 +223,6 @@ class FeedbackQp:
         lam_c = np.zeros(qp.nc)
         lam_c[qp.c_orig] = lam_g[qp.g_of_c]
         sens.stage_qp = qp
-        sens.z, sens.lam_c = z, lam_c
         sens.h_nz, sens.g, sens.a_nz, c = self.linearise(z, p, lam_c)
         sens.lba = np.ascontiguousarray(qp.lbc - c)
         sens.uba = np.ascontiguousarray(qp.ubc - c)
@@ -252,33 +249,6 @@ class FeedbackQp:
         d['ubx'][:] = ubx
         status, _ = self.hpipm.solve()
         return status
-
-    def real_time_step(self, sens: Sensitivity, x: np.ndarray, u0_idx: np.ndarray):
-        """
-        du_0 of one real-time iteration: the QP linearised at the prepared solution with x_0 = x.
-
-        The first stage's dynamics and rows are linearised at the state itself (the gap
-        they leave is closed by the QP); one linearisation and one HPIPM call, bounded time.
-        (None, why) when HPIPM did not converge. The prepared data stay as they were.
-        """
-        qp = self.stage_qp
-        z = sens.z.copy()
-        z[qp.zx0] = x
-        self.loaded = None
-        _, c = qp.linearise(z, sens.p, sens.lam_c)   # H, g, J written where HPIPM reads
-        d = qp.qp_data
-        np.maximum(qp.lbc - c, -QP_INF, out=d['lba'])
-        np.minimum(qp.ubc - c, QP_INF, out=d['uba'])
-        d['lbx'][:] = sens.lbx       # lbz - z: z moved on x_0 only, fixed there (dz_0 = 0)
-        d['ubx'][:] = sens.ubx
-        d['lbx'][qp.zx0] = d['ubx'][qp.zx0] = 0.0
-        status, _ = self.hpipm.solve()
-        dz = self.hpipm.dz
-        if not np.all(np.isfinite(dz)):
-            return None, 'non-finite'
-        if status != 0:
-            return None, f'HPIPM status {status}'
-        return dz[qp.z_of_w[u0_idx]] + (z - sens.z)[qp.z_of_w[u0_idx]], ''
 
     def solve(self, sens: Sensitivity, dx: np.ndarray, u0_idx: np.ndarray):
         """du_0 of the QP with dz_0 = dx, or (None, why) when HPIPM did not converge."""
@@ -435,13 +405,6 @@ class FeedbackLaw:
         """du_0 of the HPIPM QP with dz_0 = dx, or (None, why) when it did not converge."""
         self._qp_data(sens)   # (prepared already by prepare(); a Sensitivity made elsewhere)
         return self._qps[sens.stage_qp.rate].solve(sens, dx, self.u0_idx)
-
-    def real_time_step(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
-        """Return u_0 of one real-time iteration from the prepared solution at x_hat (or None)."""
-        self._qp_data(sens)
-        x = np.asarray(x_hat, float).reshape(NX)
-        du0, _ = self._qps[sens.stage_qp.rate].real_time_step(sens, x, self.u0_idx)
-        return None if du0 is None else np.clip(sens.u0 + du0, -self.tau_max, self.tau_max)
 
     def solve_qp(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
         """Return u_0* + du_0 of the QP at x_hat (whatever the path rule says), None on failure."""

@@ -182,17 +182,18 @@ class AdvancedStep:
         """
         Answer a feedback correction that would whip a link in bounded time (counted).
 
-        One real-time iteration at the state of the last feedback: the QP of the prepared
-        solution linearised with x_0 there (HPIPM, the speed rows in it), instead of a
-        solve on arrival; None when there is none (no prepared sensitivity, HPIPM failed).
+        The QP of the prepared linearisation over the horizon at the state of the last
+        feedback (HPIPM, the speed rows in it), instead of a solve on arrival; None when
+        there is none to solve (no prepared sensitivity, the correction was that QP
+        already, it failed).
         """
         if self._fed is None:
             return None
         t0 = time.perf_counter()
-        prep, x_c, est, _ = self._fed
-        if prep.sensitivity is None:
+        prep, x_c, est, method = self._fed
+        if prep.sensitivity is None or method == 'hpipm':
             return None
-        u = prep.variant.law().real_time_step(prep.sensitivity, x_c)
+        u = prep.variant.law().solve_qp(prep.sensitivity, x_c)
         if u is None:
             return None
         return self.with_torque(step, self._to_input(prep, est, u), t0)
