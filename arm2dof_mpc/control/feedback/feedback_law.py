@@ -64,10 +64,10 @@ At dx = 0 its solution is dz = 0 with the NLP's multipliers, for either Hessian.
 exact Lagrangian Hessian its du0 equals K dx while the active set stays, but it may be
 nonconvex after an active-set change (HPIPM then runs to its iteration limit). The law uses
 the Gauss-Newton (cost) Hessian: PSD, bounded iterations, no failures measured, accuracy on
-the QP path within about 10 % of the exact one. HPIPM is called through a prebuilt
-FunctionBuffer on numpy arrays (no DM conversions) and judged by its own return status
-(readable through the buffer). Its data are built on the first HPIPM call for a prepared
-solution (most preparations never need them).
+the QP path within about 10 % of the exact one. HPIPM is called directly on numpy arrays
+(control/solvers/hpipm.py) and judged by its own return status. Its data (the linearisation,
+0.1-0.4 ms at N = 20) are built in prepare(), off the path from measurement to torque, so
+that a feedback costs at most one HPIPM call.
 
 Parts: `ActiveSet` (the active set at a solution), `StageSensitivity`
 (control/feedback/sensitivity.py: the KKT data and its solve, and the rows of the check),
@@ -78,8 +78,8 @@ Use (loop/advanced_step.py runs it in the loop): one FeedbackLaw per MultipleSho
 (per problem variant of the MPC, control/mpc/variants.py); after a torque is applied, predict
 the estimate to the next sample, solve the NLP there, prepare(); at the measurement,
 feedback(prep, x_hat) with x_hat in the solve's (centred) angles. prepare() and feedback()
-use separate CasADi buffers (the KKT functions; the linearisation and the QP), so one thread
-may prepare while another feeds back; two prepares or two feedbacks must not run at once.
+share the QP's buffers (prepare linearises into them, feedback loads the prepared data and
+solves): call them from one thread.
 
 Pure numpy + casadi; no ROS.
 """
@@ -87,6 +87,7 @@ Pure numpy + casadi; no ROS.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import math
 import time
 
 from arm2dof_mpc.control.feedback.sensitivity import box_qp, StageSensitivity
@@ -105,6 +106,12 @@ NEAR_BOUND = 1e-3
 CHECK_TOL = 1e-9
 # the QP reasons the QP in u_0 alone may answer (u_0's torque bounds switching)
 FIRST_STAGE_REASONS = ('bound at x_pred', 'linear law reaches a bound')
+# HPIPM for the feedback QP: its mode 'speed_abs' (no scaled residuals, fewer safeguards)
+# took 7 IPM iterations (median, max 12) on 155 closed-loop feedback QPs (far and near
+# objects, 10 Hz) against 8 (max 15) in 'robust', 0.23 against 0.33 ms, du_0 within 1.4e-4
+# N m of robust's (p95; max 0.03 N m, well inside the Gauss-Newton QP's own error); the
+# iteration limit bounds the time, a QP stopped there counts as failed (the clipped law)
+FEEDBACK_QP_OPTIONS = {**HPIPM_OPTIONS, 'mode': 'speed_abs', 'iter_max': 30}
 
 
 @dataclass
@@ -199,6 +206,9 @@ class FeedbackQp:
     def __init__(self, stage_qp: StageQp) -> None:
         self.stage_qp = stage_qp
         self.hpipm = stage_qp.hpipm
+        # the Sensitivity whose H, g, J and row bounds are in HPIPM's data now (the latest
+        # prepared one, until another Sensitivity's QP is solved)
+        self.loaded: Sensitivity | None = None
 
     def linearise(self, z, p, lam_c):
         """QP data (H and J nonzeros, gradient, constraint values) at z: fresh arrays."""
@@ -220,15 +230,21 @@ class FeedbackQp:
         lbz[qp.zx0] = ubz[qp.zx0] = z[qp.zx0]
         sens.lbx = np.maximum(lbz - z, -QP_INF)
         sens.ubx = np.minimum(ubz - z, QP_INF)
+        d = qp.qp_data             # (H, g and J are there from the linearisation)
+        np.maximum(sens.lba, -QP_INF, out=d['lba'])
+        np.minimum(sens.uba, QP_INF, out=d['uba'])
+        self.loaded = sens
 
     def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray) -> int:
         """Solve the prepared QP with these bounds; HPIPM's status (0: converged)."""
         d = self.stage_qp.qp_data
-        d['h'][:] = sens.h_nz
-        d['g'][:] = sens.g
-        d['a'][:] = sens.a_nz
-        np.maximum(sens.lba, -QP_INF, out=d['lba'])
-        np.minimum(sens.uba, QP_INF, out=d['uba'])
+        if self.loaded is not sens:
+            d['h'][:] = sens.h_nz
+            d['g'][:] = sens.g
+            d['a'][:] = sens.a_nz
+            np.maximum(sens.lba, -QP_INF, out=d['lba'])
+            np.minimum(sens.uba, QP_INF, out=d['uba'])
+            self.loaded = sens
         d['lbx'][:] = lbx
         d['ubx'][:] = ubx
         status, _ = self.hpipm.solve()
@@ -275,8 +291,8 @@ class FeedbackLaw:
     def qp(self, rate: bool) -> FeedbackQp:
         """Return the QP of the problem with (rate) or without the torque-rate weight."""
         if rate not in self._qps:
-            stage_qp = StageQp(self.ocp, rate, 'gauss-newton', 'hpipm', dict(HPIPM_OPTIONS),
-                               self.jit)
+            stage_qp = StageQp(self.ocp, rate, 'gauss-newton', 'hpipm',
+                               dict(FEEDBACK_QP_OPTIONS), self.jit)
             self._qps[rate] = FeedbackQp(stage_qp)
         return self._qps[rate]
 
@@ -290,7 +306,9 @@ class FeedbackLaw:
         p = np.ascontiguousarray(p, float).ravel()
         sens = self._prepare_stage(w, lam_x, lam_g, p)
         sens.w, sens.lam_g, sens.p = w, lam_g, p     # the QP data come from these
-        sens.t_sens_s = sens.t_s = time.perf_counter() - t0
+        sens.t_sens_s = time.perf_counter() - t0
+        self._qp_data(sens)   # here, not in the feedback: its time stays bounded
+        sens.t_s = time.perf_counter() - t0
         return sens
 
     def base(self, w, p, act: ActiveSet, ok: bool, K: np.ndarray) -> Sensitivity:
@@ -324,7 +342,7 @@ class FeedbackLaw:
         t0 = time.perf_counter()
         dx = np.asarray(x_hat, float).reshape(NX) - sens.x_pred
         tmax = self.tau_max
-        if not np.all(np.isfinite(dx)):
+        if not np.isfinite(dx).all():
             u = sens.u0.copy()
             return u, {'path': 'clip', 'reason': 'non-finite x_hat', 't_s': _since(t0),
                        't_qp_s': 0.0}
@@ -353,11 +371,12 @@ class FeedbackLaw:
         """Why the linear law may not hold for dx ('' when it does)."""
         if not sens.ok:
             return 'no sensitivity'
-        if np.any(sens.u0_at_bound):
+        if sens.u0_at_bound.any():
             return 'bound at x_pred'
-        if np.any(np.abs(u_lin) >= self.tau_max - self.near_bound):
+        if np.abs(u_lin).max() >= self.tau_max - self.near_bound:
             return 'linear law reaches a bound'
-        if sens.chk_A is not None and np.any(sens.chk_A @ dx > sens.chk_b + CHECK_TOL):
+        if sens.chk_A is not None and (sens.chk_A @ dx - sens.chk_b).max(
+                initial=-math.inf) > CHECK_TOL:
             return 'active-set change predicted'
         return ''
 
@@ -374,13 +393,17 @@ class FeedbackLaw:
             return None
         return np.clip(sens.u0 + du0, -tmax, tmax)
 
-    def _solve_qp(self, sens: Sensitivity, dx: np.ndarray):
-        """du_0 of the HPIPM QP with dz_0 = dx, or (None, why) when it did not converge."""
-        if sens.stage_qp is None:        # the QP data, on the first call for this solution
+    def _qp_data(self, sens: Sensitivity) -> None:
+        """Linearise the HPIPM QP at the prepared solution (once per Sensitivity)."""
+        if sens.stage_qp is None:
             t0 = time.perf_counter()
             rate = bool(np.any(self.ocp.layout.get(sens.p, 'r_rate') != 0))
             self.qp(rate).prepare(sens, sens.w, sens.lam_g, sens.p)
             sens.t_qp_data_s = time.perf_counter() - t0
+
+    def _solve_qp(self, sens: Sensitivity, dx: np.ndarray):
+        """du_0 of the HPIPM QP with dz_0 = dx, or (None, why) when it did not converge."""
+        self._qp_data(sens)   # (prepared already by prepare(); a Sensitivity made elsewhere)
         return self._qps[sens.stage_qp.rate].solve(sens, dx, self.u0_idx)
 
     def solve_qp(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
