@@ -48,7 +48,7 @@ NOISES = {'paper': {}, 'none': {'noise_std': [0.0] * 4}}
 FAST = {'rate_hz': 50.0, 'dt': 0.02, 'horizon': 100, 'deadline': 0.02, 'solve_budget': 0.015}
 TARGETS = {'ipopt': 'median <= 5 ms, p95 <= 12 ms, max < 40 ms',
            'rti': 'median <= 0.5 ms, max <= 3 ms, reach within 0.3 s of ipopt, clearance >= 0',
-           'sqp': 'reach within 0.1 s of ipopt (the same solution), median below ipopt\'s'}
+           'sqp': "reach within 0.1 s of ipopt (the same solution), median below ipopt's"}
 
 
 def log(msg: str) -> None:
@@ -305,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--quick', action='store_true',
                     help='3 seeds, N up to 80, 2 fast-loop seeds, no JIT variants')
     ap.add_argument('--backends', default='ipopt,fatrop,rti,sqp')
-    ap.add_argument('--no-jit', action='store_true', help='skip the ipopt+jit, rti+jit, sqp+jit rows')
+    ap.add_argument('--no-jit', action='store_true',
+                    help='skip the ipopt+jit, rti+jit, sqp+jit rows')
     ap.add_argument('--duration', type=float, default=10.0, help='closed-loop seconds')
     ap.add_argument('--sections', default='closed,fast,open,scaling',
                     help='comma list of closed, fast, open, scaling')
