@@ -67,8 +67,6 @@ STAT_SCALE = 100.0   # SqpTolerances: IPOPT's objective scaling of this problem'
 # line search (RtiSolver._line_search): IPOPT's filter constants against the current iterate
 ARMIJO, FILTER_GAMMA, ALPHA_MIN = 1e-4, 1e-5, 1e-3
 CUT = 'Maximum_WallTime_Exceeded'
-TRUNCATED_VIOL = 1e-3   # a cut warm SQP's iterate is kept when its rows hold to this (or as
-#                         well as at the start of the solve)
 H_MAX_FACTOR = 1e4   # the largest violation a step may reach: 1e4 max(1, h at the start)
 
 
@@ -362,12 +360,12 @@ class RtiSolver:
         """
         SQP iterations with a filter line search until a stopping test holds.
 
-        A warm solve cut by its wall time after at least one step, its rows violated no
-        more than TRUNCATED_VIOL or than at the start, returns its last iterate as a usable
-        plan ('sqp_truncated': real-time iteration's plan, with more steps; at 50 Hz,
-        N = 100 the first 12 samples of a noisy swing-up were cut with their rows violated
-        by more than 1e-3, and fell back to the shifted initial plan sample after sample);
-        a cut cold solve is a failure (the caller falls back to the shifted plan).
+        A warm solve cut by its wall time after at least one step returns its last iterate
+        as a usable plan ('sqp_truncated': real-time iteration's plan, with more steps;
+        keeping it only while its rows held to 1e-3, or as well as at its start, left 62-72
+        samples of a noisy 50 Hz swing-up on the shifted plan on a slow machine, and the
+        reach 2.24 -> 2.6 s); a cut cold solve is a failure (the caller falls back to the
+        shifted plan).
         """
         tol = SqpTolerances.of(self.tol)
         self._longest = 0.0     # the longest iteration so far [s] (the wall-time forecast)
@@ -375,7 +373,6 @@ class RtiSolver:
         acceptable_run = 0   # consecutive iterations that met the acceptable level
         bounds = (lbz, ubz)
         f, c = qp.linearise(z, p, lam_c, lam_z, bounds)
-        h_start = float(qp.res[1])
         filt: list[tuple[float, float]] = []      # the filter: (h, f) pairs to improve on
         h_max = H_MAX_FACTOR * max(1.0, float(qp.h[0]))   # IPOPT's theta_max
         step = math.inf
@@ -389,8 +386,7 @@ class RtiSolver:
             status = self._stop(res, tol, step, acceptable_run, iters, t0)
             if status is not None:
                 ok = status in ('Solve_Succeeded', 'Solved_To_Acceptable_Level')
-                if not ok and warm and iters >= 1 and status == CUT and res[1] <= max(
-                        TRUNCATED_VIOL, h_start):
+                if not ok and warm and iters >= 1 and status == CUT:
                     status, ok = 'sqp_truncated', True
                 return self._result(qp, z, lam_z, lam_c, f, c.copy(), status, ok, iters, t0)
             t_iter = time.perf_counter()
