@@ -31,10 +31,10 @@ GAUSS_NEWTON_ITER = 15
 FAST_SHARE = 0.3  # part of solve_budget the Gauss-Newton attempt may use
 SETUP_MAX_ITER = 500  # the unbudgeted solve that prepares the first warm start
 # advanced-step: the share of the preparation budget its solve may take; the rest of the
-# preparation (the feedback law's sensitivity, the EKF prediction) took 1.4 ms median and
-# 3.2 ms at most of the 12 ms at 50 Hz, N = 100 (60 s, sqp): with the whole budget for the
-# solve, 14 of 3000 preparations overran it
-PREPARATION_SOLVE_SHARE = 0.75
+# preparation (the feedback law's sensitivity and QP data, the EKF prediction) took 2.4 ms
+# median, 4.4 ms p99 and 6.8 ms at most of the 12 ms at 50 Hz, N = 100 (60 s, sqp): with the
+# whole budget for the solve 14 of 3000 preparations overran it, with 75 % 1-2
+PREPARATION_SOLVE_SHARE = 0.65
 
 
 def make_solver(ocp: MultipleShooting, backend: str, **kw: Any) -> Solver:
