@@ -279,9 +279,8 @@ class TimingSettings:
                      choices=SCHEMES, used_by='mpc')
     preparation_budget: float = _p(0.0, 'float', 's',
                                    'advanced-step: wall-time budget of the preparation (its '
-                                   'solve gets 65 % of it, the feedback law\'s sensitivity the '
-                                   'rest) (0: 0.6 / rate_hz); beyond it the shifted previous '
-                                   'plan',
+                                   'solve gets 65 % of it, the feedback sensitivity the rest) '
+                                   '(0: 0.6 / rate_hz); beyond it the shifted previous plan',
                                    low=0.0, used_by='mpc')
     deadline: float = _p(0.1, 'float', 's', 'control deadline, measurement arrival to command',
                          low=0.0, low_open=True, used_by='mpc')

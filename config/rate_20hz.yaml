@@ -49,7 +49,7 @@
     rate_hz: 20.0  # [Hz] sample rate: the controller period and the EKF step, and the sensor's (sim_node, simulate) unless sensor_rate_hz is set
     sensor_rate_hz: 0.0  # [Hz] the sensor's own rate, an integer multiple of rate_hz: sim_node and simulate measure this often, the EKF fuses every measurement and the controller still solves at rate_hz (a faster encoder than the controller; 0: rate_hz)
     scheme: advanced-step  # [-] advanced-step: the plan is solved for the predicted next state between samples, a measurement gets the sensitivity (or QP) correction at once; on-arrival: the solve runs when the measurement arrives
-    preparation_budget: 0.0  # [s] advanced-step: wall-time budget of the preparation (its solve gets 65 % of it, the feedback law's sensitivity the rest) (0: 0.6 / rate_hz); beyond it the shifted previous plan
+    preparation_budget: 0.0  # [s] advanced-step: wall-time budget of the preparation (its solve gets 65 % of it, the feedback sensitivity the rest) (0: 0.6 / rate_hz); beyond it the shifted previous plan
     deadline: 0.05  # [s] control deadline, measurement arrival to command
     delay_compensation: true  # [-] solve from the estimate predicted by the measured computation delay
     transport_delay: 0.0  # [s] simulate only: each torque reaches the plant this long after the controller computed it (emulates a ROS system; the controller knows it, as its own delay)
