@@ -26,9 +26,14 @@ from ros_probe import CONFIG
 # of 60 %) keeps the controller's own failures out of the picture (solves limited by
 # iterations only were tried: under load a cold solve then blocked mpc_node for up to 0.9 s
 # and the arm fell at once)
+# and the arm fell at once). The measurements reach mpc_node through the test's own relay
+# (the witness, in this pytest process): under the suite's load it delivered a burst's
+# neighbours up to 0.4 s late (2 of 2 fresh-clone runs: "no valid measurement for 0.5 / 0.7 s"
+# after a burst of 3 bad samples, nothing dropped), so the outage limit is 0.8 s here
 SETTINGS = load_settings(CONFIG)
 SETTINGS = SETTINGS.replace(solve_budget=SETTINGS.timing.deadline,
-                            preparation_budget=0.85 / SETTINGS.timing.rate_hz)
+                            preparation_budget=0.85 / SETTINGS.timing.rate_hz,
+                            max_measurement_gap=0.8)
 UPRIGHT_WAIT = 120.0  # [s] swing-up (or a new one after a fall) on a loaded machine
 RUN_TIMEOUT = 120.0   # [s] generous bound of a wait for solves of a freshly started mpc_node
 PAUSE_SAMPLES = 10    # good samples solved on between two faults (about 1 s at 10 Hz)
@@ -120,8 +125,8 @@ def test_bad_measurements_rejected_per_kind(upright):
     statuses = system.witness.statuses(MEASUREMENT_DIAG_NAME, t0, end)
     levels = {st.level for _, st in statuses}
     # a burst of 3 bad samples is 0.3 s without a valid one: ERROR (> max_measurement_gap
-    # 0.5 s) only when at least two more went missing around it (dropped under load, or real
-    # outliers of an arm the faults disturbed)
+    # 0.8 s here) only when at least two more went missing around it (dropped under load, or
+    # real outliers of an arm the faults disturbed) and the relay was late besides
     assert WARN in levels, why
     assert ERROR not in levels or dropped + extra_outliers >= 2, why + '\n' + '\n'.join(
         sorted({st.message for _, st in statuses if st.level == ERROR}))
@@ -145,8 +150,9 @@ def test_flood_of_bad_measurements(upright):
 
 def test_short_gap_coasts_on_the_prediction(upright):
     """0.2 s without measurements (+ a period < max_measurement_gap): coast, no stop."""
-    # 0.2 s leaves 0.3 s to max_measurement_gap (0.5 s) for the samples a loaded machine
-    # delays or drops around the gap (0.3 s left 0.2 s: a fresh clone at load 3 saw 0.5 s)
+    # 0.2 s leaves 0.6 s to max_measurement_gap (0.8 s here) for the samples a loaded machine
+    # delays or drops around the gap (with 0.5 s, 0.3 s left 0.2 s: a fresh clone at load 3
+    # saw 0.5 s)
     res = fh.gap_case(upright, 0.2, SETTINGS.supervisor.max_measurement_gap)
     assert res.ok, res.line()
     assert res.bad_commands == 0
