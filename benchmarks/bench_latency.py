@@ -7,7 +7,7 @@ Per round: the bare reference (two minimal rclpy processes, arm2dof_tools.bare_r
 JointState at the config's rate answered by a Float64MultiArray with no computation, the same
 QoS and transport), then sim_node, mpc_node and the recorder as real processes (the `arm2dof
 demo` machinery, private DDS domain) for 10 s. Both report the measurement stamp -> command
-arrival at the sim. Targets (issue 13): median <= bare median + 1 ms, p99 <= bare p99 + 3 ms.
+arrival at the sim. Targets (issue 32): median <= bare median + 0.5 ms, p99 <= bare p99 + 2 ms.
 `--rate 20` / `--rate 50` take config/rate_20hz.yaml / rate_50hz.yaml (the 2 s horizon at
 that rate; 50 Hz is compiled: run `arm2dof simulate` with it once first, so that mpc_node
 finds its compiled functions in the cache instead of compiling for minutes).
@@ -33,8 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE_CONFIGS = {10: 'default.yaml', 20: 'rate_20hz.yaml', 50: 'rate_50hz.yaml'}
-MEDIAN_MARGIN_MS = 1.0   # the system's median may exceed the bare relay's by this
-P99_MARGIN_MS = 3.0
+MEDIAN_MARGIN_MS = 0.5   # the system's median may exceed the bare relay's by this (issue 32)
+P99_MARGIN_MS = 2.0
 
 
 def _stamp_ns(msg) -> int:

@@ -203,3 +203,62 @@ def test_overrunning_preparation_is_counted():
     assert 'fallback' in set(res.columns['path'][:-1])
     tau = np.column_stack([res.columns['tau1'], res.columns['tau2']])[:-1].astype(float)
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= s.problem.tau_max)
+
+
+def _runs_with_and_without_arrival_path(monkeypatch, cfg: str, seeds, seconds: float, **over):
+    """Simulate each seed with the arrival path, and with every sample the general way."""
+    s = load_settings(CONFIG / f'{cfg}.yaml', **DETERMINISTIC, **over)
+    taken = []
+    fast = ControlLoop._arrival_sample
+
+    def counted(self, z, t, u):
+        out = fast(self, z, t, u)
+        taken.append(out is not None)
+        return out
+
+    monkeypatch.setattr(ControlLoop, '_arrival_sample', counted)
+    with_path = [simulate(s, seed, seconds).columns for seed in seeds]
+    monkeypatch.setattr(ControlLoop, '_arrival', lambda self, z, t, u: None)
+    general = [simulate(s, seed, seconds).columns for seed in seeds]
+    return with_path, general, taken
+
+
+@pytest.mark.parametrize('cfg, over', [('default', {}), ('near_obstacles', {}),
+                                       ('default', {'ekf_torque_error': False})],
+                         ids=['default', 'near', 'no-torque-error'])
+def test_arrival_path_gives_the_general_paths_closed_loop(monkeypatch, cfg, over):
+    """The one-call arrival path: the same torques and estimates, on most samples."""
+    with_path, general, taken = _runs_with_and_without_arrival_path(
+        monkeypatch, cfg, (0, 1), 6.0, **over)
+    n = len(with_path) * (len(with_path[0]['t']) - 1)
+    taken = taken[:n]      # (the general runs call it too: it returns None there)
+    assert sum(taken) > 0.4 * n, f'{sum(taken)} of {n} samples on the arrival path'
+    for a, b in zip(with_path, general):
+        assert list(a['path'][:-1]) == list(b['path'][:-1])
+        for col in ('tau1', 'tau2', 'est_theta1', 'est_theta2', 'est_omega1', 'est_omega2',
+                    'est_tau_error1'):
+            np.testing.assert_allclose(a[col][:-1].astype(float), b[col][:-1].astype(float),
+                                       atol=1e-5, rtol=0, err_msg=col)
+
+
+def test_arrival_path_innovation_test_equals_the_estimators():
+    """The supervisor's innovation test from the arrival path equals the estimator's."""
+    s = load_settings(CONFIG / 'default.yaml', **DETERMINISTIC)
+    loop = ControlLoop(s)
+    plant = make_plant(s, 3)
+    T = 1.0 / s.timing.rate_hz
+    seen = 0
+    for k in range(30):
+        t, z = k * T, plant.measure()
+        if k:
+            fast = loop.innovation_nis(z, t, plant.u, (0, 1))
+            u_t = np.asarray(plant.u, float)
+            general = loop.estimator.innovation_nis(z, loop._predicted(t, u_t), (0, 1))
+            assert fast == pytest.approx(general, rel=1e-9, abs=1e-12)
+            seen += loop._arrival(z, t, plant.u) is not None
+        sample = loop.sample(z, t, plant.u)
+        plant.set_torque(sample.step.u)
+        loop.published(sample, t)
+        loop.prepare(t + T)
+        plant.advance(T)
+    assert seen > 10

@@ -26,8 +26,9 @@ from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import plan_markers
 from arm2dof_mpc.ros.messages import (arrays_to_joint_state, ns_to_stamp, read_joint_state,
                                       torque_to_command)
-from arm2dof_mpc.ros.node_common import declare_settings, LogThrottle, output_qos, spin_node
-from arm2dof_mpc.ros.publisher_watch import TopicWatch
+from arm2dof_mpc.ros.node_common import (clock_ns, declare_settings, IdleTask, LogThrottle,
+                                         output_qos, spin_node)
+from arm2dof_mpc.ros.publisher_watch import CHECK_PERIOD, TopicWatch
 from arm2dof_mpc.topics import (COMMANDS, DIAG_KEYS, DIAG_NAME, DIAGNOSTICS, JOINT_NAMES,
                                 JOINT_STATES, MEASUREMENT_DIAG_NAME, MPC_NODE, MPC_READY, SIM_NODE)
 from builtin_interfaces.msg import Duration
@@ -94,7 +95,8 @@ class MpcNode(Node):
         self.state_sub = self.create_subscription(JointState, JOINT_STATES,
                                                   self.joint_state_callback, qos)
         # a second /joint_states publisher, from the graph on a timer of its own
-        self.publisher_watch = TopicWatch(self, self.state_sub, preferred=SIM_NODE)
+        self.publisher_watch = TopicWatch(self, self.state_sub, preferred=SIM_NODE, period=None)
+        self.graph_check = IdleTask(self, CHECK_PERIOD, self.publisher_watch.check)
         self.watchdog = self.create_timer(1.0 / s.timing.rate_hz, self.watchdog_callback)
         # objects, target and weights at run time: re-parameterised, never rebuilt
         self.add_on_set_parameters_callback(parameters_callback(
@@ -108,21 +110,21 @@ class MpcNode(Node):
     def joint_state_callback(self, msg: JointState) -> None:
         """Check the measurement, estimate, solve, publish the torque; the deadline runs here."""
         t_arrival = time.perf_counter()
-        now_ns = self.get_clock().now().nanoseconds
+        t_ns = clock_ns(self)
         try:
             x, effort, stamp_ns = read_joint_state(msg, JOINT_NAMES)
         except MessageError as exc:
-            self.supervisor.reject(exc.kind, str(exc), now_ns)
-            self._coast(t_arrival, now_ns, COAST_ON_REJECT_PERIODS)
+            self.supervisor.reject(exc.kind, str(exc), t_ns)
+            self._coast(t_arrival, t_ns, COAST_ON_REJECT_PERIODS)
             return
         try:
-            solved = self.supervisor.measurement(x, effort, stamp_ns, now_ns)
+            solved = self.supervisor.measurement(x, effort, stamp_ns, t_ns)
         except MessageError:  # counted by the supervisor; solve on the prediction instead
-            self._coast(t_arrival, now_ns, COAST_ON_REJECT_PERIODS)
+            self._coast(t_arrival, t_ns, COAST_ON_REJECT_PERIODS)
             return
-        self._log_events(now_ns)
+        self._log_events(t_ns)
         if solved is not None:   # None: fused between the solves (a faster sensor)
-            self._publish(solved, t_arrival, now_ns)
+            self._publish(solved, t_arrival, t_ns)
 
     def watchdog_callback(self) -> None:
         """Coast on the prediction while a measurement is overdue; ERROR once stopped."""
@@ -190,6 +192,7 @@ class MpcNode(Node):
                 f'preparation took {prep_s * 1e3:.1f} ms > its budget '
                 f'{self.settings.preparation_time * 1e3:g} ms '
                 f'({self.loop.advanced.preparation_overruns} overruns)')
+        self.graph_check.idle(now_ns)   # the graph once a second, away from the samples
 
     def _measurement_status(self, now_ns: int) -> DiagnosticStatus:
         """Return the measurement status: the supervisor's counters, foreign publishers."""

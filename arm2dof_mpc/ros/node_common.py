@@ -12,6 +12,7 @@ import gc
 import math
 import re
 import sys
+import time
 from typing import Any, Callable, Sequence
 
 from arm2dof_mpc.config import check_retired, check_value, param_specs, Settings
@@ -33,6 +34,17 @@ SAMPLE_HISTORY = 100
 
 # parameters that rclpy declares itself or that belong to ROS 2 mechanisms, never "unknown"
 _ROS_OWNED = re.compile(r'^(use_sim_time|start_type_description_service|qos_overrides\..*)$')
+
+
+def clock_ns(node: Any) -> int:
+    """
+    Return the node's clock now [ns]: ROS time (sim time when use_sim_time), else system time.
+
+    Without a time source overriding it a node's ROS clock is the system clock, read here
+    without building an rclpy Time (0.07 ms on a cold core, on the measurement's path).
+    """
+    clock = node.get_clock()
+    return clock.now().nanoseconds if clock.ros_time_is_active else time.time_ns()
 
 
 def sample_qos() -> Any:
@@ -252,6 +264,37 @@ def _rcl_message(exc: BaseException) -> str:
     text = ' '.join(str(exc).split())
     text = re.sub(r', at /\S+:\d+', '', text)
     return text
+
+
+class IdleTask:
+    """
+    Run `fn` about every `period` s in the node's idle time, right after its sample's work.
+
+    The owner calls `idle` when a sample's work is done (the command sent, the next plan
+    prepared): fn then runs well away from the next sample, where on a timer of its own it
+    fell on a sample now and then (every second for a 1 s timer made with the 10 Hz sample
+    timer: 1-2 ms on that sample's latency). A timer of half the period runs fn only when
+    `idle` was not called for 1.25 periods (no samples flowing).
+    """
+
+    def __init__(self, node: Any, period: float, fn: Callable[[], Any]) -> None:
+        self.node = node
+        self.period_ns = int(period * 1e9)
+        self.fn = fn
+        self.last_ns: int | None = None
+        self.timer = node.create_timer(period / 2, self._fallback)
+
+    def idle(self, t_ns: int) -> None:
+        """Run fn if a period has passed since it last ran (t_ns: the node's clock now)."""
+        if self.last_ns is None or t_ns - self.last_ns >= self.period_ns:
+            self.last_ns = t_ns
+            self.fn()
+
+    def _fallback(self) -> None:
+        t_ns = clock_ns(self.node)
+        if self.last_ns is None or t_ns - self.last_ns >= 1.25 * self.period_ns:
+            self.last_ns = t_ns
+            self.fn()
 
 
 class LogThrottle:

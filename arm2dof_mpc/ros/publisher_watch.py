@@ -128,11 +128,11 @@ class TopicWatch:
     Watch the publishers of a subscription's topic from the graph, on a timer of its own.
 
     `preferred` is the node name (no namespace) of the usual counterpart, looked for in this
-    node's namespace.
+    node's namespace. `period` None: no timer (the owner calls `check`, e.g. by an IdleTask).
     """
 
     def __init__(self, node: Any, subscription: Any, preferred: str | None = None,
-                 period: float = CHECK_PERIOD) -> None:
+                 period: float | None = CHECK_PERIOD) -> None:
         self.node = node
         self.topic = subscription.topic_name  # as resolved and remapped
         ns = node.get_namespace().rstrip('/')
@@ -142,7 +142,7 @@ class TopicWatch:
         self._count: int | None = None
         self._checks = 0
         self._unresolved = 0   # checks in a row that found a publisher without its node name
-        self.timer = node.create_timer(period, self.check)
+        self.timer = node.create_timer(period, self.check) if period is not None else None
 
     def check(self) -> None:
         """Count the publishers; read their nodes when the count changed; log what changed."""

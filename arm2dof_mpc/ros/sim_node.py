@@ -11,9 +11,9 @@ from arm2dof_mpc.errors import MessageError
 from arm2dof_mpc.ros.live_params import parameters_callback
 from arm2dof_mpc.ros.markers import sim_markers
 from arm2dof_mpc.ros.messages import arrays_to_joint_state, command_to_torque, ns_to_stamp
-from arm2dof_mpc.ros.node_common import (declare_settings, LogThrottle, output_qos, sample_qos,
-                                         spin_node)
-from arm2dof_mpc.ros.publisher_watch import TopicWatch
+from arm2dof_mpc.ros.node_common import (declare_settings, IdleTask, LogThrottle, output_qos,
+                                         sample_qos, spin_node)
+from arm2dof_mpc.ros.publisher_watch import CHECK_PERIOD, TopicWatch
 from arm2dof_mpc.sim.plant import make_plant, plant_arm
 from arm2dof_mpc.topics import (COMMANDS, DIAGNOSTICS, GROUND_TRUTH, JOINT_STATES, MPC_NODE,
                                 SIM_COUNTERS, SIM_DIAG_NAME, SIM_NODE, SIM_READY)
@@ -27,6 +27,9 @@ from visualization_msgs.msg import MarkerArray
 
 __all__ = ['SimNode', 'main']
 DIAG_PERIOD = 1.0  # [s] how often the sim reports its counters on /diagnostics
+# [s] a sample this late after the instant the plant was integrated to takes the state along
+# the slope over this interval past it (then integrates exactly)
+AHEAD_SLOPE_S = 0.002
 LATENCY_WINDOW = 20000  # commands kept for the latency statistics (over half an hour at 10 Hz)
 
 
@@ -55,15 +58,19 @@ class SimNode(Node):
         self.command_sub = self.create_subscription(
             Float64MultiArray, COMMANDS, self.command_callback, 10)
         # a second command publisher, from the graph on a timer of its own
-        self.publisher_watch = TopicWatch(self, self.command_sub, preferred=MPC_NODE)
+        self.publisher_watch = TopicWatch(self, self.command_sub, preferred=MPC_NODE, period=None)
         self.reset_srv = self.create_service(Trigger, '~/reset', self.reset_callback)
         self.sim_ns = self._now_ns()     # the plant state is the true state at this instant
-        self._ahead: tuple | None = None  # (plant snapshot, sim_ns) before integrating ahead
+        # (plant snapshot, sim_ns, (t, x, slope) there) before integrating ahead
+        self._ahead: tuple | None = None
         self.command_ns: int | None = None  # arrival of the last valid command
+        self._truth: tuple | None = None  # (x, u, stamp) of the sample not yet published
         self.timer = self.create_timer(1.0 / s.sensor_rate, self.tick_callback)
         # the objects can move at run time (markers; the bag's clearance reads them back)
         self.add_on_set_parameters_callback(parameters_callback(self, 'sim'))
-        self.diag_timer = self.create_timer(DIAG_PERIOD, self.diag_callback)
+        # the graph check and the counters once a second, in the idle time after a command
+        self.idle_tasks = [IdleTask(self, CHECK_PERIOD, self.publisher_watch.check),
+                           IdleTask(self, DIAG_PERIOD, self.diag_callback)]
         self.get_logger().info(
             f'{SIM_READY} {s.sensor_rate:g} Hz from x0 = {list(s.problem.initial_state)}, '
             f'noise std {list(s.plant.noise_std)}, seed {s.plant.seed}, command timeout '
@@ -90,7 +97,7 @@ class SimNode(Node):
     def _integrate(self, t_ns: int) -> None:
         if t_ns < self.sim_ns and self._ahead is not None:
             # integrated ahead (see _integrate_ahead) past a new event: back to the snapshot
-            snap, self.sim_ns = self._ahead
+            snap, self.sim_ns, _ = self._ahead
             self.plant.restore(snap)
         self._ahead = None
         if t_ns <= self.sim_ns:
@@ -105,16 +112,38 @@ class SimNode(Node):
 
     # ---- callbacks ----
     def tick_callback(self) -> None:
-        """Sample: integrate up to now, publish the noisy and the true joint states."""
+        """Sample: integrate up to now, publish the noisy state; the true one after."""
         now = self._now_ns()
-        self._advance_to(now)
+        line = self._ahead[2] if self._ahead is not None else None
+        late_s = (now - line[0]) * 1e-9 if line is not None else -1.0
         u = self.plant.u.copy()
-        self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
-        self.truth_pub.publish(arrays_to_joint_state(self.plant.x, u, now))
-        self.marker_pub.publish(sim_markers(self.plant.x, self.arm, self.settings.obstacles,
-                                            ns_to_stamp(now)))
+        if 0.0 <= late_s <= AHEAD_SLOPE_S:
+            # integrated while idle up to the instant due (_integrate_ahead): the state now
+            # along its slope from there (within ~1e-4 of the integrated one for 2 ms, far
+            # below the noise) goes out at once; integrating the timer's lateness first held
+            # the message up by 0.5 ms. The plant is integrated up to now right after.
+            self.meas_pub.publish(arrays_to_joint_state(
+                self.plant.measure(line[1] + line[2] * late_s), u, now))
+            self._advance_to(now)
+        else:
+            self._advance_to(now)
+            self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
+        self._publish_truth()   # the previous sample's, if no command came after it
+        # the true state and markers of this sample go out after the command arrives (or at
+        # the next sample): built here they held the command's callback up by ~0.7 ms
+        self._truth = (self.plant.x.copy(), u, now)
         self.sample_ns = now
         self.counts['samples'] += 1
+
+    def _publish_truth(self) -> None:
+        """Publish the ground truth and markers of the last sample (once)."""
+        if self._truth is None:
+            return
+        x, u, stamp_ns = self._truth
+        self._truth = None
+        self.truth_pub.publish(arrays_to_joint_state(x, u, stamp_ns))
+        self.marker_pub.publish(sim_markers(x, self.arm, self.settings.obstacles,
+                                            ns_to_stamp(stamp_ns)))
 
     def command_callback(self, msg: Float64MultiArray) -> None:
         """Apply a valid command from its arrival on (zero-order hold); reject a bad one."""
@@ -143,26 +172,34 @@ class SimNode(Node):
         self.counts['commands'] += 1
         if self.sample_ns is not None:
             self.latencies.append((now - self.sample_ns) * 1e-6)
+        self._publish_truth()
         self._integrate_ahead()
+        for task in self.idle_tasks:
+            task.idle(now)
 
     def _integrate_ahead(self) -> None:
         """
-        Integrate now, while idle, up to the next sample under the torque just applied.
+        Integrate now, while idle, up to the next sample's instant under the torque just applied.
 
-        The sample then only integrates the timer's lateness before it is published (the
-        whole period took ~1 ms between the sample's stamp and its publication). A command
-        or reset before that instant rolls the plant back to the snapshot (_integrate).
+        The sample then takes the state at the instant it is taken along the slope from
+        there (AHEAD_SLOPE_S on) without integrating first (integrating the period took ~1 ms
+        between the stamp and the message). A command or reset before that instant rolls the
+        plant back to the snapshot (_integrate).
         """
         wait_ns = self.timer.time_until_next_call()
         # None or huge when the timer is cancelled (shutting down): nothing to integrate
         if wait_ns is None or self.command_ns is None or not 0 < wait_ns <= self.period_ns:
             return
-        t_next = self.sim_ns + int(wait_ns)
+        t_next = self._now_ns() + int(wait_ns)
         if self.command_ns + self.timeout_ns <= t_next:  # the timeout comes first
             return
         snapshot = (self.plant.snapshot(), self.sim_ns)
         self._integrate(t_next)
-        self._ahead = snapshot
+        x_next, at_next = self.plant.x.copy(), self.plant.snapshot()
+        self.plant.advance(AHEAD_SLOPE_S)
+        slope = (self.plant.x - x_next) / AHEAD_SLOPE_S
+        self.plant.restore(at_next)
+        self._ahead = (*snapshot, (t_next, x_next, slope))
 
     def reset_callback(self, request: Trigger.Request, response: Trigger.Response
                        ) -> Trigger.Response:

@@ -55,8 +55,8 @@ class Plant(Protocol):
     def advance(self, duration: float) -> np.ndarray:
         """Integrate for `duration` seconds; return the true state."""
 
-    def measure(self) -> np.ndarray:
-        """Return a measurement of the state (true state + noise)."""
+    def measure(self, x: np.ndarray | None = None) -> np.ndarray:
+        """Return a measurement of the state (true state + noise; of x where given)."""
 
     def snapshot(self) -> Any:
         """Return what `restore` needs to put the plant back."""
@@ -194,9 +194,9 @@ class SimulatedArm:
         peak, self.peak = self.peak, np.abs(self.x[2:]).copy()
         return peak
 
-    def measure(self) -> np.ndarray:
-        """Return the true state plus independent Gaussian noise (std per state)."""
-        return self.x + self.rng.standard_normal(NX) * self.noise_std
+    def measure(self, x: np.ndarray | None = None) -> np.ndarray:
+        """Return the true state (or x) plus independent Gaussian noise (std per state)."""
+        return (self.x if x is None else x) + self.rng.standard_normal(NX) * self.noise_std
 
 
 def plant_arm(s: Settings) -> ArmParams:

@@ -32,7 +32,7 @@ from arm2dof_mpc.control.mpc.variants import Variant
 from arm2dof_mpc.control.mpc.warm_start import JUMP_ANGLE, JUMP_SPEED
 import numpy as np
 
-__all__ = ['AdvancedStep', 'PreparedPlan']
+__all__ = ['AdvancedStep', 'PreparedPlan', 'jumped']
 
 
 @dataclass
@@ -147,7 +147,7 @@ class AdvancedStep:
         x_c = x.copy()
         x_c[:2] -= prep.turns
         dx = x_c - prep.x_pred
-        if _jumped(dx):
+        if jumped(dx):
             return self.on_arrival(est)
         mpc = self.controller
         method = ''
@@ -162,6 +162,28 @@ class AdvancedStep:
         self.paths[path] = self.paths.get(path, 0) + 1
         step = _copied(prep.step)
         step.u, step.path, step.preparation_s = u, path, prep.seconds
+        step.prediction_error = math.sqrt(float(dx @ dx))
+        step.feedback_s = time.perf_counter() - t0
+        return step
+
+    @property
+    def prepared(self) -> PreparedPlan | None:
+        """Return the plan prepared for the next sample (None: it is solved on arrival)."""
+        return self._prepared
+
+    def linear_step(self, prep: PreparedPlan, u: np.ndarray, dx: np.ndarray,
+                    t0: float) -> MpcStep:
+        """
+        Return the step of `feedback` on its linear law, computed elsewhere (loop/arrival.py).
+
+        u: the command (the linear law's torque, converted as `_to_input` does), dx the
+        correction; the prepared plan is used up and the path counted, as by `feedback`.
+        """
+        self._prepared = self._fed = None
+        self.paths['linear'] = self.paths.get('linear', 0) + 1
+        self.controller.applied(u)
+        step = _copied(prep.step)
+        step.u, step.path, step.preparation_s = u, 'linear', prep.seconds
         step.prediction_error = math.sqrt(float(dx @ dx))
         step.feedback_s = time.perf_counter() - t0
         return step
@@ -225,7 +247,7 @@ def _copied(step: MpcStep) -> MpcStep:
     return out
 
 
-def _jumped(dx: np.ndarray) -> bool:
+def jumped(dx: np.ndarray) -> bool:
     """warm_start.is_jump of x = x_ref + dx, in plain floats (on the feedback path)."""
     a1, a2, w1, w2 = dx.tolist()
     turn = 2.0 * math.pi

@@ -26,9 +26,11 @@ from typing import Any
 from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimation.estimate import Estimate, Estimator, Segments
 from arm2dof_mpc.control.estimation.estimator import StateEstimator
-from arm2dof_mpc.control.loop.advanced_step import AdvancedStep
+from arm2dof_mpc.control.feedback.feedback_law import CHECK_TOL
+from arm2dof_mpc.control.loop.advanced_step import AdvancedStep, jumped
+from arm2dof_mpc.control.loop.arrival import ANGLES, ArrivalPath
 from arm2dof_mpc.control.loop.safety import SafetyMonitor
-from arm2dof_mpc.control.model import NU
+from arm2dof_mpc.control.model import NU, NX
 from arm2dof_mpc.control.mpc.controller import MpcController, MpcStep
 import numpy as np
 
@@ -115,6 +117,13 @@ class ControlLoop:
         self.advanced = (AdvancedStep(self.controller, settings)
                          if settings.timing.scheme == 'advanced-step' else None)
         self.safety = SafetyMonitor.from_settings(settings)
+        # advanced-step with the EKF: the usual sample in one function call (loop/arrival.py)
+        est = self.estimator
+        self.arrival = (ArrivalPath(est.n, est.R, self.safety.arm, self.period,
+                                    self.controller.tau_max, settings.optimiser.jit)
+                        if self.advanced is not None and isinstance(est, StateEstimator)
+                        and est.mode == 'ekf' and est.measurement.leading
+                        and est.measurement.size == NX else None)
         self.reset()
 
     def reset(self) -> None:
@@ -133,6 +142,8 @@ class ControlLoop:
         # taken; that measurement must be fused at its own time, before the switch.
         self.pending: list[tuple[float, np.ndarray]] = []
         self._lookahead: Lookahead | None = None   # advanced-step: made by prepare()
+        if self.arrival is not None:
+            self.arrival.disarm()
 
     def _segments(self, t: float, u_at_t=None) -> tuple[Segments, Any]:
         """Return [(duration, torque)] from t_est to t, and the torque acting at t."""
@@ -211,6 +222,9 @@ class ControlLoop:
         `u_applied`: the torque the arm reports acting at t (e.g. JointState.effort); default:
         the last torque this loop published.
         """
+        fast = self._arrival_sample(z, t, u_applied)
+        if fast is not None:
+            return fast
         u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
         est = self.estimator
         if self.t_est is not None and est.initialised:
@@ -231,6 +245,92 @@ class ControlLoop:
         estimate = self._estimate_at(x_solve)
         step = self._guarded(self._step(estimate, x_solve, t), estimate, x_hat, z, t0)
         return self._sample(x_hat, x_solve, step)
+
+    # ---- the usual advanced-step sample in one call (loop/arrival.py) ----
+    def _arm_arrival(self) -> None:
+        """Arm the arrival path with the plan just prepared and the prediction to its time."""
+        path = self.arrival
+        if path is None:
+            return
+        path.disarm()
+        look, prep = self._lookahead, self.advanced.prepared
+        est = self.estimator
+        if look is None or prep is None or prep.sensitivity is None or not est.initialised:
+            return
+        sens = prep.sensitivity
+        delayed = look.delay > 0
+        if not sens.ok or sens.u0_at_bound.any() or (delayed and look.x_delayed is None):
+            return
+        n = est.n
+        pe = prep.estimate
+        convert = pe is not None and self.settings.problem.plan_with_torque_error
+        path.arm((look, prep, self._basis()),
+                 [look.x, look.P.ravel(order='F'), look.rate,
+                  est.process_noise(1.0, look.x).ravel(order='F'),   # (linear in the time)
+                  look.x_delayed if delayed else np.zeros(n),
+                  look.A_delayed.ravel(order='F') if delayed else np.zeros(n * n),
+                  look.rate_delayed if delayed else np.zeros(n), [float(delayed)]],
+                 [prep.turns, prep.x_pred, sens.u0, np.asarray(sens.K, float).ravel(order='F'),
+                  pe.tau_error if convert else np.zeros(NU),
+                  pe.tau_gain if convert else np.zeros(NU), [float(convert)]])
+
+    def _arrival(self, z, t: float, u_applied) -> np.ndarray | None:
+        """Return the arrival path's outputs for z at t (None: not the sample it is armed for)."""
+        path = self.arrival
+        if path is None or path.token is None:
+            return None
+        last = path.last
+        if last is not None and last[0] is z and last[1] == t and last[2] is u_applied:
+            return last[3]      # (the supervisor's innovation test, then the sample)
+        look, prep, basis = path.token
+        adv = self.advanced
+        if (self._lookahead is not look or adv.prepared is not prep or self.safety.tripped
+                or (prep.t is not None and abs(prep.t - t) > adv.tolerance)
+                or look.delay != self.expected_delay):
+            return None
+        u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
+        if not look.near(t, self._segments(t, u_t)[1], self.period) or self._basis() != basis:
+            return None
+        out = path.evaluate(z, t - look.t)
+        path.last = (z, t, u_applied, out)
+        return out
+
+    def _arrival_sample(self, z, t: float, u_applied) -> LoopSample | None:
+        """
+        Take the sample on the arrival path, or None: the general way (nothing changed).
+
+        Only where the general path takes the linear law with nothing else to decide; then
+        the same updates: estimate, torques in force, safety count, the advanced step's.
+        """
+        t0 = time.perf_counter()
+        out = self._arrival(z, t, u_applied)
+        if out is None:
+            return None
+        at = self.arrival.at
+        trip = self.safety.limits.trip_speed
+        prep = self.arrival.token[1]
+        law, sens = prep.variant.law(), prep.sensitivity
+        dx, u_lin = out[at['dx']], out[at['u_lin']]
+        if ((trip > 0 and (out[at['speed']] > trip or out[at['whip']] > trip)) or jumped(dx)
+                or max(abs(u_lin[0]), abs(u_lin[1])) >= law.tau_max - law.near_bound
+                or (sens.chk_A is not None and sens.chk_b.size
+                    and (sens.chk_A @ dx - sens.chk_b).max() > CHECK_TOL)):
+            return None
+        est = self.estimator
+        n = est.n
+        self.u_applied = self._segments(t, None if u_applied is None else np.asarray(
+            u_applied, float).reshape(NU))[1].copy()
+        if self.pending:
+            self.pending = [p for p in self.pending if p[0] > t]
+        self.t_est = max(self.t_est, t)
+        z_hat = out[at['z_hat']]
+        est.z, est.Pz = z_hat, out[at['P_hat']].reshape(n, n, order='F')
+        est.last_innovation, est.last_nis = out[at['innovation']], float(out[at['nis']])
+        self.safety.check(z)      # below trip_speed: its count starts over, not tripped
+        self.arrival.disarm()
+        step = self.advanced.linear_step(prep, out[at['u']], dx, t0)
+        return LoopSample(z_hat[:NX].copy(), out[at['z_solve']][:NX], self.expected_delay, step,
+                          z_hat[NX:NX + NU] if n > NX else np.zeros(NU), est.last_nis)
 
     def _guarded(self, step: MpcStep, estimate: Estimate, x_hat: np.ndarray, z,
                  t0: float) -> MpcStep:
@@ -308,6 +408,7 @@ class ControlLoop:
         look = self._look_ahead(t)
         x = look.x_delayed if look.x_delayed is not None else look.x
         self.advanced.prepare(est.estimate_of(x, look.P, u_next=look.u), t)
+        self._arm_arrival()
         return time.perf_counter() - t0
 
     def _look_ahead(self, t: float) -> Lookahead:
@@ -348,6 +449,7 @@ class ControlLoop:
         x = est.state_part(est.correct(z)).copy()
         if self._lookahead is not None and self._lookahead.t > t:
             self._look_ahead(self._lookahead.t)   # the next sample's prediction, from here
+            self._arm_arrival()
         return x
 
     def innovation_nis(self, z, t: float, u_applied=None, components=None) -> float | None:
@@ -362,6 +464,10 @@ class ControlLoop:
         est = self.estimator
         if self.t_est is None or not est.initialised or est.mode != 'ekf':
             return None
+        if components is not None and tuple(components) == ANGLES:
+            out = self._arrival(z, t, u_applied)
+            if out is not None:
+                return float(out[self.arrival.at['nis_angles']])
         u_t = None if u_applied is None else np.asarray(u_applied, float).reshape(NU)
         return est.innovation_nis(z, self._predicted(t, u_t), components)
 
