@@ -32,7 +32,7 @@ from arm2dof_mpc.control.mpc.variants import Variant
 from arm2dof_mpc.control.mpc.warm_start import JUMP_ANGLE, JUMP_SPEED
 import numpy as np
 
-__all__ = ['AdvancedStep', 'PreparedPlan', 'jumped']
+__all__ = ['AdvancedStep', 'PreparedPlan']
 
 
 @dataclass
@@ -147,7 +147,7 @@ class AdvancedStep:
         x_c = x.copy()
         x_c[:2] -= prep.turns
         dx = x_c - prep.x_pred
-        if jumped(dx):
+        if _jumped(dx):
             return self.on_arrival(est)
         mpc = self.controller
         method = ''
@@ -171,20 +171,20 @@ class AdvancedStep:
         """Return the plan prepared for the next sample (None: it is solved on arrival)."""
         return self._prepared
 
-    def linear_step(self, prep: PreparedPlan, u: np.ndarray, dx: np.ndarray,
+    def linear_step(self, prep: PreparedPlan, u: np.ndarray, error: float,
                     t0: float) -> MpcStep:
         """
         Return the step of `feedback` on its linear law, computed elsewhere (loop/arrival.py).
 
-        u: the command (the linear law's torque, converted as `_to_input` does), dx the
-        correction; the prepared plan is used up and the path counted, as by `feedback`.
+        u: the command (the linear law's torque, converted as `_to_input` does), error: |dx|
+        of the correction; the prepared plan is used up and the path counted, as `feedback`.
         """
         self._prepared = self._fed = None
         self.paths['linear'] = self.paths.get('linear', 0) + 1
         self.controller.applied(u)
         step = _copied(prep.step)
         step.u, step.path, step.preparation_s = u, 'linear', prep.seconds
-        step.prediction_error = math.sqrt(float(dx @ dx))
+        step.prediction_error = error
         step.feedback_s = time.perf_counter() - t0
         return step
 
@@ -247,7 +247,7 @@ def _copied(step: MpcStep) -> MpcStep:
     return out
 
 
-def jumped(dx: np.ndarray) -> bool:
+def _jumped(dx: np.ndarray) -> bool:
     """warm_start.is_jump of x = x_ref + dx, in plain floats (on the feedback path)."""
     a1, a2, w1, w2 = dx.tolist()
     turn = 2.0 * math.pi

@@ -23,8 +23,11 @@ the first sample included, goes the general way. Both give the same numbers
 
 from __future__ import annotations
 
+import math
+
 from arm2dof_mpc.control import model
 from arm2dof_mpc.control.model import NU, NX
+from arm2dof_mpc.control.mpc.warm_start import JUMP_ANGLE, JUMP_SPEED
 from arm2dof_mpc.control.solvers import jit_cache
 import casadi as ca
 import numpy as np
@@ -32,8 +35,8 @@ import numpy as np
 __all__ = ['ArrivalPath', 'arrival_function']
 
 ANGLES = (0, 1)   # the components of the supervisor's innovation test (NIS_COMPONENTS)
-OUTPUTS = ('z_hat', 'P_hat', 'innovation', 'nis', 'nis_angles', 'z_solve', 'dx', 'u_lin', 'u',
-           'whip', 'speed')
+OUTPUTS = ('z_hat', 'P_hat', 'innovation', 'nis', 'nis_angles', 'z_solve', 'dx', 'u', 'speed',
+           'error', 'ok')
 
 
 def arrival_function(n: int, R: np.ndarray, arm: model.ArmParams, period: float,
@@ -42,8 +45,12 @@ def arrival_function(n: int, R: np.ndarray, arm: model.ArmParams, period: float,
     Return the path's function for a filter state of n values (x, then d, then g).
 
     Inputs: z (4), eps (1), look = [x_t0, P_t0, rate, process noise per second, x_d, A_d,
-    rate_d, delayed], plan = [turns, x_pred, u0*, K, d_plan, g_plan, convert]; the outputs
-    (OUTPUTS) stacked in one vector (matrices column-major).
+    rate_d, delayed], plan = [turns, x_pred, u0*, K, d_plan, g_plan, convert, trip_speed
+    (inf: none), u_limit]; the outputs (OUTPUTS) stacked in one vector (matrices
+    column-major). `ok` is 1 where the linear law holds as far as the function can tell: no
+    jump (AdvancedStep.feedback), |u_lin| below u_limit (FeedbackLaw), the measured speeds
+    and the one-step speeds within trip_speed (SafetyMonitor); the active-set rows are the
+    caller's.
     """
     z = ca.SX.sym('z', NX)
     eps = ca.SX.sym('eps')
@@ -54,9 +61,9 @@ def arrival_function(n: int, R: np.ndarray, arm: model.ArmParams, period: float,
     turns, x_pred, u0 = ca.SX.sym('turns', NU), ca.SX.sym('x_pred', NX), ca.SX.sym('u0', NU)
     K, d_plan = ca.SX.sym('K_gain', NU, NX), ca.SX.sym('d_plan', NU)
     g_plan = ca.SX.sym('g_plan', NU)
-    convert = ca.SX.sym('convert')
+    convert, trip, u_limit = ca.SX.sym('convert'), ca.SX.sym('trip'), ca.SX.sym('u_limit')
     look = ca.vertcat(xl, ca.vec(Pl), rl, ca.vec(Qr), xd, ca.vec(Ad), rd, delayed)
-    plan = ca.vertcat(turns, x_pred, u0, ca.vec(K), d_plan, g_plan, convert)
+    plan = ca.vertcat(turns, x_pred, u0, ca.vec(K), d_plan, g_plan, convert, trip, u_limit)
     Rm = ca.DM(R)
     # Lookahead.at: the prediction moved by eps (no process noise backwards in time)
     x_t = xl + rl * eps
@@ -78,8 +85,15 @@ def arrival_function(n: int, R: np.ndarray, arm: model.ArmParams, period: float,
     a1, a2 = model.accelerations(x4, (1 + g_now) * u + d_now, arm, ca)
     whip = ca.fmax(ca.fabs(x4[2] + period * a1), ca.fabs(x4[3] + period * a2))
     speed = ca.fmax(ca.fabs(z[2]), ca.fabs(z[3]))
-    out = ca.vertcat(z_hat, ca.vec(P_hat), innov, nis, nis_angles, z_solve, dx, u_lin, u, whip,
-                     speed)
+    # advanced_step.jumped: the angles wrapped to [-pi, pi), as Python's % does
+    wrapped = [dx[k] + math.pi - 2 * math.pi * ca.floor((dx[k] + math.pi) / (2 * math.pi))
+               - math.pi for k in (0, 1)]
+    jump = ca.logic_or(ca.fmax(ca.fabs(wrapped[0]), ca.fabs(wrapped[1])) > JUMP_ANGLE,
+                       ca.fmax(ca.fabs(dx[2]), ca.fabs(dx[3])) > JUMP_SPEED)
+    ok = ca.logic_and(ca.logic_and(speed <= trip, whip <= trip), ca.logic_and(
+        ca.logic_not(jump), ca.fmax(ca.fabs(u_lin[0]), ca.fabs(u_lin[1])) < u_limit))
+    out = ca.vertcat(z_hat, ca.vec(P_hat), innov, nis, nis_angles, z_solve, dx, u, speed,
+                     ca.norm_2(dx), ok)
     return ca.Function('arrival', [z, eps, look, plan], [out], ['z', 'eps', 'look', 'plan'],
                        ['out'])
 
@@ -119,7 +133,7 @@ class ArrivalPath:
         for k, a in enumerate((self.z, self.eps, self.look, self.plan)):
             self.buf.set_arg(k, memoryview(a))
         self.buf.set_res(0, memoryview(self.out))
-        sizes = (n, n * n, NX, 1, 1, n, NX, NU, NU, 1, 1)
+        sizes = (n, n * n, NX, 1, 1, n, NX, NU, 1, 1, 1)
         ends = np.cumsum(sizes)
         # where each of OUTPUTS is in an evaluation (scalars by index, the rest by slice)
         self.at = {name: (int(e - k) if k == 1 else slice(int(e - k), int(e)))

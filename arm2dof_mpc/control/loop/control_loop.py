@@ -27,7 +27,7 @@ from arm2dof_mpc.config import Settings
 from arm2dof_mpc.control.estimation.estimate import Estimate, Estimator, Segments
 from arm2dof_mpc.control.estimation.estimator import StateEstimator
 from arm2dof_mpc.control.feedback.feedback_law import CHECK_TOL
-from arm2dof_mpc.control.loop.advanced_step import AdvancedStep, jumped
+from arm2dof_mpc.control.loop.advanced_step import AdvancedStep
 from arm2dof_mpc.control.loop.arrival import ANGLES, ArrivalPath
 from arm2dof_mpc.control.loop.safety import SafetyMonitor
 from arm2dof_mpc.control.model import NU, NX
@@ -264,6 +264,8 @@ class ControlLoop:
         n = est.n
         pe = prep.estimate
         convert = pe is not None and self.settings.problem.plan_with_torque_error
+        trip = self.safety.limits.trip_speed
+        law = prep.variant.law()
         path.arm((look, prep, self._basis()),
                  [look.x, look.P.ravel(order='F'), look.rate,
                   est.process_noise(1.0, look.x).ravel(order='F'),   # (linear in the time)
@@ -272,7 +274,9 @@ class ControlLoop:
                   look.rate_delayed if delayed else np.zeros(n), [float(delayed)]],
                  [prep.turns, prep.x_pred, sens.u0, np.asarray(sens.K, float).ravel(order='F'),
                   pe.tau_error if convert else np.zeros(NU),
-                  pe.tau_gain if convert else np.zeros(NU), [float(convert)]])
+                  pe.tau_gain if convert else np.zeros(NU),
+                  [float(convert), trip if trip > 0 else math.inf,
+                   law.tau_max - law.near_bound]])
 
     def _arrival(self, z, t: float, u_applied) -> np.ndarray | None:
         """Return the arrival path's outputs for z at t (None: not the sample it is armed for)."""
@@ -307,15 +311,14 @@ class ControlLoop:
         if out is None:
             return None
         at = self.arrival.at
-        trip = self.safety.limits.trip_speed
-        prep = self.arrival.token[1]
-        law, sens = prep.variant.law(), prep.sensitivity
-        dx, u_lin = out[at['dx']], out[at['u_lin']]
-        if ((trip > 0 and (out[at['speed']] > trip or out[at['whip']] > trip)) or jumped(dx)
-                or max(abs(u_lin[0]), abs(u_lin[1])) >= law.tau_max - law.near_bound
-                or (sens.chk_A is not None and sens.chk_b.size
-                    and (sens.chk_A @ dx - sens.chk_b).max() > CHECK_TOL)):
+        if out[at['ok']] != 1.0:
             return None
+        prep = self.arrival.token[1]
+        sens = prep.sensitivity
+        dx = out[at['dx']]
+        if sens.chk_A is not None and sens.chk_b.size and float(
+                (sens.chk_A @ dx - sens.chk_b).max()) > CHECK_TOL:
+            return None    # the active set may change: the QP
         est = self.estimator
         n = est.n
         self.u_applied = self._segments(t, None if u_applied is None else np.asarray(
@@ -326,9 +329,9 @@ class ControlLoop:
         z_hat = out[at['z_hat']]
         est.z, est.Pz = z_hat, out[at['P_hat']].reshape(n, n, order='F')
         est.last_innovation, est.last_nis = out[at['innovation']], float(out[at['nis']])
-        self.safety.check(z)      # below trip_speed: its count starts over, not tripped
+        self.safety.check_speed(float(out[at['speed']]))   # within trip_speed: not tripped
         self.arrival.disarm()
-        step = self.advanced.linear_step(prep, out[at['u']], dx, t0)
+        step = self.advanced.linear_step(prep, out[at['u']], float(out[at['error']]), t0)
         return LoopSample(z_hat[:NX].copy(), out[at['z_solve']][:NX], self.expected_delay, step,
                           z_hat[NX:NX + NU] if n > NX else np.zeros(NU), est.last_nis)
 

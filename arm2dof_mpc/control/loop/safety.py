@@ -75,8 +75,11 @@ class SafetyMonitor:
         Returns True while the MPC must not drive the arm (the loop brakes); the sample that
         ends a stop returns False (and `resumed` tells the loop to start the MPC cold).
         """
+        return self.check_speed(float(np.max(np.abs(np.asarray(z, float)[2:NX]))))
+
+    def check_speed(self, speed: float) -> bool:
+        """Return `check` of a measurement whose largest |omega| is `speed` [rad/s]."""
         lim = self.limits
-        speed = float(np.max(np.abs(np.asarray(z, float)[2:NX])))
         self.resumed = False
         if self.tripped:
             self._calm = self._calm + 1 if speed < lim.resume_speed else 0
