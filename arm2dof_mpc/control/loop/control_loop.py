@@ -77,13 +77,16 @@ class Lookahead:
     A_delayed: np.ndarray | None = None    # d x_delayed / d x
     rate_delayed: np.ndarray | None = None  # dx/dt at x_delayed
     _at: tuple | None = None               # (t, x, P) of the last call of `at`
+    _u: list | None = None                 # u as plain floats (made by `near`)
 
     def near(self, t: float, u: Any, period: float) -> bool:
         """Tell whether a sample at t under torque u can reuse this prediction."""
         if abs(t - self.t) > AHEAD_TOL * period:
             return False
-        u = u if isinstance(u, np.ndarray) else np.asarray(u, float)
-        return u.size == self.u.size and bool(np.all(u.ravel() == self.u))
+        if self._u is None:
+            self._u = self.u.ravel().tolist()
+        # (plain floats: np.all of an array comparison cost 20 us on a cold core)
+        return np.asarray(u, float).ravel().tolist() == self._u
 
     def at(self, t: float, est: Estimator) -> tuple[np.ndarray, np.ndarray]:
         """Return the prediction (x, P) moved to the actual sample time t."""

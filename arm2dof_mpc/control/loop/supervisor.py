@@ -193,11 +193,12 @@ class MeasurementSupervisor:
 
     def _check_values(self, x: np.ndarray, effort: np.ndarray | None, arrival_ns: int) -> None:
         """Reject NaN or Inf ('nonfinite') and values no real arm gets to ('absurd')."""
-        ax = np.abs(x)
-        ae = None if effort is None else np.abs(effort)
-        # one comparison each (NaN fails every one of them): the usual case decided at once
-        if (ax[:2].max(initial=0.0) <= ABSURD_ANGLE and ax[2:].max(initial=0.0) <= ABSURD_SPEED
-                and (ae is None or ae.max(initial=0.0) <= ABSURD_EFFORT)):
+        xs = x.tolist()
+        # plain comparisons (NaN fails every one of them): the usual case decided at once
+        if (all(-ABSURD_ANGLE <= v <= ABSURD_ANGLE for v in xs[:2])
+                and all(-ABSURD_SPEED <= v <= ABSURD_SPEED for v in xs[2:])
+                and (effort is None
+                     or all(-ABSURD_EFFORT <= v <= ABSURD_EFFORT for v in effort.tolist()))):
             return
         if not np.all(np.isfinite(x)) or (effort is not None and not np.all(np.isfinite(effort))):
             raise self.reject('nonfinite', 'NaN or Inf in the joint state', arrival_ns)
