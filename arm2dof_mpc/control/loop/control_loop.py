@@ -304,24 +304,24 @@ class ControlLoop:
 
     def _arrival_sample(self, z, t: float, u_applied) -> LoopSample | None:
         """
-        Take the sample on the arrival path, or None: the general way (nothing changed).
+        Take the sample from the arrival path's evaluation, or None: the general way.
 
-        Only where the general path takes the linear law with nothing else to decide; then
-        the same updates: estimate, torques in force, safety count, the advanced step's.
+        The estimate (EKF correction, the delay prediction) is the function's whenever it
+        was evaluated; the torque too where the general path takes the linear law with
+        nothing else to decide, else the general path's feedback from that estimate. The
+        same updates as the general path: estimate, torques in force, safety count, the
+        advanced step's.
         """
         t0 = time.perf_counter()
         out = self._arrival(z, t, u_applied)
         if out is None:
             return None
-        at = self.arrival.at
-        if out[at['ok']] != 1.0:
-            return None
-        prep = self.arrival.token[1]
+        at, prep = self.arrival.at, self.arrival.token[1]
         sens = prep.sensitivity
         dx = out[at['dx']]
-        if sens.chk_A is not None and sens.chk_b.size and float(
-                (sens.chk_A @ dx - sens.chk_b).max()) > CHECK_TOL:
-            return None    # the active set may change: the QP
+        linear = out[at['ok']] == 1.0 and not (
+            sens.chk_A is not None and sens.chk_b.size
+            and float((sens.chk_A @ dx - sens.chk_b).max()) > CHECK_TOL)   # (else the QP)
         est = self.estimator
         n = est.n
         self.u_applied = self._segments(t, None if u_applied is None else np.asarray(
@@ -329,13 +329,19 @@ class ControlLoop:
         if self.pending:
             self.pending = [p for p in self.pending if p[0] > t]
         self.t_est = max(self.t_est, t)
-        z_hat = out[at['z_hat']]
+        z_hat, z_solve = out[at['z_hat']], out[at['z_solve']]
         est.z, est.Pz = z_hat, out[at['P_hat']].reshape(n, n, order='F')
         est.last_innovation, est.last_nis = out[at['innovation']], float(out[at['nis']])
-        self.safety.check_speed(float(out[at['speed']]))   # within trip_speed: not tripped
         self.arrival.disarm()
+        if self.safety.check_speed(float(out[at['speed']])):   # brake a runaway arm
+            step = self.controller.braking(self.safety.brake(z), self.safety.reason, t0)
+            return self._sample(z_hat, z_hat, step)
+        if not linear:
+            estimate = self._estimate_at(z_solve)
+            step = self._guarded(self._step(estimate, z_solve, t), estimate, z_hat, z, t0)
+            return self._sample(z_hat, z_solve, step)
         step = self.advanced.linear_step(prep, out[at['u']], float(out[at['error']]), t0)
-        return LoopSample(z_hat[:NX].copy(), out[at['z_solve']][:NX], self.expected_delay, step,
+        return LoopSample(z_hat[:NX].copy(), z_solve[:NX], self.expected_delay, step,
                           z_hat[NX:NX + NU] if n > NX else np.zeros(NU), est.last_nis)
 
     def _guarded(self, step: MpcStep, estimate: Estimate, x_hat: np.ndarray, z,
