@@ -129,9 +129,11 @@ class SimNode(Node):
             self._advance_to(now)
             self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
         self._publish_truth()   # the previous sample's, if no command came after it
-        # the true state and markers of this sample go out after the command arrives (or at
-        # the next sample): built here they held the command's callback up by ~0.7 ms
+        # while commands come, the true state and markers of this sample go out after the
+        # next one (or at the next sample): built here they held its callback up by ~0.7 ms
         self._truth = (self.plant.x.copy(), u, now)
+        if self.command_ns is None:
+            self._publish_truth()
         self.sample_ns = now
         self.counts['samples'] += 1
 
