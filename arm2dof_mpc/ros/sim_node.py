@@ -116,17 +116,18 @@ class SimNode(Node):
         now = self._now_ns()
         line = self._ahead[2] if self._ahead is not None else None
         late_s = (now - line[0]) * 1e-9 if line is not None else -1.0
-        u = self.plant.u.copy()
         if 0.0 <= late_s <= AHEAD_SLOPE_S:
             # integrated while idle up to the instant due (_integrate_ahead): the state now
             # along its slope from there (within ~1e-4 of the integrated one for 2 ms, far
             # below the noise) goes out at once; integrating the timer's lateness first held
             # the message up by 0.5 ms. The plant is integrated up to now right after.
+            u = self.plant.u.copy()
             self.meas_pub.publish(arrays_to_joint_state(
                 self.plant.measure(line[1] + line[2] * late_s), u, now))
             self._advance_to(now)
         else:
-            self._advance_to(now)
+            self._advance_to(now)    # (a command timeout on the way zeroes the torque)
+            u = self.plant.u.copy()
             self.meas_pub.publish(arrays_to_joint_state(self.plant.measure(), u, now))
         self._publish_truth()   # the previous sample's, if no command came after it
         # while commands come, the true state and markers of this sample go out after the

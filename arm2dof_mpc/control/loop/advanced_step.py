@@ -158,13 +158,8 @@ class AdvancedStep:
             u = np.clip(prep.u0 + prep.K @ dx, -mpc.tau_max, mpc.tau_max)
             path = 'fallback'
         self._fed = (prep, x_c, est, method)
-        u = self._to_input(prep, est, u)
-        self.paths[path] = self.paths.get(path, 0) + 1
-        step = _copied(prep.step)
-        step.u, step.path, step.preparation_s = u, path, prep.seconds
-        step.prediction_error = math.sqrt(float(dx @ dx))
-        step.feedback_s = time.perf_counter() - t0
-        return step
+        return self._step(prep, self._to_input(prep, est, u), path, math.sqrt(float(dx @ dx)),
+                          t0)
 
     @property
     def prepared(self) -> PreparedPlan | None:
@@ -180,10 +175,15 @@ class AdvancedStep:
         of the correction; the prepared plan is used up and the path counted, as `feedback`.
         """
         self._prepared = self._fed = None
-        self.paths['linear'] = self.paths.get('linear', 0) + 1
         self.controller.applied(u)
+        return self._step(prep, u, 'linear', error, t0)
+
+    def _step(self, prep: PreparedPlan, u: np.ndarray, path: str, error: float,
+              t0: float) -> MpcStep:
+        """Return the prepared plan's step with the command u of `path` (counted)."""
+        self.paths[path] = self.paths.get(path, 0) + 1
         step = _copied(prep.step)
-        step.u, step.path, step.preparation_s = u, 'linear', prep.seconds
+        step.u, step.path, step.preparation_s = u, path, prep.seconds
         step.prediction_error = error
         step.feedback_s = time.perf_counter() - t0
         return step
