@@ -110,9 +110,9 @@ def prepared():
     out = []
     original = FeedbackLaw.prepare
 
-    def recording(self, w, lam_x, lam_g, p):
+    def recording(self, w, lam_x, lam_g, p, factorisation=None):
         out.append((self, *(np.array(a, float) for a in (w, lam_x, lam_g, p))))
-        return original(self, w, lam_x, lam_g, p)
+        return original(self, w, lam_x, lam_g, p, factorisation)
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(FeedbackLaw, 'prepare', recording)

@@ -127,6 +127,9 @@ class Sensitivity:
     n_fixed: int = 0                    # variables fixed by bounds in K
     n_weak: int = 0                     # weakly active bounds / rows (dropped in K)
     kkt_size: int = 0
+    # K from: 'kkt' (the stage-wise KKT system, exact Hessian) or 'hpipm' (the SQP's last
+    # QP factorisation)
+    source: str = 'kkt'
     t_sens_s: float = 0.0               # [s] Hessian, Jacobian, KKT solve
     t_qp_data_s: float = 0.0            # [s] QP linearisation
     t_s: float = 0.0                    # [s] whole prepare
@@ -297,14 +300,21 @@ class FeedbackLaw:
         return self._qps[rate]
 
     # ------------------------------------------------------------------
-    def prepare(self, w, lam_x, lam_g, p) -> Sensitivity:
-        """Sensitivity at a converged solution (w, lam_x, lam_g) for parameters p."""
+    def prepare(self, w, lam_x, lam_g, p, factorisation=None) -> Sensitivity:
+        """
+        Sensitivity at a converged solution (w, lam_x, lam_g) for parameters p.
+
+        With the solver's `factorisation` (rti.QpFactorisation of a converged `sqp` solve,
+        still valid) the sensitivities come from HPIPM's factorisation of its last QP;
+        otherwise from the stage-wise KKT system of the exact Hessian.
+        """
         t0 = time.perf_counter()
         w = np.ascontiguousarray(w, float).ravel()
         lam_x = np.asarray(lam_x, float).ravel()
         lam_g = np.ascontiguousarray(lam_g, float).ravel()
         p = np.ascontiguousarray(p, float).ravel()
-        sens = self._prepare_stage(w, lam_x, lam_g, p)
+        fac = factorisation if factorisation is not None and factorisation.valid() else None
+        sens = self._prepare_stage(w, lam_x, lam_g, p, fac)
         sens.w, sens.lam_g, sens.p = w, lam_g, p     # the QP data come from these
         sens.t_sens_s = time.perf_counter() - t0
         self._qp_data(sens)   # here, not in the feedback: its time stays bounded
@@ -319,13 +329,21 @@ class FeedbackLaw:
         return Sensitivity(self.ocp.layout.get(p, 'x_init').copy(), u0, K, ok, u0_at,
                            int(act.act_g.sum()), int(act.B.size), act.n_weak, act.size)
 
-    def _prepare_stage(self, w, lam_x, lam_g, p) -> Sensitivity:
-        """K, the check rows and u_0's QP from the stage data (control/feedback/sensitivity.py)."""
-        g = self.stage.evaluate(w, p, lam_g)
-        act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)
-        sol = self.stage.solve(w, lam_x, lam_g, act)
+    def _prepare_stage(self, w, lam_x, lam_g, p, fac=None) -> Sensitivity:
+        """K, the check rows and u_0's QP (control/feedback/sensitivity.py)."""
+        sol = None
+        if fac is not None:
+            g = self.stage.rows_of(fac)
+            act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)
+            sol = self.stage.solve_factorised(w, lam_x, lam_g, act, fac)
+        if sol is None or not sol.ok:       # (a non-finite HPIPM sensitivity: the KKT way)
+            g = self.stage.evaluate(w, p, lam_g)
+            act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)
+            sol = self.stage.solve(w, lam_x, lam_g, act)
+            fac = None
         K = sol.S[self.u0_idx].copy() if sol.ok else np.zeros((NU, NX))
         sens = self.base(w, p, act, sol.ok, K)
+        sens.source = 'kkt' if fac is None else 'hpipm'
         if not sol.ok:
             return sens
         sens.S = sol.S

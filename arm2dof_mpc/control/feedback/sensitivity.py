@@ -25,6 +25,14 @@ active set held is then affine in (dx, f): dw = S_x dx + S_f f, and so are the m
   microseconds). Its answer is exact for the linearisation when the check in (dx, f) holds;
   otherwise more of the active set changes and the HPIPM QP over the horizon decides.
 
+From the converged SQP's last QP (`solve_factorised`, solver `sqp`): HPIPM's forward
+sensitivity on the factorisation that QP left (4 backward-forward Riccati passes, no KKT
+system of its own): the Gauss-Newton Hessian, the inequalities held through their barrier
+terms, u_0's bounds among them; S, the multipliers' sensitivities and the check rows in the
+same form, no box QP (a switching torque bound goes to HPIPM's QP). Measured on closed-loop
+50 Hz solutions against the exact-Hessian way: K within 2e-4 (median, u_0 inside its bounds),
+the same closed loop (doc/performance.md).
+
 Pure numpy + casadi; no ROS.
 """
 
@@ -92,6 +100,7 @@ class StageSensitivity:
         self.bounded = kkt.bounded
         self.b_u0 = np.searchsorted(self.bounded, self.u0)
         self.g = np.zeros(ng)
+        self._qp_maps: dict[int, dict] = {}
 
     def evaluate(self, w, p, lam_g) -> np.ndarray:
         """Evaluate the stage data at a solution; return g (the path rows; 0 elsewhere)."""
@@ -122,7 +131,88 @@ class StageSensitivity:
         if not self._base(sol, dw, dlg, dlb, act):
             return StageSolution(False, "u_0's active bounds and the rows held depend on each "
                                         'other (no LICQ)', residual)
-        sol.chk_x, sol.chk_f, sol.chk_b = self._check_rows(w, lam_x, lam_g, act, dw, dlg, dlb)
+        # the path rows' change J dw, node by node
+        Jdw = np.matmul(self.data.view['Jp'], dw[self.zp]).reshape(-1, N_RHS)
+        return self._finish(sol, w, lam_x, lam_g, act, dw, dlg, dlb, Jdw, self.g)
+
+    # ------------------------------------------------------------------
+    def rows_of(self, fac) -> np.ndarray:
+        """Return g (the path rows at the solution, 0 elsewhere) from a factorisation's rows."""
+        qp = fac.qp
+        self.g[qp.g_of_c] = fac.c[qp.c_orig]
+        return self.g
+
+    def solve_factorised(self, w, lam_x, lam_g, act, fac) -> StageSolution:
+        """
+        S, the multipliers' sensitivities and the check rows from the SQP's last QP.
+
+        HPIPM's forward sensitivity on the factorisation of the converged SQP's last QP
+        (rti.QpFactorisation, hpipm.HpipmQp.sensitivity) for the 4 directions of x_init:
+        the Gauss-Newton Hessian, every inequality in it through its barrier term (an active
+        one held as an equality, an inactive one free), u_0's bounds included; so S is the
+        base sensitivity with u_0's active bounds held, and the check rows have no force
+        part. No box QP in u_0: the law's u_0-free data (K_free, K_f) would come from the
+        barrier terms' differences, which lose their digits when a row of node 1 is active
+        (its barrier term ~1e15 in the cost-to-go Hessian); a switching torque bound goes
+        to HPIPM's QP instead.
+        """
+        qp, hp = fac.qp, fac.qp.hpipm
+        m = self._maps(qp)
+        dZ, dLc, dLz = hp.sensitivity(m['dx0'])
+        if not (np.all(np.isfinite(dZ)) and np.all(np.isfinite(dLc))
+                and np.all(np.isfinite(dLz))):
+            return StageSolution(False, 'HPIPM sensitivity not finite')
+        ocp = self.ocp
+        dw = np.zeros((ocp.nw, N_RHS))          # the force columns stay 0
+        dw[qp.w_of_z, :NX] = dZ[qp.z_orig]
+        # the init rows' multipliers stay 0: HPIPM takes x_0's fixed bounds out as
+        # equalities, and its sensitivity has no multipliers for them (nothing reads them)
+        dlg = np.zeros((ocp.ng, N_RHS))
+        dlg[qp.g_of_c, :NX] = dLc[qp.c_orig]
+        dlw = np.zeros((ocp.nw, NX))
+        dlw[qp.w_of_z] = dLz[qp.z_orig]
+        dlw[m['w_fixed']] = 0.0
+        sol = StageSolution(True, '', 0.0)
+        sol.S, sol.dlam_g, sol.dlam_w = dw[:, :NX], dlg[:, :NX], dlw
+        dlb = np.zeros((self.bounded.size, N_RHS))
+        dlb[:, :NX] = dlw[self.bounded]
+        # the path rows' change J dz from the QP's Jacobian at the solution
+        prod = qp.qp_data['a'][m['path_nz'], None] * dZ[m['path_col']]
+        Jdc = np.zeros((qp.nc, N_RHS))
+        Jdc[m['path_row_u'], :NX] = np.add.reduceat(prod, m['path_start'], axis=0)
+        sol.chk_x, sol.chk_f, sol.chk_b = self._check_rows(
+            w, lam_x, lam_g, act, dw, dlg, dlb, Jdc[m['c_of_ineq']], self.rows_of(fac))
+        return sol
+
+    def _maps(self, qp) -> dict:
+        """Index maps between one StageQp and this problem (built once per QP)."""
+        key = id(qp)
+        if key not in self._qp_maps:
+            ocp = self.ocp
+            zx0 = np.asarray(qp.zx0, int)
+            nx0 = int(qp.nx_stage[0])
+            c_of_g = np.full(ocp.ng, -1)
+            c_of_g[qp.g_of_c] = qp.c_orig
+            c_of_ineq = c_of_g[self.ineq_rows]
+            rows, cols = (np.asarray(a, int) for a in qp.J_sp.get_triplet())
+            is_path = np.zeros(qp.nc, bool)
+            is_path[c_of_ineq] = True
+            nz = np.flatnonzero(is_path[rows])
+            nz = nz[np.argsort(rows[nz], kind='stable')]
+            r = rows[nz]
+            starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+            self._qp_maps[key] = {
+                'dx0': np.eye(nx0)[:, zx0],                  # x_init's directions in x'_0
+                'w_fixed': qp.w_of_z[np.searchsorted(qp.z_orig, qp.fixed_z)],
+                'c_of_ineq': c_of_ineq, 'path_nz': nz, 'path_col': cols[nz],
+                'path_start': starts, 'path_row_u': r[starts], 'qp': qp}
+        return self._qp_maps[key]
+
+    def _finish(self, sol: StageSolution, w, lam_x, lam_g, act, dw, dlg, dlb, Jdw, g
+                ) -> StageSolution:
+        """Add the check rows, u_0's free gains and its QP from the solution in (dx, f)."""
+        sol.chk_x, sol.chk_f, sol.chk_b = self._check_rows(w, lam_x, lam_g, act, dw, dlg, dlb,
+                                                           Jdw, g)
         sol.K_free = dw[self.u0, :NX].copy()
         sol.K_f = 0.5 * (dw[self.u0, NX:] + dw[self.u0, NX:].T)
         (a, b), (_, d) = sol.K_f.tolist()       # the larger eigenvalue of the 2 x 2 <= 0
@@ -149,8 +239,12 @@ class StageSensitivity:
         sol.dlam_w = dlam_w
         return True
 
-    def _check_rows(self, w, lam_x, lam_g, act, dw, dlg, dlb):
-        """(chk_x, chk_f, chk_b): the active set of all but u_0's bounds holds iff <= b."""
+    def _check_rows(self, w, lam_x, lam_g, act, dw, dlg, dlb, Jdw, g):
+        """
+        (chk_x, chk_f, chk_b): the active set of all but u_0's bounds holds iff <= b.
+
+        Jdw: the path rows' change (NLP order, one column per direction), g their values.
+        """
         ocp = self.ocp
         rows, rhs = [], []
         # inactive (or weak) bounds stay feasible: lbw <= w + dw <= ubw (u_0: the box QP)
@@ -161,13 +255,11 @@ class StageSensitivity:
             fin = bv[np.isfinite(lim[bv])]
             rows.append(sgn * dw[fin])
             rhs.append(sgn * (lim[fin] - w[fin]))
-        # inactive (or weak) path rows stay feasible: g + J dw >= lbg, J dw node by node
-        Jp = self.data.view['Jp']                                # (n, m, NX + ns)
-        Jdw = np.matmul(Jp, dw[self.zp]).reshape(-1, N_RHS)      # path rows in NLP order
+        # inactive (or weak) path rows stay feasible: g + J dw >= lbg
         ri = self.ineq_rows
         inact = ~act.act_g
         rows.append(-Jdw[inact])
-        rhs.append(self.g[ri[inact]] - ocp.lbg[ri[inact]])
+        rhs.append(g[ri[inact]] - ocp.lbg[ri[inact]])
         # active path rows keep lam <= 0; active bounds (not fixed, not u_0) their sign
         rows.append(dlg[ri[act.act_g]])
         rhs.append(-lam_g[ri[act.act_g]])

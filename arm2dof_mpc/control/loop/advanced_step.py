@@ -91,7 +91,7 @@ class AdvancedStep:
     def _sensitivity(solution) -> Sensitivity:
         """Prepare the feedback law at a solution of the controller."""
         return solution.variant.law().prepare(solution.w, solution.lam_x, solution.lam_g,
-                                              solution.p)
+                                              solution.p, solution.factorisation)
 
     def forget(self) -> None:
         """Drop the prepared plans (the controller restarted); the counts stay."""

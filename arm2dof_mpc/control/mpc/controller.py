@@ -75,6 +75,7 @@ class Solution:
     lam_g: np.ndarray
     p: np.ndarray
     variant: Variant
+    factorisation: object = None     # the solver's (SolveResult.factorisation)
 
 
 def nominal_problem(s: Settings) -> ProblemParameters:
@@ -300,7 +301,8 @@ class MpcController:
             self.starts.failed(ocp, res)
             return self._fallback(res.status, t0, res.wall_s, res.iterations, cold)
         self.starts.accepted(ocp, res)
-        return self._accept(Solution(res.w, res.lam_x, res.lam_g, p, self.variant), X, U, S,
+        return self._accept(Solution(res.w, res.lam_x, res.lam_g, p, self.variant,
+                                     res.factorisation), X, U, S,
                             status=res.status, iterations=res.iterations,
                             solve_s=time.perf_counter() - t0, optimizer_s=res.wall_s, cold=cold)
 

@@ -18,6 +18,12 @@ The QP is CasADi's: min 1/2 dz' H dz + g' dz, lba <= J dz <= uba, lbx <= dz <= u
 rows [gap_0, path_0, gap_1, path_1, ...] and a gap row A x'_k + B u'_k - x'_{k+1} (= b as an
 equality). Infinite bounds: a variable with no finite bound is left out of HPIPM's box
 constraints; the infinite side of a one-sided bound (and of a path row) is +-QP_INF.
+
+Sensitivities (`sensitivity`): HPIPM's forward sensitivity (`d_ocp_qp_ipm_sens_frw`) solves
+the KKT system of the last IPM iteration again for other right-hand sides (one backward and
+one forward Riccati pass each, on the factorisation the solve left in the workspace, the
+inequalities in it through their barrier terms): here the directions of stage 0's state
+bounds (x_init).
 """
 
 from __future__ import annotations
@@ -44,6 +50,9 @@ _SIGNATURES = {   # argument kinds ('i' int, 'p' pointer) of the functions used
     'd_ocp_qp_ipm_arg_set_default': 'ip', 'd_ocp_qp_ipm_ws_memsize': 'pp',
     'd_ocp_qp_ipm_ws_create': 'pppp', 'd_ocp_qp_ipm_solve': 'pppp',
     'd_ocp_qp_ipm_get_status': 'pp', 'd_ocp_qp_ipm_get_iter': 'pp',
+    'd_ocp_qp_seed_memsize': 'p', 'd_ocp_qp_seed_create': 'ppp', 'd_ocp_qp_seed_set_zero': 'p',
+    'd_ocp_qp_seed_set_seed_lbx': 'ipp', 'd_ocp_qp_seed_set_seed_ubx': 'ipp',
+    'd_ocp_qp_ipm_sens_frw': 'ppppp',
     **{f'd_ocp_qp_ipm_get_max_res_{n}': 'pp' for n in ('stat', 'eq', 'ineq', 'comp')},
     **{f'd_ocp_qp_ipm_arg_set_{n}': 'pp' for n in (
         'mu0', 'iter_max', 'tol_stat', 'tol_eq', 'tol_ineq', 'tol_comp', 'alpha_min',
@@ -62,6 +71,7 @@ def library() -> ctypes.CDLL:
             raise SolverError(f'cannot load HPIPM from CasADi ({path}): {exc}') from None
         for name in ('d_ocp_qp_dim_memsize', 'd_ocp_qp_memsize', 'd_ocp_qp_sol_memsize',
                      'd_ocp_qp_ipm_arg_memsize', 'd_ocp_qp_ipm_ws_memsize',
+                     'd_ocp_qp_seed_memsize', 'd_ocp_qp_seed_strsize',
                      'd_ocp_qp_dim_strsize', 'd_ocp_qp_strsize', 'd_ocp_qp_sol_strsize',
                      'd_ocp_qp_ipm_arg_strsize', 'd_ocp_qp_ipm_ws_strsize'):
             getattr(lib, name).restype = ctypes.c_size_t
@@ -70,6 +80,7 @@ def library() -> ctypes.CDLL:
             fn.argtypes = [ctypes.c_int if a == 'i' else ctypes.c_void_p for a in args]
             if not name.endswith('size'):
                 fn.restype = None
+        lib.d_ocp_qp_seed_strsize.argtypes = []
         _LIB = lib
     return _LIB
 
@@ -150,6 +161,10 @@ class HpipmQp:
         self._create(nx, nu, np.array([len(a) for a in bx], np.int32),
                      np.array([len(a) for a in bu], np.int32), ng, options)
         self._solution(nx, nu, ng, bx, bu, zx, zu, crow_gap, crow_path)
+        self.solves = 0            # solve() calls so far (a factorisation's identity)
+        self.factorised = False    # the last solve left an IPM factorisation (sensitivity)
+        self.bx0 = bx[0]           # the bounded entries of x'_0 (positions in the stage)
+        self._sens = None          # seed and sensitivity memory (created on first use)
 
     # ---- the data vector and the gather map to HPIPM's arrays ----
     def _gather(self, H_sp, J_sp, zx, zu, crow_gap, crow_path, bx, bu) -> None:
@@ -333,7 +348,64 @@ class HpipmQp:
         np.take(o, self.dz_src, out=self.dz)
         np.subtract(o[self.lam_a_pos], o[self.lam_a_neg], out=self.lam_a)
         np.subtract(o[self.lam_x_pos], o[self.lam_x_neg], out=self.lam_x)
+        self.solves += 1
+        # an IPM iteration factorised the KKT system (its last one stays in the workspace;
+        # a solve that returns before the first iteration leaves none)
+        self.factorised = self._iter.value > 0
         return self._status.value, self._iter.value
+
+    # ---- sensitivities of the last solve (its factorisation) ----
+    def _sens_memory(self) -> dict:
+        if self._sens is None:
+            lib, keep = self.lib, self._keep
+
+            def alloc(n):
+                buf = ctypes.create_string_buffer(int(n) + 64)
+                keep.append(buf)
+                return ctypes.addressof(buf)
+
+            seed = alloc(lib.d_ocp_qp_seed_strsize())
+            lib.d_ocp_qp_seed_create(self.dim, seed, alloc(lib.d_ocp_qp_seed_memsize(self.dim)))
+            sol = alloc(lib.d_ocp_qp_sol_strsize())
+            lib.d_ocp_qp_sol_create(self.dim, sol, alloc(lib.d_ocp_qp_sol_memsize(self.dim)))
+            out = _Blocks()
+            out.blocks, out.size = self.out.blocks, self.out.size
+            out.finish()
+            args = [sol] + [out.ptr(n) for n in (
+                'u', 'x', 'ls', 'us', 'pi', 'lam_lb', 'lam_ub', 'lam_lg', 'lam_ug', 'lam_ls',
+                'lam_us')]
+            self._sens = {'seed': seed, 'sol': sol, 'out': out, 'args': args,
+                          'vx': np.zeros(max(1, self.bx0.size))}
+        return self._sens
+
+    def sensitivity(self, dx0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Forward sensitivities of the last solution: (dz, dlam_a, dlam_x), one column each.
+
+        dx0 (nx0, m): directions of stage 0's state bounds (both sides move: x_init), in
+        CasADi's order and signs (as `solve`'s dz, lam_a, lam_x). Only valid while
+        `factorised` and before the next solve.
+        """
+        if not self.factorised:
+            raise SolverError('HPIPM sensitivity: the last solve left no factorisation')
+        lib, m = self.lib, self._sens_memory()
+        seed, sol, out, vx = m['seed'], m['sol'], m['out'], m['vx']
+        cols = dx0.shape[1]
+        dz = np.empty((self.nz, cols))
+        dlam_a = np.empty((self.nc, cols))
+        dlam_x = np.empty((self.nz, cols))
+        o = out.data
+        for j in range(cols):
+            lib.d_ocp_qp_seed_set_zero(seed)
+            vx[:] = dx0[self.bx0, j]       # the bounded entries of x'_0, in HPIPM's order
+            lib.d_ocp_qp_seed_set_seed_lbx(0, vx.ctypes.data, seed)
+            lib.d_ocp_qp_seed_set_seed_ubx(0, vx.ctypes.data, seed)
+            lib.d_ocp_qp_ipm_sens_frw(self.qp, seed, sol, self.arg, self.ws)
+            lib.d_ocp_qp_sol_get_all(*m['args'])
+            dz[:, j] = o[self.dz_src]
+            dlam_a[:, j] = o[self.lam_a_pos] - o[self.lam_a_neg]
+            dlam_x[:, j] = o[self.lam_x_pos] - o[self.lam_x_neg]
+        return dz, dlam_a, dlam_x
 
     def residuals(self) -> np.ndarray:
         """Return the residuals of HPIPM's last solve: (primal, dual, complementarity)."""

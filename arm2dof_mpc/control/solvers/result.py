@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -26,6 +26,9 @@ class SolveResult:
     iterations: int
     wall_s: float          # wall time of the solve call [s]
     max_infeasibility: float = math.nan
+    # the converged SQP's last QP factorisation (rti.QpFactorisation), for the feedback
+    # law's sensitivity; None from every other back-end
+    factorisation: Any = None
 
 
 class Solver(Protocol):

@@ -281,6 +281,27 @@ class StageQp(StageLayout):
                 f'{res[0]:.1e}, {res[1]:.1e}, {res[2]:.1e}')
 
 
+@dataclass
+class QpFactorisation:
+    """
+    The last QP of a converged SQP solve: HPIPM's factorisation in its workspace.
+
+    The feedback law takes its sensitivities from it (HpipmQp.sensitivity) instead of
+    factorising a KKT system of its own; valid until that QP is solved again (`valid`).
+    `c` holds the rows at the solution (c order); the QP data (`qp.qp_data`: H, J) are the
+    solution's linearisation, the factorisation the last QP's (one step before it).
+    """
+
+    qp: StageQp
+    token: int           # qp.hpipm.solves when the solve returned
+    c: np.ndarray
+
+    def valid(self) -> bool:
+        """Tell whether the factorisation is still in the workspace."""
+        hp = self.qp.hpipm
+        return hp.solves == self.token and hp.factorised
+
+
 class RtiSolver:
     """
     SQP on a MultipleShooting problem: one step per warm call (RTI), or to convergence (SQP).
@@ -475,8 +496,11 @@ class RtiSolver:
         lam_x[qp.w_of_z[np.searchsorted(qp.z_orig, qp.fixed_z)]] = 0.0
         finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(c)) and math.isfinite(f))
         viol = float(qp.violation(c).max()) if finite and c.size else math.nan
+        # the converged SQP's last QP (solved in this call) serves the feedback law
+        fac = QpFactorisation(qp, qp.hpipm.solves, c) if (
+            self.converge and ok and finite and iters >= 1 and qp.hpipm.factorised) else None
         return SolveResult(w, lam_x, lam_g, f, status, ok and finite, iters,
-                           time.perf_counter() - t0, viol)
+                           time.perf_counter() - t0, viol, fac)
 
     def _failed(self, why: str, t0: float, iters: int = 0) -> SolveResult:
         return failed_result(self.ocp, why, time.perf_counter() - t0, iters)
