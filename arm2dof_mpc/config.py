@@ -441,22 +441,6 @@ class PlantSettings:
 
 
 @dataclass
-class TestHooks:
-    """Test hooks of the fault suite (0: off)."""
-
-    inject_solver_failures: int = _p(0, 'int', 'solves',
-                                     'TEST HOOK: report this many solves as failed (0: off)',
-                                     low=0, used_by='mpc')
-    inject_failures_after: int = _p(0, 'int', 'solves',
-                                    'TEST HOOK: the injected failures start after this many '
-                                    'solves', low=0, used_by='mpc')
-    inject_solve_delay: float = _p(0.0, 'float', 's',
-                                   'TEST HOOK: every solve takes this much longer (overload '
-                                   'made on demand; 0: off)', low=0.0, high=10.0,
-                                   used_by='mpc')
-
-
-@dataclass
 class OpenLoopSettings:
     """The open-loop problem (paper III-A)."""
 
@@ -477,7 +461,6 @@ GROUPS: dict[str, type] = {
     'estimation': EstimationSettings,
     'supervisor': SupervisorSettings,
     'plant': PlantSettings,
-    'hooks': TestHooks,
     'open_loop': OpenLoopSettings,
 }
 

@@ -27,6 +27,7 @@ import time
 
 from arm2dof_mpc.config import load_settings, Settings
 from arm2dof_mpc.control import model
+from arm2dof_mpc.control.solvers.factory import FailureInjector
 from arm2dof_mpc.runs.results import FALL_TOL
 from arm2dof_mpc.runs.run_folder import write_run_parameters
 from arm2dof_mpc.topics import DIAG_NAME, GROUND_TRUTH, JOINT_STATES
@@ -128,17 +129,18 @@ def main_system(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], lis
 def solver_systems(out: Path, settings: Settings) -> tuple[list[fh.CaseResult], list[str]]:
     """Each solver fault and the load case on its own mpc_node (started with parameters)."""
     cases = [
-        ('solver: max_iter 1', 'max_iter = 1 (every solve)', ['-p', 'max_iter:=1'], 8.0, False),
-        ('solver: budget 0.1 ms', 'solve_budget = 1e-4 s', ['-p', 'solve_budget:=0.0001'], 8.0,
+        ('solver: max_iter 1', 'max_iter = 1 (every solve)', ['-p', 'max_iter:=1'], {}, 8.0,
          False),
-        ('solver: 5 failures, recovery', 'inject_solver_failures 5 after 60 solves',
-         ['-p', 'inject_solver_failures:=5', '-p', 'inject_failures_after:=60'], 12.0, True),
+        ('solver: budget 0.1 ms', 'solve_budget = 1e-4 s', ['-p', 'solve_budget:=0.0001'], {},
+         8.0, False),
+        ('solver: 5 failures, recovery', '5 failures after 60 solves (the test hook)', [],
+         {FailureInjector.ENV: 'failures=5,after=60'}, 12.0, True),
     ]
     results: list[fh.CaseResult] = []
     crashes: list[str] = []
-    for name, injected, args, seconds, recover in cases:
+    for name, injected, args, env, seconds, recover in cases:
         sub = out / name.split(':')[1].strip().replace(' ', '_').replace('.', '')
-        system = fh.FaultSystem(sub, _params(sub, settings), mpc_args=args)
+        system = fh.FaultSystem(sub, _params(sub, settings), mpc_args=args, mpc_env=env)
         case: list[fh.CaseResult] = []
         try:
             _start(system, recorder=True)

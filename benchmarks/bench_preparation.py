@@ -13,6 +13,9 @@ preparation: the warm solve's iterations and wall time, split into the CasADi fu
 evaluations IPOPT reports and the rest (its linear solver MUMPS and its own work), and the
 feedback law's sensitivity. A compiled variant needs its functions in the jit cache
 (compiled on the first use: 10-15 minutes per solver at N = 100 on the 2-core machine).
+`sqp` is the configuration itself (the converged SQP, compiled per node: the feedback law's
+sensitivity from its last HPIPM factorisation), `sqp-kkt` the same with the sensitivity from
+the stage-wise KKT system of the exact Hessian (what IPOPT's solutions get).
 Wall times on a shared machine: the load average is printed.
 Usage: python benchmarks/bench_preparation.py [--duration 6] [--variants exact,exact-jit,...]
 """
@@ -27,7 +30,7 @@ import time
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control.feedback.feedback_law import FeedbackLaw
 from arm2dof_mpc.control.mpc.controller import MpcController
-from arm2dof_mpc.control.solvers import nlp as nlp_module
+from arm2dof_mpc.control.solvers import nlp as nlp_module, rti
 from arm2dof_mpc.runs.simulation import simulate
 import numpy as np
 
@@ -37,7 +40,8 @@ VARIANTS = {'exact': {'hessian': 'exact', 'jit': False},
             'exact-jit': {'hessian': 'exact', 'jit': True},
             'gauss-newton': {'hessian': 'gauss-newton', 'jit': False},
             'gauss-newton-jit': {'hessian': 'gauss-newton', 'jit': True},
-            'fatrop': {'solver': 'fatrop', 'jit': False}}
+            'fatrop': {'solver': 'fatrop', 'jit': False},
+            'sqp': {}, 'sqp-kkt': {'kkt': True}}
 EVALS = ('t_wall_nlp_f', 't_wall_nlp_g', 't_wall_nlp_grad_f', 't_wall_nlp_jac_g',
          't_wall_nlp_hess_l')
 
@@ -45,13 +49,15 @@ EVALS = ('t_wall_nlp_f', 't_wall_nlp_g', 't_wall_nlp_grad_f', 't_wall_nlp_jac_g'
 class Recorder:
     """Record every NLP solve's statistics and every sensitivity's time while inside."""
 
-    def __init__(self) -> None:
+    def __init__(self, kkt: bool = False) -> None:
         self.solves: list[dict] = []
         self.sens: list[float] = []
+        self.kkt = kkt      # the SQP's factorisations refused: the KKT way
 
     def __enter__(self) -> Recorder:
         self._solve, self._prepare = nlp_module.NlpSolver.solve, FeedbackLaw.prepare
-        solve, prepare, rec = self._solve, self._prepare, self
+        self._sqp, self._valid = rti.RtiSolver.solve, rti.QpFactorisation.valid
+        solve, prepare, sqp, rec = self._solve, self._prepare, self._sqp, self
 
         def recorded_solve(solver, *a, **k):
             res = solve(solver, *a, **k)
@@ -60,23 +66,35 @@ class Recorder:
                                'evals': 1e3 * sum(float(st.get(e, 0.0)) for e in EVALS)})
             return res
 
+        def recorded_sqp(solver, *a, **k):
+            res = sqp(solver, *a, **k)
+            rec.solves.append({'iter': res.iterations, 'wall': 1e3 * res.wall_s,
+                               'evals': np.nan})
+            return res
+
         def recorded_prepare(law, *a, **k):
             sens = prepare(law, *a, **k)
             rec.sens.append(1e3 * sens.t_s)
             return sens
 
         nlp_module.NlpSolver.solve = recorded_solve
+        rti.RtiSolver.solve = recorded_sqp
         FeedbackLaw.prepare = recorded_prepare
+        if self.kkt:
+            rti.QpFactorisation.valid = lambda fac: False
         return self
 
     def __exit__(self, *exc) -> None:
         nlp_module.NlpSolver.solve, FeedbackLaw.prepare = self._solve, self._prepare
+        rti.RtiSolver.solve, rti.QpFactorisation.valid = self._sqp, self._valid
 
 
 def measure(name: str, duration: float, seed: int) -> dict:
     """Run one variant; return its preparations' figures."""
-    s = load_settings(CONFIG, deterministic=True, **VARIANTS[name])
-    with Recorder() as rec:
+    over = dict(VARIANTS[name])
+    kkt = over.pop('kkt', False)
+    s = load_settings(CONFIG, deterministic=True, **over)
+    with Recorder(kkt) as rec:
         t0 = time.perf_counter()
         ctrl = MpcController(s)
         t_build = time.perf_counter() - t0
@@ -98,6 +116,7 @@ def measure(name: str, duration: float, seed: int) -> dict:
 
 
 def _q(a: np.ndarray, *qs) -> str:
+    a = a[np.isfinite(a)]
     if not a.size:
         return '-'
     return ' / '.join(f'{np.percentile(a, q):.2f}' for q in qs)
@@ -108,7 +127,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument('--duration', type=float, default=6.0)
     ap.add_argument('--seed', type=int, default=1)
-    ap.add_argument('--variants', default='exact,exact-jit,gauss-newton,fatrop')
+    ap.add_argument('--variants', default='sqp,sqp-kkt,exact,gauss-newton,fatrop')
     args = ap.parse_args()
     load = ', '.join(f'{v:.2f}' for v in os.getloadavg())
     print(f'# preparation at 50 Hz, N = 100 ({CONFIG.name}), {args.duration:g} s from hanging, '

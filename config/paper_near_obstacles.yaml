@@ -79,9 +79,6 @@
     plant_dt: 0.001  # [s] integration step of the simulated plant
     plant_engine: rk4  # [-] physics of the simulated arm: rk4 (the package's model, fine RK4 steps) or mujoco (optional extra: MuJoCo simulating plant_urdf)
     plant_urdf: ''  # [-] plant_engine mujoco: the arm's URDF (empty: the package's urdf/arm2dof.urdf); its joints need the names joint1, joint2
-    inject_solver_failures: 0  # [solves] TEST HOOK: report this many solves as failed (0: off)
-    inject_failures_after: 0  # [solves] TEST HOOK: the injected failures start after this many solves
-    inject_solve_delay: 0.0  # [s] TEST HOOK: every solve takes this much longer (overload made on demand; 0: off)
     open_loop_steps: 100  # [steps] open-loop horizon N
     terminal_nodes: 10  # [steps] open loop: x_k = target for k = N - terminal_nodes .. N
     # plant-only values (model mismatch, disturbances; unset: the controller's):

@@ -11,6 +11,7 @@ import time
 
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control.loop.supervisor import REJECT_KINDS
+from arm2dof_mpc.control.solvers.factory import FailureInjector
 from arm2dof_mpc.ros.recorder import parse_counts
 from arm2dof_mpc.runs.bag import BagSink, read_messages, topic_counts
 from arm2dof_mpc.runs.run_folder import write_run_parameters
@@ -269,8 +270,7 @@ def test_solver_failures_fall_back_never_crash(tmp_path, args, status):
 
 def test_injected_solver_failures_then_recovery(tmp_path):
     """The test hook fails solves 41..50: ten fallbacks with WARN, then OK solves again."""
-    system = _system(tmp_path, mpc_args=['-p', 'inject_solver_failures:=10',
-                                         '-p', 'inject_failures_after:=40'])
+    system = _system(tmp_path, mpc_env={FailureInjector.ENV: 'failures=10,after=40'})
 
     def recovered(st) -> bool:
         """Tell whether ten failures were injected, then five solves were OK after them."""
@@ -313,8 +313,8 @@ def test_load_solves_on_the_newest_measurement_only(tmp_path):
     # the overload is the test's own (each solve made 30 ms longer than it is, on-arrival so
     # that it lies on the measurement -> command path): a fast machine and a slow one alike
     s = SETTINGS.replace(rate_hz=50.0, horizon=20, dt=0.02, deadline=0.02, solve_budget=0.02,
-                         preparation_budget=0.0, scheme='on-arrival', inject_solve_delay=0.03)
-    system = _system(tmp_path, settings=s)
+                         preparation_budget=0.0, scheme='on-arrival')
+    system = _system(tmp_path, settings=s, mpc_env={FailureInjector.ENV: 'delay=0.03'})
     try:
         t0 = _start(system)
         # 200 samples at 50 Hz (and 20 solves on them): what the judgement below needs

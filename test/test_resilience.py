@@ -13,7 +13,7 @@ from arm2dof_mpc.control.loop.supervisor import (COASTING, ERROR, MEASURED, Meas
 from arm2dof_mpc.control.model import arm_params
 from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.control.solvers.factory import FailureInjector
-from arm2dof_mpc.errors import MessageError
+from arm2dof_mpc.errors import ConfigError, MessageError
 from arm2dof_mpc.ros.messages import ns_to_stamp, read_joint_state
 import numpy as np
 import pytest
@@ -195,12 +195,23 @@ def test_values_have_every_kind(sup):
     assert values['mode'] == 'waiting' and sup.status(T0)[0] == WARN
 
 
+def test_test_hooks_from_the_environment():
+    """ARM2DOF_MPC_TEST_HOOKS: off when unset, the values when set, a clear error when bad."""
+    assert not FailureInjector.from_env({}).active
+    inj = FailureInjector.from_env({FailureInjector.ENV: 'failures=10, after=40'})
+    assert (inj.count, inj.after, inj.delay, inj.active) == (10, 40, 0.0, True)
+    assert FailureInjector.from_env({FailureInjector.ENV: 'delay=0.03'}).delay == 0.03
+    for bad in ('failures=1.5', 'after=-1', 'delay', 'speed=2', 'failures=x'):
+        with pytest.raises(ConfigError, match=FailureInjector.ENV):
+            FailureInjector.from_env({FailureInjector.ENV: bad})
+
+
 @pytest.mark.slow
-def test_failure_injector():
+def test_failure_injector(monkeypatch):
     """Solves 3..5 report failure (fallback, finite bounded torque), then the solver recovers."""
     # no wall-time failure on a loaded machine
-    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, inject_solver_failures=3,
-                 inject_failures_after=2)
+    monkeypatch.setenv(FailureInjector.ENV, 'failures=3,after=2')
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True)
     mpc = MpcController(s)
     inj = mpc.injector
     steps = [mpc.solve(np.zeros(4)) for _ in range(8)]
@@ -213,10 +224,10 @@ def test_failure_injector():
 
 
 @pytest.mark.slow
-def test_injected_failures_survive_a_live_problem_change():
+def test_injected_failures_survive_a_live_problem_change(monkeypatch):
     """An object moved within reach at run time switches problems; injection goes on."""
-    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, inject_solver_failures=3,
-                 inject_failures_after=2)
+    monkeypatch.setenv(FailureInjector.ENV, 'failures=3,after=2')
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True)
     mpc = MpcController(s)
     first = [mpc.solve(np.zeros(4)) for _ in range(2)]
     old_ocp = mpc.ocp
@@ -230,10 +241,10 @@ def test_injected_failures_survive_a_live_problem_change():
 
 
 @pytest.mark.slow
-def test_used_up_plan_gives_zero_torque():
+def test_used_up_plan_gives_zero_torque(monkeypatch):
     """Failing for longer than the horizon: the plan's torques, then zero (not its last one)."""
-    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, fallback_cold_start=1000,
-                 inject_solver_failures=20 + 3, inject_failures_after=1)
+    monkeypatch.setenv(FailureInjector.ENV, 'failures=23,after=1')
+    s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True, fallback_cold_start=1000)
     mpc = MpcController(s)
     first = mpc.solve(np.zeros(4))
     steps = [mpc.solve(np.zeros(4)) for _ in range(s.problem.horizon + 3)]
@@ -279,14 +290,15 @@ def test_overrun_solve_torque_switch_after_the_next_sample(loop):
 
 
 @pytest.mark.slow
-def test_without_a_plan_the_fallback_brakes_excess_speed():
+def test_without_a_plan_the_fallback_brakes_excess_speed(monkeypatch):
     """Every solve failing on a spinning arm: torques against the excess speed, energy falls."""
     from arm2dof_mpc import model
     from arm2dof_mpc.sim.plant import make_plant
 
     s = Settings(deadline=5.0, solve_budget=5.0, deterministic=True,
                  initial_state=[-2.0, 1.0, -9.0, 5.0],
-                 noise_std=[0.0] * 4, inject_solver_failures=1000)
+                 noise_std=[0.0] * 4)
+    monkeypatch.setenv(FailureInjector.ENV, 'failures=1000')
     mpc = MpcController(s)
     np.testing.assert_array_equal(mpc.brake(np.array([0.0, 0.0, 2.0, -2.4])), [0.0, 0.0])
     np.testing.assert_allclose(mpc.brake(np.array([0.0, 0.0, 3.5, -4.5])), [-5.0, 10.0])

@@ -10,6 +10,7 @@ from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control.estimation.estimator import StateEstimator
 from arm2dof_mpc.control.loop.control_loop import ControlLoop
 from arm2dof_mpc.control.mpc.controller import MpcController
+from arm2dof_mpc.control.solvers.factory import FailureInjector
 from arm2dof_mpc.runs import results
 from arm2dof_mpc.runs.simulation import simulate
 from arm2dof_mpc.sim.plant import make_plant
@@ -173,11 +174,11 @@ def _sample(step):
 
 
 @pytest.mark.slow
-def test_failed_preparation_falls_back_to_the_shifted_plan():
+def test_failed_preparation_falls_back_to_the_shifted_plan(monkeypatch):
     """A preparation that fails is counted; the next sample gets the shifted plan, corrected."""
+    monkeypatch.setenv(FailureInjector.ENV, 'failures=1,after=2')
     s = load_settings(CONFIG / 'default.yaml', initial_state=[math.pi, 0.0, 0.0, 0.0],
-                      noise_std=[0.0] * 4, inject_solver_failures=1, inject_failures_after=2,
-                      **DETERMINISTIC)
+                      noise_std=[0.0] * 4, **DETERMINISTIC)
     loop = ControlLoop(s)
     x, t = s.xf.copy(), 0.0
     paths = []

@@ -76,11 +76,11 @@ class MpcNode(Node):
         inj = self.controller.injector
         if inj.count > 0:
             self.get_logger().warning(
-                f'TEST HOOK inject_solver_failures: solves {inj.after + 1} .. '
+                f'TEST HOOK ({inj.ENV}): solves {inj.after + 1} .. '
                 f'{inj.after + inj.count} will report failure')
         if inj.delay > 0.0:
             self.get_logger().warning(
-                f'TEST HOOK inject_solve_delay: every solve takes {inj.delay * 1e3:g} ms longer')
+                f'TEST HOOK ({inj.ENV}): every solve takes {inj.delay * 1e3:g} ms longer')
         # newest measurement only: a solve never works through a queue of stale samples
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE)

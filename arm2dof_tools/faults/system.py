@@ -62,6 +62,7 @@ class FaultSystem:
     params: Path
     sim_args: Sequence[str] = ()
     mpc_args: Sequence[str] = ()
+    mpc_env: dict[str, str] = field(default_factory=dict)   # e.g. the test hooks' variable
     relay: bool = True
     instances: dict[str, list[Instance]] = field(default_factory=dict)
     matched: list[tuple[float, str, int]] = field(default_factory=list)
@@ -95,7 +96,8 @@ class FaultSystem:
         runs = self.instances.setdefault(name, [])
         log = self.out / f'{name}-{len(runs) + 1}.log'
         # (both nodes unblock SIGINT/SIGTERM once their handlers are in: none is lost)
-        child = ChildProcess(name, self._argv(name), self.env, log, hold_signals=True)
+        env = {**self.env, **self.mpc_env} if name == 'mpc_node' else self.env
+        child = ChildProcess(name, self._argv(name), env, log, hold_signals=True)
         runs.append(Instance(child, time.monotonic()))
         ready = MPC_READY if name == 'mpc_node' else SIM_READY
         if wait and not child.wait_for_output(ready, START_TIMEOUT):

@@ -124,8 +124,8 @@ class MpcController:
         self.settings = s
         self.N = s.problem.horizon
         self.tau_max = s.problem.tau_max
-        # TEST HOOK inject_solver_failures: one count across every solver of every variant
-        self.injector = FailureInjector.from_settings(s)
+        # TEST HOOK (ARM2DOF_MPC_TEST_HOOKS): one count across every solver of every variant
+        self.injector = FailureInjector.from_env()
         self.variants = ProblemVariants(s, self.injector)
         self.schedule = WeightSchedule.from_settings(s)
         self.problem = nominal_problem(s)

@@ -12,8 +12,9 @@ cold starts, how they share the time budget, and the test hook that reports fail
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+import os
 import time
-from typing import Any
+from typing import Any, Mapping
 
 from arm2dof_mpc.config import Settings, SOLVERS
 from arm2dof_mpc.control.problem.transcription import MultipleShooting
@@ -111,17 +112,21 @@ def setup_solver(ocp: MultipleShooting, settings: Settings) -> Solver:
 
 class FailureInjector:
     """
-    TEST HOOK: make solves after+1 .. after+count report failure (`inject_solver_failures`).
+    TEST HOOK: make solves after+1 .. after+count report failure, or every solve slower.
 
-    The real solve still runs (its time counts), only its result is marked failed, so the
-    controller takes its fallback path exactly as on a real IPOPT failure. With `delay`
-    (`inject_solve_delay`) every solve also takes that much longer: overload made by the
-    test, whatever the machine's speed.
+    Set by the environment variable ARM2DOF_MPC_TEST_HOOKS of the process that builds the
+    controller (the fault suite sets it for the mpc_node it starts), e.g.
+    `failures=10,after=40` or `delay=0.03` ([s]); unset: off. It is no parameter: nothing a
+    user configures. The real solve still runs (its time counts), only its result is marked
+    failed, so the controller takes its fallback path exactly as on a real IPOPT failure;
+    with `delay` every solve also takes that much longer: overload made by the test,
+    whatever the machine's speed.
     """
 
     STATUS = 'Injected_Failure (test hook)'
+    ENV = 'ARM2DOF_MPC_TEST_HOOKS'
 
-    def __init__(self, count: int, after: int = 0, delay: float = 0.0) -> None:
+    def __init__(self, count: int = 0, after: int = 0, delay: float = 0.0) -> None:
         self.count = int(count)
         self.after = int(after)
         self.delay = float(delay)  # [s]
@@ -129,11 +134,26 @@ class FailureInjector:
         self.injected = 0
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> FailureInjector:
-        """Return the injector that `inject_solver_failures` / `inject_failures_after` set."""
-        hooks = settings.hooks
-        return cls(hooks.inject_solver_failures, hooks.inject_failures_after,
-                   hooks.inject_solve_delay)
+    def from_env(cls, environ: Mapping[str, str] = os.environ) -> FailureInjector:
+        """Return the injector ARM2DOF_MPC_TEST_HOOKS asks for (ConfigError if malformed)."""
+        text = environ.get(cls.ENV, '').strip()
+        values: dict[str, float] = {}
+        for item in filter(None, (part.strip() for part in text.split(','))):
+            key, sep, value = item.partition('=')
+            key = key.strip()
+            try:
+                if not sep or key not in ('failures', 'after', 'delay'):
+                    raise ValueError(item)
+                number = float(value)
+                if number < 0 or (key != 'delay' and number != int(number)):
+                    raise ValueError(item)
+            except ValueError:
+                raise ConfigError(f'{cls.ENV}={text!r}: expected comma-separated failures=N, '
+                                  f'after=M (whole numbers >= 0), delay=S (seconds >= 0); '
+                                  f'bad item {item!r}') from None
+            values[key] = number
+        return cls(int(values.get('failures', 0)), int(values.get('after', 0)),
+                   values.get('delay', 0.0))
 
     @property
     def active(self) -> bool:
@@ -149,7 +169,7 @@ class FailureInjector:
 
 
 class _HookedSolver:
-    """A solver under the test hooks: each solve delayed (inject_solve_delay), maybe failed."""
+    """A solver under the test hooks: each solve delayed (`delay`), maybe failed."""
 
     def __init__(self, inner: Solver, injector: FailureInjector) -> None:
         self.inner = inner
