@@ -47,7 +47,8 @@ def closed_loop():
 
     def capture(solution):
         sens = real(solution)
-        sources.append(sens.source)
+        sources.append((sens.source, bool(sens.u0_at_bound.any()),
+                        solution.factorisation is not None))
         solutions.append((solution.w.copy(), solution.lam_x.copy(), solution.lam_g.copy(),
                           solution.p.copy(), solution.variant.law()))
         return sens
@@ -141,10 +142,15 @@ def test_factorised_law_equals_the_kkt_system_with_its_hessian(closed_loop, tigh
 
 
 def test_sqp_prepares_from_its_factorisation(closed_loop):
+    """With u_0 inside its bounds from HPIPM's factorisation; at a bound the KKT way."""
     sources = closed_loop[1]
-    # the first plan comes from IPOPT's setup solve; SQP solves give their factorisation
-    assert sources[0] == 'kkt'
-    assert sources.count('hpipm') >= 0.9 * len(sources)
+    # the first plan comes from IPOPT's setup solve (no factorisation)
+    assert sources[0] == ('kkt', True, False)
+    inside = [src for src, at, fac in sources if fac and not at]
+    at_bound = [src for src, at, fac in sources if at]
+    assert inside and set(inside) == {'hpipm'}
+    assert at_bound and set(at_bound) == {'kkt'}
+    assert len(inside) >= 0.5 * len(sources)
 
 
 def test_ipopt_prepares_from_the_kkt_system():

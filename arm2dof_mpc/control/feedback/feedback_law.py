@@ -305,8 +305,9 @@ class FeedbackLaw:
         Sensitivity at a converged solution (w, lam_x, lam_g) for parameters p.
 
         With the solver's `factorisation` (rti.QpFactorisation of a converged `sqp` solve,
-        still valid) the sensitivities come from HPIPM's factorisation of its last QP;
-        otherwise from the stage-wise KKT system of the exact Hessian.
+        still valid) and u_0 inside its torque bounds the sensitivities come from HPIPM's
+        factorisation of its last QP; otherwise from the stage-wise KKT system of the exact
+        Hessian (which also gives the QP in u_0 alone).
         """
         t0 = time.perf_counter()
         w = np.ascontiguousarray(w, float).ravel()
@@ -321,13 +322,18 @@ class FeedbackLaw:
         sens.t_s = time.perf_counter() - t0
         return sens
 
+    def _u0_at_bound(self, w, act: ActiveSet) -> np.ndarray:
+        """(2,) bool: u_0's torque at a bound, near one, or its bound (weakly) active."""
+        u0 = np.clip(w[self.u0_idx], -self.tau_max, self.tau_max)
+        return ((np.abs(u0) >= self.tau_max - self.near_bound) | act.act_w[self.u0_idx]
+                | act.weak_w[self.u0_idx])
+
     def base(self, w, p, act: ActiveSet, ok: bool, K: np.ndarray) -> Sensitivity:
         """Return a Sensitivity with u0*, K and the active set's figures (no check data)."""
         u0 = np.clip(w[self.u0_idx], -self.tau_max, self.tau_max)
-        u0_at = ((np.abs(u0) >= self.tau_max - self.near_bound) | act.act_w[self.u0_idx]
-                 | act.weak_w[self.u0_idx])
-        return Sensitivity(self.ocp.layout.get(p, 'x_init').copy(), u0, K, ok, u0_at,
-                           int(act.act_g.sum()), int(act.B.size), act.n_weak, act.size)
+        return Sensitivity(self.ocp.layout.get(p, 'x_init').copy(), u0, K, ok,
+                           self._u0_at_bound(w, act), int(act.act_g.sum()), int(act.B.size),
+                           act.n_weak, act.size)
 
     def _prepare_stage(self, w, lam_x, lam_g, p, fac=None) -> Sensitivity:
         """K, the check rows and u_0's QP (control/feedback/sensitivity.py)."""
@@ -335,7 +341,11 @@ class FeedbackLaw:
         if fac is not None:
             g = self.stage.rows_of(fac)
             act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)
-            sol = self.stage.solve_factorised(w, lam_x, lam_g, act, fac)
+            # with u_0 at (or near) a torque bound the sample may need the QP in u_0 alone,
+            # whose data only the KKT way has (sensitivity.py): the factorisation serves the
+            # rest (the linear law's samples)
+            if not self._u0_at_bound(w, act).any():
+                sol = self.stage.solve_factorised(w, lam_x, lam_g, act, fac)
         if sol is None or not sol.ok:       # (a non-finite HPIPM sensitivity: the KKT way)
             g = self.stage.evaluate(w, p, lam_g)
             act = ActiveSet.of(self.stage, w, lam_x, lam_g, g, WEAK_TOL)

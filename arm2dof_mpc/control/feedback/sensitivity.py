@@ -29,9 +29,10 @@ From the converged SQP's last QP (`solve_factorised`, solver `sqp`): HPIPM's for
 sensitivity on the factorisation that QP left (4 backward-forward Riccati passes, no KKT
 system of its own): the Gauss-Newton Hessian, the inequalities held through their barrier
 terms, u_0's bounds among them; S, the multipliers' sensitivities and the check rows in the
-same form, no box QP (a switching torque bound goes to HPIPM's QP). Measured on closed-loop
-50 Hz solutions against the exact-Hessian way: K within 2e-4 (median, u_0 inside its bounds),
-the same closed loop (doc/performance.md).
+same form, no box QP: FeedbackLaw takes this way where u_0 is inside its torque bounds, the
+KKT way (with the box QP) where it is at one. Measured on closed-loop 50 Hz solutions
+against the exact-Hessian way: K within 2e-4 (median, u_0 inside its bounds), the same
+closed loop (doc/performance.md).
 
 Pure numpy + casadi; no ROS.
 """
@@ -151,10 +152,10 @@ class StageSensitivity:
         the Gauss-Newton Hessian, every inequality in it through its barrier term (an active
         one held as an equality, an inactive one free), u_0's bounds included; so S is the
         base sensitivity with u_0's active bounds held, and the check rows have no force
-        part. No box QP in u_0: the law's u_0-free data (K_free, K_f) would come from the
+        part. No box QP in u_0: its data (K_free, K_f: u_0 free) would come from the
         barrier terms' differences, which lose their digits when a row of node 1 is active
-        (its barrier term ~1e15 in the cost-to-go Hessian); a switching torque bound goes
-        to HPIPM's QP instead.
+        (its barrier term ~1e15 in the cost-to-go Hessian); the law takes the KKT way
+        where u_0 is at a torque bound (FeedbackLaw.prepare).
         """
         qp, hp = fac.qp, fac.qp.hpipm
         m = self._maps(qp)
