@@ -38,37 +38,42 @@ def rel_err(a, b) -> float:
     return float(np.abs(a - b).max() / max(float(np.abs(b).max()), 1e-300))
 
 
-@pytest.fixture(scope='module')
-def closed_loop():
-    """Solutions (w, lam_x, lam_g, p, law) of a noisy 20 Hz sqp swing-up, and the paths."""
-    s = load_settings(CONFIG / 'rate_20hz.yaml', deterministic=True)
-    solutions, sources = [], []
+def preparations(config: str, seconds: float, record) -> None:
+    """Run a deterministic closed loop of `config`; record(solution, sens) per preparation."""
+    s = load_settings(CONFIG / config, deterministic=True)
     real = advanced_step.AdvancedStep._sensitivity
 
     def capture(solution):
         sens = real(solution)
-        sources.append((sens.source, bool(sens.u0_at_bound.any()),
-                        solution.factorisation is not None))
-        solutions.append((solution.w.copy(), solution.lam_x.copy(), solution.lam_g.copy(),
-                          solution.p.copy(), solution.variant.law()))
+        record(solution, sens)
         return sens
 
     advanced_step.AdvancedStep._sensitivity = staticmethod(capture)
     try:
-        simulate(s, seed=1000, duration=4.0)
+        simulate(s, seed=1000, duration=seconds)
     finally:
         advanced_step.AdvancedStep._sensitivity = staticmethod(real)
+
+
+@pytest.fixture(scope='module')
+def closed_loop():
+    """Solutions (w, lam_x, lam_g, p, law) of a noisy 20 Hz sqp swing-up, and the paths."""
+    solutions, sources = [], []
+
+    def record(solution, sens):
+        sources.append((sens.source, bool(sens.u0_at_bound.any()),
+                        solution.factorisation is not None))
+        solutions.append((solution.w.copy(), solution.lam_x.copy(), solution.lam_g.copy(),
+                          solution.p.copy(), solution.variant.law()))
+
+    preparations('rate_20hz.yaml', 4.0, record)
     return solutions[1::3], sources
 
 
 def factorised_at(qp: StageQp, w, lam_x, lam_g, p) -> QpFactorisation:
     """Solve the QP linearised at the solution itself (dz = 0): its factorisation."""
     z = qp.to_z(w)
-    lam_c = np.zeros(qp.nc)
-    lam_c[qp.c_orig] = lam_g[qp.g_of_c]
-    lam_z = np.zeros(qp.nz)
-    lam_z[qp.z_orig] = lam_x[qp.w_of_z]
-    lam_z[qp.fixed_z] = lam_g[qp.fixed_rows]
+    lam_c, lam_z = qp.to_stage_multipliers(lam_x, lam_g)
     lbz, ubz = qp.bounds(p)
     _, c = qp.linearise(z, p, lam_c, lam_z, (lbz, ubz))
     assert qp.solve_qp(z, c, lbz, ubz) is None
@@ -154,18 +159,6 @@ def test_sqp_prepares_from_its_factorisation(closed_loop):
 
 
 def test_ipopt_prepares_from_the_kkt_system():
-    s = load_settings(CONFIG / 'default.yaml', deterministic=True)
     sources = []
-    real = advanced_step.AdvancedStep._sensitivity
-
-    def capture(solution):
-        sens = real(solution)
-        sources.append(sens.source)
-        return sens
-
-    advanced_step.AdvancedStep._sensitivity = staticmethod(capture)
-    try:
-        simulate(s, seed=1000, duration=1.0)
-    finally:
-        advanced_step.AdvancedStep._sensitivity = staticmethod(real)
+    preparations('default.yaml', 1.0, lambda solution, sens: sources.append(sens.source))
     assert sources and set(sources) == {'kkt'}

@@ -182,6 +182,19 @@ class StageLayout:
                 layout.get(p, 'x_target'), self.terminal_z.size // NX)
         return lbz, ubz
 
+    def to_stage_multipliers(self, lam_x: np.ndarray | None, lam_g: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """(lam_c, lam_z) from the NLP's multipliers (x_0's bounds carry the init rows')."""
+        lam_g = np.asarray(lam_g, float).ravel()
+        lam_c = np.zeros(self.nc)
+        lam_c[self.c_orig] = lam_g[self.g_of_c]
+        lam_z = np.zeros(self.nz)
+        if lam_x is not None:
+            lam_z[self.z_orig] = np.asarray(lam_x, float).ravel()[self.w_of_z]
+        # the fixed states' bounds carry their init / terminal rows' multipliers
+        lam_z[self.fixed_z] = lam_g[self.fixed_rows]
+        return lam_c, lam_z
+
     def to_w(self, z: np.ndarray) -> np.ndarray:
         """NLP decision vector from a stage-wise vector (copies dropped)."""
         w = np.empty(self.ocp.nw)

@@ -348,15 +348,11 @@ class RtiSolver:
             return self._failed('non-finite guess or parameters', t0)
         qp = self._qp(bool(np.any(self.ocp.layout.get(p, 'r_rate') != 0)))
         z = qp.to_z(w0)
-        lam_c = np.zeros(qp.nc)
-        lam_z = np.zeros(qp.nz)
         warm = lam_g0 is not None
         if warm:
-            lam_c[qp.c_orig] = np.asarray(lam_g0, float).ravel()[qp.g_of_c]
-            if lam_x0 is not None:
-                lam_z[qp.z_orig] = np.asarray(lam_x0, float).ravel()[qp.w_of_z]
-            # the fixed states' bounds carry their init / terminal rows' multipliers
-            lam_z[qp.fixed_z] = np.asarray(lam_g0, float).ravel()[qp.fixed_rows]
+            lam_c, lam_z = qp.to_stage_multipliers(lam_x0, lam_g0)
+        else:
+            lam_c, lam_z = np.zeros(qp.nc), np.zeros(qp.nz)
         lbz, ubz = qp.bounds(p)
         if self.warm and warm and not self.converge:
             return self._real_time(qp, p, z, lam_c, lbz, ubz, t0)
