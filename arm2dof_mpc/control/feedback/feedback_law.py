@@ -215,7 +215,7 @@ class FeedbackQp:
 
     def linearise(self, z, p, lam_c):
         """QP data (H and J nonzeros, gradient, constraint values) at z: fresh arrays."""
-        _, c = self.stage_qp.linearise(z, p, lam_c)
+        _, c = self.stage_qp.linearise(z, p, lam_c, residuals=False)
         d = self.stage_qp.qp_data
         return d['h'].copy(), d['g'].copy(), d['a'].copy(), c.copy()
 

@@ -172,7 +172,7 @@ class StageSensitivity:
         dlg[qp.g_of_c, :NX] = dLc[qp.c_orig]
         dlw = np.zeros((ocp.nw, NX))
         dlw[qp.w_of_z] = dLz[qp.z_orig]
-        dlw[m['w_fixed']] = 0.0
+        dlw[qp.w_fixed] = 0.0
         sol = StageSolution(True, '', 0.0)
         sol.S, sol.dlam_g, sol.dlam_w = dw[:, :NX], dlg[:, :NX], dlw
         dlb = np.zeros((self.bounded.size, N_RHS))
@@ -204,7 +204,6 @@ class StageSensitivity:
             starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
             self._qp_maps[key] = {
                 'dx0': np.eye(nx0)[:, zx0],                  # x_init's directions in x'_0
-                'w_fixed': qp.w_of_z[np.searchsorted(qp.z_orig, qp.fixed_z)],
                 'c_of_ineq': c_of_ineq, 'path_nz': nz, 'path_col': cols[nz],
                 'path_start': starts, 'path_row_u': r[starts], 'qp': qp}
         return self._qp_maps[key]

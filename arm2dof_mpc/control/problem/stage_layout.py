@@ -135,6 +135,7 @@ class StageLayout:
         self.fixed_z = np.array(fixed_z, int)
         self.terminal_z = np.array(self.terminal_z, int)
         self.zx0 = self.z_of_w[ocp.x_index[0]]
+        self.w_fixed = self.w_of_z[np.searchsorted(self.z_orig, self.fixed_z)]   # their w
         # ---- bounds: the NLP's (x_0 is fixed per call by the initial-state bound) ----
         self.lbz = np.full(self.nz, -math.inf)
         self.ubz = np.full(self.nz, math.inf)

@@ -130,10 +130,12 @@ class StageQp(StageLayout):
             self.lin, self.fc = self._with_residuals(lin0, fc0)
             self.lin = jit_cache.function(self.lin)    # compiled once, cached on disk
             self.fc = jit_cache.function(self.fc)
+            self.lin0 = jit_cache.function(lin0)
             return
         lin0, fc0 = self._flat_functions(hessian)
         lin, fc = self._with_residuals(lin0, fc0)
         self.lin, self.fc = lin.expand(), fc.expand()   # one SX function each
+        self.lin0 = lin0.expand()
 
     def _with_residuals(self, lin0: ca.Function, fc0: ca.Function):
         """
@@ -235,20 +237,29 @@ class StageQp(StageLayout):
                            [self.qp_data['h'], self.qp_data['g'], self.qp_data['a'], self.c,
                             self.f, self.res, self.h])
         self._fc = _bound(self.fc, [self._z, self._p], list(self._fc_out))
+        # the QP data alone (no KKT residuals: 20 against 34 us at N = 20, compiled), for
+        # RTI's step and the feedback law's QP data
+        self._lin0 = _bound(self.lin0, [self._z, self._p, self._lam],
+                            [self.qp_data['h'], self.qp_data['g'], self.qp_data['a'], self.c,
+                             self.f])
 
     # ---- evaluations (numpy in, numpy out; the QP data written where HPIPM reads it) ----
     def linearise(self, z: np.ndarray, p: np.ndarray, lam_c: np.ndarray,
-                  lam_z: np.ndarray | None = None, bounds: tuple | None = None
-                  ) -> tuple[float, np.ndarray]:
+                  lam_z: np.ndarray | None = None, bounds: tuple | None = None,
+                  residuals: bool = True) -> tuple[float, np.ndarray]:
         """
         Write H, grad f, J at z into the QP data; return (f, c) (c: valid until the next).
 
         With the bound multipliers lam_z and the bounds (lbz, ubz), `res` holds the NLP's
-        KKT residuals at (z, lam_c, lam_z) and `h` the rows' violation summed.
+        KKT residuals at (z, lam_c, lam_z) and `h` the rows' violation summed; with
+        `residuals=False` neither is computed (`res` and `h` keep their values).
         """
         self._z[:] = z
         self._p[:] = p
         self._lam[:] = lam_c
+        if not residuals:
+            self._lin0[1]()
+            return float(self.f[0]), self.c
         if lam_z is not None:
             self._lam_z[:] = lam_z
         if bounds is not None:
@@ -267,15 +278,17 @@ class StageQp(StageLayout):
                  ) -> str | None:
         """Solve the QP linearised at z (bounds shifted to z); None, or why it failed."""
         d = self.qp_data
-        np.maximum(self.lbc - c, -QP_INF, out=d['lba'])
-        np.minimum(self.ubc - c, QP_INF, out=d['uba'])
-        np.maximum(lbz - z, -QP_INF, out=d['lbx'])
-        np.minimum(ubz - z, QP_INF, out=d['ubx'])
+        for out, a, b, clip in ((d['lba'], self.lbc, c, np.maximum),
+                                (d['uba'], self.ubc, c, np.minimum),
+                                (d['lbx'], lbz, z, np.maximum), (d['ubx'], ubz, z, np.minimum)):
+            np.subtract(a, b, out=out)
+            clip(out, -QP_INF if clip is np.maximum else QP_INF, out=out)
         status, _ = self.hpipm.solve()
-        if status == 0 and np.all(np.isfinite(self.hpipm.dz)):
+        finite = bool(np.isfinite(self.hpipm.dz).all())
+        if status == 0 and finite:
             return None
         res = self.hpipm.residuals()
-        if np.all(np.isfinite(self.hpipm.dz)) and np.all(res <= QP_KKT_TOL):
+        if finite and np.all(res <= QP_KKT_TOL):
             return None    # stopped short of HPIPM's own tolerances, within the KKT check
         return (f'QP failed: HPIPM status {status}, residuals (primal, dual, complementarity) '
                 f'{res[0]:.1e}, {res[1]:.1e}, {res[2]:.1e}')
@@ -363,7 +376,7 @@ class RtiSolver:
         """Take `steps` full SQP steps from z (real-time iteration)."""
         lam_z = np.zeros(qp.nz)
         for it in range(1, self.steps + 1):
-            f, c = qp.linearise(z, p, lam_c)
+            f, c = qp.linearise(z, p, lam_c, residuals=False)
             why = qp.solve_qp(z, c, lbz, ubz)
             if why is not None:
                 return self._result(qp, z, lam_z, lam_c, f, c.copy(), why, False, it, t0)
@@ -489,8 +502,8 @@ class RtiSolver:
         lam_g[qp.g_of_c] = lam_c[qp.c_orig]
         # the bounds on x_0 and the terminal states are the init and terminal rows
         lam_g[qp.fixed_rows] = lam_z[qp.fixed_z]
-        lam_x[qp.w_of_z[np.searchsorted(qp.z_orig, qp.fixed_z)]] = 0.0
-        finite = bool(np.all(np.isfinite(w)) and np.all(np.isfinite(c)) and math.isfinite(f))
+        lam_x[qp.w_fixed] = 0.0
+        finite = bool(np.isfinite(w).all() and np.isfinite(c).all() and math.isfinite(f))
         viol = float(qp.violation(c).max()) if finite and c.size else math.nan
         # the converged SQP's last QP (solved in this call) serves the feedback law
         fac = QpFactorisation(qp, qp.hpipm.solves, c) if (
