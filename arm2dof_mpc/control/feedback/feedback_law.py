@@ -223,8 +223,7 @@ class FeedbackQp:
         """Fill in the stage-wise QP of the linearisation at the solution (numpy arrays)."""
         qp = self.stage_qp
         z = qp.to_z(w)
-        lam_c = np.zeros(qp.nc)
-        lam_c[qp.c_orig] = lam_g[qp.g_of_c]
+        lam_c = qp.to_stage_multipliers(None, lam_g)[0]
         sens.stage_qp = qp
         sens.h_nz, sens.g, sens.a_nz, c = self.linearise(z, p, lam_c)
         sens.lba = np.ascontiguousarray(qp.lbc - c)
