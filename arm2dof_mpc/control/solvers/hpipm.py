@@ -224,16 +224,18 @@ class HpipmQp:
         self.b_dst = np.concatenate([np.arange(blk.blocks['b'][k][0], blk.blocks['b'][k][0]
                                                + len(crow_gap[k])) for k in range(N)])
 
+    def _alloc(self, n: int) -> int:
+        """Return the address of n zeroed bytes (and 64 to spare) kept as long as self."""
+        buf = ctypes.create_string_buffer(int(n) + 64)
+        self._keep.append(buf)
+        return ctypes.addressof(buf)
+
     # ---- HPIPM's structures, created once ----
     def _create(self, nx, nu, nbx, nbu, ng, options: dict) -> None:
         lib, N = self.lib, self.N
         self._dims = [nx, nu, nbx, nbu, ng, np.zeros(N + 1, np.int32)]
-        keep = self._keep = []
-
-        def alloc(n):
-            buf = ctypes.create_string_buffer(int(n) + 64)
-            keep.append(buf)
-            return ctypes.addressof(buf)
+        self._keep: list = []
+        alloc = self._alloc
 
         self.dim = alloc(lib.d_ocp_qp_dim_strsize())
         lib.d_ocp_qp_dim_create(N, self.dim, alloc(lib.d_ocp_qp_dim_memsize(N)))
@@ -357,13 +359,7 @@ class HpipmQp:
     # ---- sensitivities of the last solve (its factorisation) ----
     def _sens_memory(self) -> dict:
         if self._sens is None:
-            lib, keep = self.lib, self._keep
-
-            def alloc(n):
-                buf = ctypes.create_string_buffer(int(n) + 64)
-                keep.append(buf)
-                return ctypes.addressof(buf)
-
+            lib, alloc = self.lib, self._alloc
             seed = alloc(lib.d_ocp_qp_seed_strsize())
             lib.d_ocp_qp_seed_create(self.dim, seed, alloc(lib.d_ocp_qp_seed_memsize(self.dim)))
             sol = alloc(lib.d_ocp_qp_sol_strsize())
