@@ -29,8 +29,10 @@ the right-hand side "dx_0 = dx_init" and no Lagrangian cross term (d/dp grad_w L
 
 H = exact Hessian of the Lagrangian f + lam_g' g (bound terms are linear), F = variables not
 fixed by a bound, A = active rows. control/feedback/sensitivity.py solves it from node data by a
-sparse factorisation, linear in N; the dense solve in NLP order with numpy (cubic in N,
-60-120 ms at N = 100) is the reference in tests (test/dense_sensitivity.py): the two agree to
+sparse factorisation, linear in N (after a converged `sqp` solve, with u_0 inside its torque
+bounds, it takes S from HPIPM's factorisation of the SQP's last QP instead: the Gauss-Newton
+Hessian, no factorisation of its own, `StageSensitivity.solve_factorised`); the dense solve
+in NLP order with numpy (cubic in N, 60-120 ms at N = 100) is the reference in tests (test/dense_sensitivity.py): the two agree to
 1e-11 on closed-loop solutions (test/test_stage_sensitivity.py). The active set comes from
 the multipliers and the distances to the bounds (CasADi's signs: lam > 0 upper, lam < 0
 lower): a bound or inequality row is active when |lam| > its distance (where an interior
@@ -271,7 +273,8 @@ class FeedbackLaw:
     """
     Advanced-step feedback for one MultipleShooting problem (built once, used every sample).
 
-    The sensitivity from stage data and a sparse KKT solve (linear in N); the QP when a
+    The sensitivity from stage data and a sparse KKT solve (linear in N), or from the
+    converged SQP's last HPIPM factorisation where u_0 is inside its bounds; the QP when a
     torque bound of u_0 is active or near at x_pred, when the linear law reaches a bound, or
     when the linear prediction changes any other part of the active set (a bound of u_k,
     k >= 1, a speed or clearance row, a multiplier sign). A switching torque bound of u_0 is
