@@ -32,8 +32,9 @@ fixed by a bound, A = active rows. control/feedback/sensitivity.py solves it fro
 sparse factorisation, linear in N (after a converged `sqp` solve, with u_0 inside its torque
 bounds, it takes S from HPIPM's factorisation of the SQP's last QP instead: the Gauss-Newton
 Hessian, no factorisation of its own, `StageSensitivity.solve_factorised`); the dense solve
-in NLP order with numpy (cubic in N, 60-120 ms at N = 100) is the reference in tests (test/dense_sensitivity.py): the two agree to
-1e-11 on closed-loop solutions (test/test_stage_sensitivity.py). The active set comes from
+in NLP order with numpy (cubic in N, 60-120 ms at N = 100) is the reference in tests
+(test/dense_sensitivity.py): the two agree to 1e-11 on closed-loop solutions
+(test/test_stage_sensitivity.py). The active set comes from
 the multipliers and the distances to the bounds (CasADi's signs: lam > 0 upper, lam < 0
 lower): a bound or inequality row is active when |lam| > its distance (where an interior
 point's lam * distance = mu splits), *weakly* active when both are below WEAK_TOL; weakly
