@@ -56,6 +56,13 @@ RETIRED: dict[str, str] = {
                      'at 4 or 8 it added falls and runs inside an object, at 16 it never '
                      'tripped; safe_stop_speed and the one-step speed check stop a runaway arm',
     'safe_stop_window': 'belonged to safe_stop_nis (retired)',
+    # test hooks, not values a user sets (remove the line from the file)
+    'inject_solver_failures': 'a test hook, no parameter: the environment variable '
+                              'ARM2DOF_MPC_TEST_HOOKS=failures=N,after=M of the process',
+    'inject_failures_after': 'a test hook, no parameter: the environment variable '
+                             'ARM2DOF_MPC_TEST_HOOKS=failures=N,after=M of the process',
+    'inject_solve_delay': 'a test hook, no parameter: the environment variable '
+                          'ARM2DOF_MPC_TEST_HOOKS=delay=S of the process',
 }
 
 
