@@ -11,14 +11,17 @@ On closed-loop solutions of the `sqp` controller (config/rate_20hz.yaml):
   rows' multipliers at 0 in the Hessian) and the same active set: S, the held rows'
   multiplier sensitivities and the check rows (CasADi's order and signs);
 - in the closed loop, the `sqp` controller's preparations take their K from HPIPM, IPOPT's
-  from the KKT system.
+  from the KKT system; a factorisation whose QP was solved again is not used.
 """
 
 from __future__ import annotations
 
+import math
+
 from arm2dof_mpc.config import load_settings
 from arm2dof_mpc.control.feedback.feedback_law import ActiveSet, WEAK_TOL
 from arm2dof_mpc.control.loop import advanced_step
+from arm2dof_mpc.control.mpc.controller import MpcController
 from arm2dof_mpc.control.solvers.rti import QpFactorisation, StageQp
 from arm2dof_mpc.runs.simulation import simulate
 from conftest import CONFIG
@@ -162,3 +165,26 @@ def test_ipopt_prepares_from_the_kkt_system():
     sources = []
     preparations('default.yaml', 1.0, lambda solution, sens: sources.append(sens.source))
     assert sources and set(sources) == {'kkt'}
+
+
+def test_a_factorisation_solved_over_is_not_used():
+    """Another solve on the same QP invalidates a factorisation: the law takes the KKT way."""
+    s = load_settings(CONFIG / 'rate_20hz.yaml', deterministic=True,
+                      initial_state=[math.pi, 0.0, 0.0, 0.0])
+    mpc = MpcController(s)
+    x = np.asarray(s.x0, float)
+    mpc.solve(x)                               # the first sample: warm from the set-up plan
+    step = mpc.solve(x + np.array([0.01, 0.0, 0.0, 0.0]))
+    sol = mpc.solution
+    assert step.success and sol.factorisation is not None and sol.factorisation.valid()
+    law = sol.variant.law()
+    fresh = law.prepare(sol.w, sol.lam_x, sol.lam_g, sol.p, sol.factorisation)
+    assert fresh.source == 'hpipm'             # holding: u_0 inside its bounds
+    mpc.solve(x + np.array([0.02, 0.0, 0.0, 0.0]))     # the same QP solved again
+    assert not sol.factorisation.valid()
+    stale = law.prepare(sol.w, sol.lam_x, sol.lam_g, sol.p, sol.factorisation)
+    assert stale.source == 'kkt'
+    # the solution's torque either way, and K within the Gauss-Newton Hessian's difference
+    # (measured 5e-5 relative)
+    np.testing.assert_allclose(fresh.u0, stale.u0, atol=1e-12)
+    assert np.abs(fresh.K - stale.K).max() <= 1e-3 * np.abs(stale.K).max()
