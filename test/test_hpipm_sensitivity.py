@@ -80,7 +80,7 @@ def factorised_at(qp: StageQp, w, lam_x, lam_g, p) -> QpFactorisation:
     lbz, ubz = qp.bounds(p)
     _, c = qp.linearise(z, p, lam_c, lam_z, (lbz, ubz))
     assert qp.solve_qp(z, c, lbz, ubz) is None
-    return QpFactorisation(qp, qp.hpipm.solves, c.copy())
+    return QpFactorisation.of(qp, c.copy())
 
 
 @pytest.fixture(scope='module')

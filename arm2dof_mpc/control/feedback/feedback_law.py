@@ -222,20 +222,35 @@ class FeedbackQp:
         d = self.stage_qp.qp_data
         return d['h'].copy(), d['g'].copy(), d['a'].copy(), c.copy()
 
-    def prepare(self, sens: Sensitivity, w, lam_g, p) -> None:
-        """Fill in the stage-wise QP of the linearisation at the solution (numpy arrays)."""
+    def prepare(self, sens: Sensitivity, w, lam_g, p, fac=None) -> None:
+        """
+        Fill in the stage-wise QP of the linearisation at the solution (numpy arrays).
+
+        With a valid factorisation of a Gauss-Newton SQP on this layout (rti.QpFactorisation)
+        its QP's data, the same linearisation at the same solution, are taken instead of
+        linearising again.
+        """
         qp = self.stage_qp
         z = qp.to_z(w)
-        lam_c = qp.to_stage_multipliers(None, lam_g)[0]
         sens.stage_qp = qp
-        sens.h_nz, sens.g, sens.a_nz, c = self.linearise(z, p, lam_c)
+        d = qp.qp_data
+        if (fac is not None and fac.qp.rate == qp.rate and fac.qp.hessian == qp.hessian
+                and fac.valid()):
+            src = fac.qp.qp_data
+            for name in ('h', 'g', 'a'):
+                d[name][:] = src[name]
+            sens.h_nz, sens.g, sens.a_nz, c = (d['h'].copy(), d['g'].copy(), d['a'].copy(),
+                                               fac.c.copy())
+        else:
+            lam_c = qp.to_stage_multipliers(None, lam_g)[0]
+            sens.h_nz, sens.g, sens.a_nz, c = self.linearise(z, p, lam_c)
         sens.lba = np.ascontiguousarray(qp.lbc - c)
         sens.uba = np.ascontiguousarray(qp.ubc - c)
         lbz, ubz = qp.bounds(p)
         lbz[qp.zx0] = ubz[qp.zx0] = z[qp.zx0]
         sens.lbx = np.maximum(lbz - z, -QP_INF)
         sens.ubx = np.minimum(ubz - z, QP_INF)
-        d = qp.qp_data             # (H, g and J are there from the linearisation)
+        # (H, g and J are in d: from the linearisation or the factorisation's QP)
         np.maximum(sens.lba, -QP_INF, out=d['lba'])
         np.minimum(sens.uba, QP_INF, out=d['uba'])
         self.loaded = sens
@@ -321,7 +336,7 @@ class FeedbackLaw:
         sens = self._prepare_stage(w, lam_x, lam_g, p, fac)
         sens.w, sens.lam_g, sens.p = w, lam_g, p     # the QP data come from these
         sens.t_sens_s = time.perf_counter() - t0
-        self._qp_data(sens)   # here, not in the feedback: its time stays bounded
+        self._qp_data(sens, fac)   # here, not in the feedback: its time stays bounded
         sens.t_s = time.perf_counter() - t0
         return sens
 
@@ -424,12 +439,12 @@ class FeedbackLaw:
             return None
         return np.clip(sens.u0 + du0, -tmax, tmax)
 
-    def _qp_data(self, sens: Sensitivity) -> None:
+    def _qp_data(self, sens: Sensitivity, fac=None) -> None:
         """Linearise the HPIPM QP at the prepared solution (once per Sensitivity)."""
         if sens.stage_qp is None:
             t0 = time.perf_counter()
             rate = bool(np.any(self.ocp.layout.get(sens.p, 'r_rate') != 0))
-            self.qp(rate).prepare(sens, sens.w, sens.lam_g, sens.p)
+            self.qp(rate).prepare(sens, sens.w, sens.lam_g, sens.p, fac)
             sens.t_qp_data_s = time.perf_counter() - t0
 
     def _solve_qp(self, sens: Sensitivity, dx: np.ndarray):

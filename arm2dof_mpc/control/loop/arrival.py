@@ -14,11 +14,13 @@ one-step speed check (`SafetyMonitor.whip_speed`) and the supervisor's innovatio
 
 `ArrivalPath` evaluates that function (compiled with `jit`, else interpreted) through a
 FunctionBuffer bound once; the data of the prepared sample are written into its input arrays
-by `arm` right after the preparation, off the path. ControlLoop takes a sample on it only
-when the general path would take the linear law with nothing else to decide (no jump, no
-torque bound near, no active-set change predicted, no whip, no safe stop); everything else,
-the first sample included, goes the general way. Both give the same numbers
-(test_advanced_step: the same closed loop).
+by `arm` right after the preparation, off the path. Its estimate (the EKF correction, the
+delay prediction) serves every sample it was evaluated on; its torque only where the
+general path would take the linear law with nothing else to decide (no jump, no torque bound
+near, no active-set change predicted, no whip, no safe stop): elsewhere the general feedback
+goes on from its estimate. A sample it was not armed for (the first one, a late or early
+measurement, another torque in force) goes the general way. Both give the same closed loop
+(test_scheme.py: test_arrival_path_gives_the_general_paths_closed_loop).
 """
 
 from __future__ import annotations

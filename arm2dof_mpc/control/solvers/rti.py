@@ -113,6 +113,8 @@ class StageQp(StageLayout):
     def __init__(self, ocp: MultipleShooting, rate: bool, hessian: str, qp_solver: str,
                  qp_options: dict, jit: bool) -> None:
         super().__init__(ocp, rate)
+        self.hessian = hessian
+        self.linearisations = 0   # linearise() calls (the QP data's identity)
         self._functions(hessian, jit)
         self._solver(qp_solver, qp_options)
 
@@ -257,6 +259,7 @@ class StageQp(StageLayout):
         self._z[:] = z
         self._p[:] = p
         self._lam[:] = lam_c
+        self.linearisations += 1
         if not residuals:
             self._lin0[1]()
             return float(self.f[0]), self.c
@@ -278,11 +281,15 @@ class StageQp(StageLayout):
                  ) -> str | None:
         """Solve the QP linearised at z (bounds shifted to z); None, or why it failed."""
         d = self.qp_data
-        for out, a, b, clip in ((d['lba'], self.lbc, c, np.maximum),
-                                (d['uba'], self.ubc, c, np.minimum),
-                                (d['lbx'], lbz, z, np.maximum), (d['ubx'], ubz, z, np.minimum)):
-            np.subtract(a, b, out=out)
-            clip(out, -QP_INF if clip is np.maximum else QP_INF, out=out)
+        # written in place: no temporaries
+        np.subtract(self.lbc, c, out=d['lba'])
+        np.maximum(d['lba'], -QP_INF, out=d['lba'])
+        np.subtract(self.ubc, c, out=d['uba'])
+        np.minimum(d['uba'], QP_INF, out=d['uba'])
+        np.subtract(lbz, z, out=d['lbx'])
+        np.maximum(d['lbx'], -QP_INF, out=d['lbx'])
+        np.subtract(ubz, z, out=d['ubx'])
+        np.minimum(d['ubx'], QP_INF, out=d['ubx'])
         status, _ = self.hpipm.solve()
         finite = bool(np.isfinite(self.hpipm.dz).all())
         if status == 0 and finite:
@@ -299,20 +306,26 @@ class QpFactorisation:
     """
     The last QP of a converged SQP solve: HPIPM's factorisation in its workspace.
 
-    The feedback law takes its sensitivities from it (HpipmQp.sensitivity) instead of
-    factorising a KKT system of its own; valid until that QP is solved again (`valid`).
-    `c` holds the rows at the solution (c order); the QP data (`qp.qp_data`: H, J) are the
-    solution's linearisation, the factorisation the last QP's (one step before it).
+    The feedback law takes its sensitivities and its QP's data from it (HpipmQp.sensitivity)
+    instead of factorising a KKT system and linearising of its own; valid until that QP is
+    solved or linearised again (`valid`). `c` holds the rows at the solution (c order); the
+    QP data (`qp.qp_data`: H, g, J) are the solution's linearisation, the factorisation the
+    last QP's (one step before it).
     """
 
     qp: StageQp
-    token: int           # qp.hpipm.solves when the solve returned
+    token: tuple[int, int]   # (qp.hpipm.solves, qp.linearisations) when the solve returned
     c: np.ndarray
 
+    @classmethod
+    def of(cls, qp: StageQp, c: np.ndarray) -> QpFactorisation:
+        """Return the factorisation and linearisation in qp now, with the rows c."""
+        return cls(qp, (qp.hpipm.solves, qp.linearisations), c)
+
     def valid(self) -> bool:
-        """Tell whether the factorisation is still in the workspace."""
+        """Tell whether the factorisation and the linearisation are still in the QP."""
         hp = self.qp.hpipm
-        return hp.solves == self.token and hp.factorised
+        return (hp.solves, self.qp.linearisations) == self.token and hp.factorised
 
 
 class RtiSolver:
@@ -506,7 +519,7 @@ class RtiSolver:
         finite = bool(np.isfinite(w).all() and np.isfinite(c).all() and math.isfinite(f))
         viol = float(qp.violation(c).max()) if finite and c.size else math.nan
         # the converged SQP's last QP (solved in this call) serves the feedback law
-        fac = QpFactorisation(qp, qp.hpipm.solves, c) if (
+        fac = QpFactorisation.of(qp, c) if (
             self.converge and ok and finite and iters >= 1 and qp.hpipm.factorised) else None
         return SolveResult(w, lam_x, lam_g, f, status, ok and finite, iters,
                            time.perf_counter() - t0, viol, fac)
