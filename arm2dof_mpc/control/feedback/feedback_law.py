@@ -215,6 +215,7 @@ class FeedbackQp:
         # the Sensitivity whose H, g, J and row bounds are in HPIPM's data now (the latest
         # prepared one, until another Sensitivity's QP is solved)
         self.loaded: Sensitivity | None = None
+        self._u0_pos: np.ndarray | None = None
 
     def linearise(self, z, p, lam_c):
         """QP data (H and J nonzeros, gradient, constraint values) at z: fresh arrays."""
@@ -251,38 +252,45 @@ class FeedbackQp:
         sens.lbx = np.maximum(lbz - z, -QP_INF)
         sens.ubx = np.minimum(ubz - z, QP_INF)
         # (H, g and J are in d: from the linearisation or the factorisation's QP)
+        self._load(sens)
+
+    def _load(self, sens: Sensitivity) -> None:
+        """
+        Put the QP of sens (H, g, J in the data vector already) into HPIPM's QP.
+
+        Done while the sample is prepared: a feedback then only sets x'_0 and solves.
+        """
+        d = self.stage_qp.qp_data
         np.maximum(sens.lba, -QP_INF, out=d['lba'])
         np.minimum(sens.uba, QP_INF, out=d['uba'])
+        d['lbx'][:] = sens.lbx
+        d['ubx'][:] = sens.ubx
+        self.hpipm.load()
         self.loaded = sens
-
-    def _call(self, sens: Sensitivity, lbx: np.ndarray, ubx: np.ndarray) -> int:
-        """Solve the prepared QP with these bounds; HPIPM's status (0: converged)."""
-        d = self.stage_qp.qp_data
-        if self.loaded is not sens:
-            d['h'][:] = sens.h_nz
-            d['g'][:] = sens.g
-            d['a'][:] = sens.a_nz
-            np.maximum(sens.lba, -QP_INF, out=d['lba'])
-            np.minimum(sens.uba, QP_INF, out=d['uba'])
-            self.loaded = sens
-        d['lbx'][:] = lbx
-        d['ubx'][:] = ubx
-        status, _ = self.hpipm.solve()
-        return status
 
     def solve(self, sens: Sensitivity, dx: np.ndarray, u0_idx: np.ndarray):
         """du_0 of the QP with dz_0 = dx, or (None, why) when HPIPM did not converge."""
-        qp = self.stage_qp
-        lbx = sens.lbx.copy()
-        ubx = sens.ubx.copy()
-        lbx[qp.zx0] = ubx[qp.zx0] = dx
-        status = self._call(sens, lbx, ubx)
-        dz = self.hpipm.dz
-        if not np.all(np.isfinite(dz)):
+        if self.loaded is not sens:      # another Sensitivity's QP was loaded since
+            d = self.stage_qp.qp_data
+            d['h'][:] = sens.h_nz
+            d['g'][:] = sens.g
+            d['a'][:] = sens.a_nz
+            self._load(sens)
+        status, _ = self.hpipm.solve_x0(dx)
+        du0 = self.hpipm.u0[self.u0_pos(u0_idx)]
+        if not np.all(np.isfinite(du0)):
             return None, 'non-finite'
         if status != 0:
             return None, f'HPIPM status {status}'
-        return dz[qp.z_of_w[u0_idx]].copy(), ''
+        return du0, ''
+
+    def u0_pos(self, u0_idx: np.ndarray) -> np.ndarray:
+        """Positions of the NLP's u_0 entries u0_idx in HPIPM's stage-0 control."""
+        if self._u0_pos is None:
+            z = self.stage_qp.z_of_w[u0_idx]
+            self._u0_pos = np.searchsorted(self.hpipm.zu0, z)
+            assert np.array_equal(self.hpipm.zu0[self._u0_pos], z), 'u_0 not on stage 0'
+        return self._u0_pos
 
 
 class FeedbackLaw:

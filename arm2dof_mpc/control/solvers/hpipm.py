@@ -36,11 +36,13 @@ from arm2dof_mpc.errors import SolverError
 import casadi as ca
 import numpy as np
 
-__all__ = ['HpipmQp', 'library', 'MODES']
+__all__ = ['HpipmQp', 'library', 'MODES', 'option_value']
 
 MODES = {'speed_abs': 0, 'speed': 1, 'balance': 2, 'robust': 3}
 _TOLERANCES = {'res_g_max': 'tol_stat', 'res_b_max': 'tol_eq', 'res_d_max': 'tol_ineq',
                'res_m_max': 'tol_comp'}
+# the options HPIPM takes as int (the others as double)
+_INT_OPTIONS = ('iter_max', 'warm_start', 'pred_corr', 'ric_alg')
 _LIB = None
 _SIGNATURES = {   # argument kinds ('i' int, 'p' pointer) of the functions used
     'd_ocp_qp_dim_memsize': 'i', 'd_ocp_qp_dim_create': 'ipp', 'd_ocp_qp_dim_set_all': 'p' * 7,
@@ -52,7 +54,8 @@ _SIGNATURES = {   # argument kinds ('i' int, 'p' pointer) of the functions used
     'd_ocp_qp_ipm_get_status': 'pp', 'd_ocp_qp_ipm_get_iter': 'pp',
     'd_ocp_qp_seed_memsize': 'p', 'd_ocp_qp_seed_create': 'ppp', 'd_ocp_qp_seed_set_zero': 'p',
     'd_ocp_qp_seed_set_seed_lbx': 'ipp', 'd_ocp_qp_seed_set_seed_ubx': 'ipp',
-    'd_ocp_qp_ipm_sens_frw': 'ppppp',
+    'd_ocp_qp_ipm_sens_frw': 'ppppp', 'd_ocp_qp_set_lbx': 'ipp', 'd_ocp_qp_set_ubx': 'ipp',
+    'd_ocp_qp_sol_get_u': 'ipp',
     **{f'd_ocp_qp_ipm_get_max_res_{n}': 'pp' for n in ('stat', 'eq', 'ineq', 'comp')},
     **{f'd_ocp_qp_ipm_arg_set_{n}': 'pp' for n in (
         'mu0', 'iter_max', 'tol_stat', 'tol_eq', 'tol_ineq', 'tol_comp', 'alpha_min',
@@ -164,6 +167,9 @@ class HpipmQp:
         self.solves = 0            # solve() calls so far (a factorisation's identity)
         self.factorised = False    # the last solve left an IPM factorisation (sensitivity)
         self.bx0 = bx[0]           # the bounded entries of x'_0 (positions in the stage)
+        self.zu0 = zu[0]           # z indices of u'_0 (HPIPM's stage-0 control, in order)
+        self.u0 = np.zeros(max(1, nu[0]))    # u'_0 of the last solve_x0
+        self._x0 = np.zeros(max(1, self.bx0.size))
         self._sens = None          # seed and sensitivity memory (created on first use)
 
     # ---- the data vector and the gather map to HPIPM's arrays ----
@@ -256,10 +262,7 @@ class HpipmQp:
             setter = getattr(lib, f'd_ocp_qp_ipm_arg_set_{name}', None)
             if setter is None:
                 raise SolverError(f'HPIPM has no option {key!r}')
-            if name == 'iter_max':
-                value = ctypes.c_int(int(value))
-            else:
-                value = ctypes.c_double(float(value))
+            value = option_value(name, value)
             setter(ctypes.addressof(value), self.arg)
         self.ws = alloc(lib.d_ocp_qp_ipm_ws_strsize())
         lib.d_ocp_qp_ipm_ws_create(self.dim, self.arg, self.ws,
@@ -336,25 +339,50 @@ class HpipmQp:
         self.lam_a = np.zeros(self.nc)
         self.lam_x = np.zeros(self.nz)
 
+    def load(self) -> None:
+        """Move the QP in `data` into HPIPM's QP (what `solve` does before its IPM)."""
+        blk = self.blk
+        blk.data[self.dst] = self.data[self.src]
+        blk.data[self.b_dst] *= -1.0
+        self.lib.d_ocp_qp_set_all(*self._set_args)
+
     def solve(self) -> tuple[int, int]:
         """Solve the QP in `data`; (HPIPM status (0: converged), IPM iterations)."""
-        lib, blk, d = self.lib, self.blk, self.data
-        blk.data[self.dst] = d[self.src]
-        blk.data[self.b_dst] *= -1.0
-        lib.d_ocp_qp_set_all(*self._set_args)
-        lib.d_ocp_qp_ipm_solve(self.qp, self.sol, self.arg, self.ws)
-        lib.d_ocp_qp_ipm_get_status(self.ws, self._status_p)
-        lib.d_ocp_qp_ipm_get_iter(self.ws, self._iter_p)
-        lib.d_ocp_qp_sol_get_all(*self._get_args)
+        self.load()
+        self._ipm()
+        self.lib.d_ocp_qp_sol_get_all(*self._get_args)
         o = self.out.data
         np.take(o, self.dz_src, out=self.dz)
         np.subtract(o[self.lam_a_pos], o[self.lam_a_neg], out=self.lam_a)
         np.subtract(o[self.lam_x_pos], o[self.lam_x_neg], out=self.lam_x)
+        return self._status.value, self._iter.value
+
+    def solve_x0(self, x0: np.ndarray) -> tuple[int, int]:
+        """
+        Solve the loaded QP again with x'_0 fixed at x0 (CasADi's order); status, iterations.
+
+        Only stage 0's state bounds change in HPIPM's QP (not in `data`); the solution's u'_0
+        is in `u0` (dz, lam_a and lam_x are not updated). For a QP that `load` or `solve`
+        put into HPIPM and nothing loaded since: the feedback law's QP, whose data are loaded
+        while the sample is prepared.
+        """
+        lib, v = self.lib, self._x0
+        v[:self.bx0.size] = x0[self.bx0]
+        lib.d_ocp_qp_set_lbx(0, v.ctypes.data, self.qp)
+        lib.d_ocp_qp_set_ubx(0, v.ctypes.data, self.qp)
+        self._ipm()
+        lib.d_ocp_qp_sol_get_u(0, self.sol, self.u0.ctypes.data)
+        return self._status.value, self._iter.value
+
+    def _ipm(self) -> None:
+        lib = self.lib
+        lib.d_ocp_qp_ipm_solve(self.qp, self.sol, self.arg, self.ws)
+        lib.d_ocp_qp_ipm_get_status(self.ws, self._status_p)
+        lib.d_ocp_qp_ipm_get_iter(self.ws, self._iter_p)
         self.solves += 1
         # an IPM iteration factorised the KKT system (its last one stays in the workspace;
         # a solve that returns before the first iteration leaves none)
         self.factorised = self._iter.value > 0
-        return self._status.value, self._iter.value
 
     # ---- sensitivities of the last solve (its factorisation) ----
     def _sens_memory(self) -> dict:
@@ -411,6 +439,11 @@ class HpipmQp:
             getattr(self.lib, f'd_ocp_qp_ipm_get_max_res_{n}')(self.ws, ctypes.addressof(v))
             vals[n] = v.value
         return np.array([max(vals['eq'], vals['ineq']), vals['stat'], vals['comp']])
+
+
+def option_value(name: str, value) -> ctypes.c_int | ctypes.c_double:
+    """Return an HPIPM option's value as its setter takes it (int or double)."""
+    return ctypes.c_int(int(value)) if name in _INT_OPTIONS else ctypes.c_double(float(value))
 
 
 def _positions(sp: ca.Sparsity, start: int) -> dict:
