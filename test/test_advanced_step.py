@@ -167,6 +167,37 @@ def test_failed_qp_falls_back_to_the_clipped_linear_law(far):
     np.testing.assert_allclose(u, np.clip(info['u_lin'], -10, 10))
 
 
+def test_feedback_qp_loaded_at_preparation_equals_a_full_solve(far):
+    """The QP loaded while preparing, solved with x'_0 = dx, is the QP solved from its data."""
+    res, prep = far.prepared(SWING_FAR)
+    _, other = far.prepared(HOLD)            # loads its own QP into the same HPIPM
+    fqp = far.law.qp(prep.stage_qp.rate)
+    qp, hp = fqp.stage_qp, fqp.hpipm
+    u0_idx = far.law.u0_idx
+    rng = np.random.default_rng(3)
+    for dx in rng.normal(0, [0.05, 0.05, 0.3, 0.3], (4, 4)):
+        du0, why = fqp.solve(prep, dx, u0_idx)           # reloads prep's QP, then x'_0 only
+        assert why == '' and fqp.loaded is prep
+        d = qp.qp_data                                     # the same QP through solve()
+        lbx, ubx = prep.lbx.copy(), prep.ubx.copy()
+        lbx[qp.zx0] = ubx[qp.zx0] = dx
+        d['lbx'][:], d['ubx'][:] = lbx, ubx
+        status, _ = hp.solve()
+        assert status == 0
+        np.testing.assert_allclose(du0, hp.dz[qp.z_of_w[u0_idx]], atol=1e-9)
+
+
+def test_hpipm_int_options_go_as_int():
+    """HPIPM's int options (warm start, predictor-corrector, Riccati variant) as c_int."""
+    import ctypes
+
+    from arm2dof_mpc.control.solvers.hpipm import option_value
+    for name in ('iter_max', 'warm_start', 'pred_corr', 'ric_alg'):
+        v = option_value(name, 1)
+        assert isinstance(v, ctypes.c_int) and v.value == 1
+    assert isinstance(option_value('mu0', 10), ctypes.c_double)
+
+
 def test_weak_and_active_set_bookkeeping(near):
     """Near objects mid swing: clearance / speed rows active, sizes consistent."""
     res, prep = near.prepared(SWING_NEAR)
