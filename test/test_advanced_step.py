@@ -188,7 +188,7 @@ def test_feedback_qp_loaded_at_preparation_equals_a_full_solve(far):
 
 
 def test_hpipm_int_options_go_as_int():
-    """HPIPM's int options (warm start, predictor-corrector, Riccati variant) as c_int."""
+    """The int options of HPIPM (warm start, predictor-corrector, Riccati variant) as c_int."""
     import ctypes
 
     from arm2dof_mpc.control.solvers.hpipm import option_value
