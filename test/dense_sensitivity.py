@@ -172,5 +172,5 @@ def exact_qp(law: FeedbackLaw, sens: Sensitivity, x_hat) -> np.ndarray | None:
     qp = _EXACT[key][1]
     mine = dataclasses.replace(sens, stage_qp=None)   # the law's own QP data stay as they are
     qp.prepare(mine, sens.w, sens.lam_g, sens.p)
-    du0, _ = qp.solve(mine, np.asarray(x_hat, float).reshape(NX) - sens.x_pred, law.u0_idx)
+    du0, _ = qp.solve(mine, np.asarray(x_hat, float).reshape(NX) - sens.x_pred)
     return None if du0 is None else np.clip(sens.u0 + du0, -law.tau_max, law.tau_max)

@@ -176,7 +176,7 @@ def test_feedback_qp_loaded_at_preparation_equals_a_full_solve(far):
     u0_idx = far.law.u0_idx
     rng = np.random.default_rng(3)
     for dx in rng.normal(0, [0.05, 0.05, 0.3, 0.3], (4, 4)):
-        du0, why = fqp.solve(prep, dx, u0_idx)           # reloads prep's QP, then x'_0 only
+        du0, why = fqp.solve(prep, dx)                    # reloads prep's QP, then x'_0 only
         assert why == '' and fqp.loaded is prep
         d = qp.qp_data                                     # the same QP through solve()
         lbx, ubx = prep.lbx.copy(), prep.ubx.copy()

@@ -215,7 +215,9 @@ class FeedbackQp:
         # the Sensitivity whose H, g, J and row bounds are in HPIPM's data now (the latest
         # prepared one, until another Sensitivity's QP is solved)
         self.loaded: Sensitivity | None = None
-        self._u0_pos: np.ndarray | None = None
+        # where u_0 sits in HPIPM's stage-0 control u'_0 (what a feedback reads)
+        u0 = stage_qp.ocp.u_index[0]
+        self.u0_pos = np.searchsorted(self.hpipm.zu0, stage_qp.z_of_w[u0.start:u0.stop])
 
     def linearise(self, z, p, lam_c):
         """QP data (H and J nonzeros, gradient, constraint values) at z: fresh arrays."""
@@ -268,7 +270,7 @@ class FeedbackQp:
         self.hpipm.load()
         self.loaded = sens
 
-    def solve(self, sens: Sensitivity, dx: np.ndarray, u0_idx: np.ndarray):
+    def solve(self, sens: Sensitivity, dx: np.ndarray):
         """du_0 of the QP with dz_0 = dx, or (None, why) when HPIPM did not converge."""
         if self.loaded is not sens:      # another Sensitivity's QP was loaded since
             d = self.stage_qp.qp_data
@@ -277,20 +279,12 @@ class FeedbackQp:
             d['a'][:] = sens.a_nz
             self._load(sens)
         status, _ = self.hpipm.solve_x0(dx)
-        du0 = self.hpipm.u0[self.u0_pos(u0_idx)]
+        du0 = self.hpipm.u0[self.u0_pos]
         if not np.all(np.isfinite(du0)):
             return None, 'non-finite'
         if status != 0:
             return None, f'HPIPM status {status}'
         return du0, ''
-
-    def u0_pos(self, u0_idx: np.ndarray) -> np.ndarray:
-        """Positions of the NLP's u_0 entries u0_idx in HPIPM's stage-0 control."""
-        if self._u0_pos is None:
-            z = self.stage_qp.z_of_w[u0_idx]
-            self._u0_pos = np.searchsorted(self.hpipm.zu0, z)
-            assert np.array_equal(self.hpipm.zu0[self._u0_pos], z), 'u_0 not on stage 0'
-        return self._u0_pos
 
 
 class FeedbackLaw:
@@ -458,7 +452,7 @@ class FeedbackLaw:
     def _solve_qp(self, sens: Sensitivity, dx: np.ndarray):
         """du_0 of the HPIPM QP with dz_0 = dx, or (None, why) when it did not converge."""
         self._qp_data(sens)   # (prepared already by prepare(); a Sensitivity made elsewhere)
-        return self._qps[sens.stage_qp.rate].solve(sens, dx, self.u0_idx)
+        return self._qps[sens.stage_qp.rate].solve(sens, dx)
 
     def solve_qp(self, sens: Sensitivity, x_hat) -> np.ndarray | None:
         """Return u_0* + du_0 of the QP at x_hat (whatever the path rule says), None on failure."""

@@ -164,12 +164,12 @@ class HpipmQp:
         self._create(nx, nu, np.array([len(a) for a in bx], np.int32),
                      np.array([len(a) for a in bu], np.int32), ng, options)
         self._solution(nx, nu, ng, bx, bu, zx, zu, crow_gap, crow_path)
-        self.solves = 0            # solve() calls so far (a factorisation's identity)
+        self.solves = 0            # IPM runs so far, solve or solve_x0 (a factorisation's id)
         self.factorised = False    # the last solve left an IPM factorisation (sensitivity)
         self.bx0 = bx[0]           # the bounded entries of x'_0 (positions in the stage)
         self.zu0 = zu[0]           # z indices of u'_0 (HPIPM's stage-0 control, in order)
         self.u0 = np.zeros(max(1, nu[0]))    # u'_0 of the last solve_x0
-        self._x0 = np.zeros(max(1, self.bx0.size))
+        self._x0 = np.zeros(max(1, self.bx0.size))   # x'_0's bounded entries (one call's)
         self._sens = None          # seed and sensitivity memory (created on first use)
 
     # ---- the data vector and the gather map to HPIPM's arrays ----
@@ -398,8 +398,7 @@ class HpipmQp:
             args = [sol] + [out.ptr(n) for n in (
                 'u', 'x', 'ls', 'us', 'pi', 'lam_lb', 'lam_ub', 'lam_lg', 'lam_ug', 'lam_ls',
                 'lam_us')]
-            self._sens = {'seed': seed, 'sol': sol, 'out': out, 'args': args,
-                          'vx': np.zeros(max(1, self.bx0.size))}
+            self._sens = {'seed': seed, 'sol': sol, 'out': out, 'args': args}
         return self._sens
 
     def sensitivity(self, dx0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -413,7 +412,7 @@ class HpipmQp:
         if not self.factorised:
             raise SolverError('HPIPM sensitivity: the last solve left no factorisation')
         lib, m = self.lib, self._sens_memory()
-        seed, sol, out, vx = m['seed'], m['sol'], m['out'], m['vx']
+        seed, sol, out, vx = m['seed'], m['sol'], m['out'], self._x0
         cols = dx0.shape[1]
         dz = np.empty((self.nz, cols))
         dlam_a = np.empty((self.nc, cols))
@@ -421,7 +420,7 @@ class HpipmQp:
         o = out.data
         for j in range(cols):
             lib.d_ocp_qp_seed_set_zero(seed)
-            vx[:] = dx0[self.bx0, j]       # the bounded entries of x'_0, in HPIPM's order
+            vx[:self.bx0.size] = dx0[self.bx0, j]   # the bounded entries of x'_0, in HPIPM's order
             lib.d_ocp_qp_seed_set_seed_lbx(0, vx.ctypes.data, seed)
             lib.d_ocp_qp_seed_set_seed_ubx(0, vx.ctypes.data, seed)
             lib.d_ocp_qp_ipm_sens_frw(self.qp, seed, sol, self.arg, self.ws)
